@@ -1,0 +1,85 @@
+"""Host-side input validation: every error names the argument and the expected shape or range.
+
+These run on concrete values before anything is traced. Inside `jax.jit` the arguments are tracers:
+shape checks still apply (shapes are static) while value checks (finiteness, ranges) are skipped.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+  return not isinstance(x, jax.core.Tracer)
+
+
+def check_finite_vector(name: str, value, n: int) -> np.ndarray:
+  """A length-``n`` vector of finite floats, returned as float64 numpy."""
+  try:
+    arr = np.asarray(value, dtype=np.float64)
+  except (TypeError, ValueError):
+    raise ValueError(f"{name} must be {n} finite numbers, got {value!r}") from None
+  if arr.shape != (n,):
+    raise ValueError(f"{name} must have shape ({n},), got shape {arr.shape}")
+  if not np.all(np.isfinite(arr)):
+    raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+  return arr
+
+
+def check_shape(name: str, x, expected: Sequence[int | None]) -> None:
+  """Raise unless ``x.shape`` matches ``expected`` (``None`` entries match any size)."""
+  shape = tuple(np.shape(x))
+  if len(shape) != len(expected) or any(e is not None and s != e for s, e in zip(shape, expected)):
+    exp = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
+    raise ValueError(f"{name} must have shape {exp} (rank {len(expected)}), got {shape}")
+
+
+def check_trailing(name: str, x, trailing: Sequence[int], min_rank: int | None = None) -> None:
+  """Raise unless the last axes of ``x`` are ``trailing`` (and rank ≥ ``min_rank``)."""
+  shape = tuple(np.shape(x))
+  k = len(trailing)
+  rank_ok = len(shape) >= (min_rank if min_rank is not None else k)
+  if not rank_ok or shape[len(shape) - k:] != tuple(trailing):
+    raise ValueError(f"{name} must have shape (..., {', '.join(map(str, trailing))}), got {shape}")
+
+
+def check_pose(name: str, pose, batched: bool = False) -> None:
+  """A camera-to-world transform ``(4, 4)`` (or ``(V, 4, 4)`` when ``batched``): finite, rigid."""
+  if batched:
+    check_shape(name, pose, (None, 4, 4))
+  else:
+    check_shape(name, pose, (4, 4))
+  if not is_concrete(pose):
+    return
+  p = np.asarray(pose, dtype=np.float64).reshape(-1, 4, 4)
+  if not np.all(np.isfinite(p)):
+    raise ValueError(f"{name} must be finite (got NaN or inf entries)")
+  rot = p[:, :3, :3]
+  err = np.abs(np.einsum("vij,vkj->vik", rot, rot) - np.eye(3)).max()
+  if err > 1e-3:
+    raise ValueError(f"{name} rotation block must be orthonormal (max |RRᵀ − I| = {err:.3g})")
+  if np.abs(p[:, 3] - np.array([0, 0, 0, 1.0])).max() > 1e-6:
+    raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
+
+
+def check_positive(name: str, value) -> float:
+  try:
+    v = float(value)
+  except (TypeError, ValueError):
+    raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+  if not np.isfinite(v) or v <= 0:
+    raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+  return v
+
+
+def check_range(name: str, value, lo: float, hi: float) -> float:
+  try:
+    v = float(value)
+  except (TypeError, ValueError):
+    raise ValueError(f"{name} must be a number in [{lo}, {hi}], got {value!r}") from None
+  if not (lo <= v <= hi):
+    raise ValueError(f"{name} must lie in [{lo}, {hi}], got {value!r}")
+  return v

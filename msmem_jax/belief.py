@@ -1,0 +1,271 @@
+"""The evidential map belief and its geometric observation update.
+
+`Belief` holds per-voxel Beta occupancy evidence ``(nx, ny, nz, 2)`` (``[..., 0] = α`` occupied,
+``[..., 1] = β`` free) and a top-down per-cell Dirichlet over classes ``(nx, ny, C)`` (class 0 =
+background/shelf). Everything here is pure and single-scene; vmap over scenes or candidates.
+
+`integrate_observation` is the **geometric** observation update — a classic ray-casting evidence
+counter — not the learned observation CNABU σ_o (which is another implementation of the same role).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from msmem_jax import evidential
+from msmem_jax._validate import check_pose, check_shape, is_concrete
+from msmem_jax.geometry.camera import Intrinsics, camera_rays
+from msmem_jax.geometry.grid import GridSpec
+from msmem_jax.geometry.raycast import Segment, march
+
+
+@struct.dataclass
+class Belief:
+  """Evidential metric-semantic belief of one scene.
+
+  Attributes:
+    occupancy: ``(nx, ny, nz, 2)`` Beta evidence, ``[..., 0] = α`` (occupied), ``[..., 1] = β`` (free).
+    semantic: ``(nx, ny, C)`` Dirichlet concentrations of the top-down class map.
+  """
+
+  occupancy: jax.Array
+  semantic: jax.Array
+
+  @property
+  def n_classes(self) -> int:
+    return self.semantic.shape[-1]
+
+  @property
+  def grid_shape(self) -> tuple[int, int, int]:
+    return tuple(self.occupancy.shape[-4:-1])
+
+  def validate(self, grid: GridSpec | None = None) -> "Belief":
+    """Check shapes (and, for concrete arrays, positivity); returns ``self``."""
+    occ, sem = self.occupancy, self.semantic
+    if np.ndim(occ) != 4 or np.shape(occ)[-1] != 2:
+      raise ValueError(f"belief.occupancy must have shape (nx, ny, nz, 2), got {np.shape(occ)}")
+    if np.ndim(sem) != 3:
+      raise ValueError(f"belief.semantic must have shape (nx, ny, n_classes), got {np.shape(sem)}")
+    if np.shape(sem)[:2] != np.shape(occ)[:2]:
+      raise ValueError(f"belief.semantic {np.shape(sem)} and belief.occupancy {np.shape(occ)} disagree on (nx, ny)")
+    if grid is not None and tuple(np.shape(occ)[:3]) != grid.shape:
+      raise ValueError(f"belief.occupancy has grid shape {np.shape(occ)[:3]}, expected grid.shape {grid.shape}")
+    if is_concrete(occ) and is_concrete(sem):
+      if not (np.all(np.asarray(occ) > 0) and np.all(np.asarray(sem) > 0)):
+        raise ValueError("belief evidence must be positive (Beta/Dirichlet parameters > 0)")
+    return self
+
+
+def uniform_prior(grid: GridSpec, n_classes: int, evidence: float = 1.0) -> Belief:
+  """Beta(e, e) in every voxel and Dirichlet(e, …, e) in every cell (MEM starts from all ones)."""
+  if isinstance(n_classes, bool) or int(n_classes) != n_classes or n_classes < 2:
+    raise ValueError(f"n_classes must be an integer ≥ 2 (background + objects), got {n_classes!r}")
+  if not (float(evidence) > 0):
+    raise ValueError(f"evidence must be positive, got {evidence!r}")
+  occ = jnp.full(grid.shape + (2,), evidence, jnp.float32)
+  sem = jnp.full(grid.shape2d + (int(n_classes),), evidence, jnp.float32)
+  return Belief(occ, sem)
+
+
+def expected_occupancy(belief: Belief):
+  """E[Φ^O] = α / (α + β), ``(nx, ny, nz)`` (Eq. 1)."""
+  return evidential.beta_mean(belief.occupancy[..., 0], belief.occupancy[..., 1])
+
+
+def occupancy_uncertainty(belief: Belief):
+  """Per-voxel epistemic uncertainty 2 / (α + β) ∈ (0, 1] at the Beta(1, 1) prior."""
+  return evidential.beta_uncertainty(belief.occupancy[..., 0], belief.occupancy[..., 1])
+
+
+def expected_semantics(belief: Belief):
+  """E[Φ^S] = η / Σ η, ``(nx, ny, C)`` (Eq. 2)."""
+  return evidential.dirichlet_mean(belief.semantic)
+
+
+def semantic_uncertainty(belief: Belief):
+  """Per-cell Dirichlet uncertainty K / Σ η, ``(nx, ny)`` (the quantity thresholded in Eq. 5)."""
+  return evidential.dirichlet_uncertainty(belief.semantic)
+
+
+def estimated_class(belief: Belief):
+  """ρ = argmax_c E[Φ^S_c] per cell, ``(nx, ny)`` int32."""
+  return jnp.argmax(belief.semantic, axis=-1).astype(jnp.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservationParams:
+  """Evidence weights and limits of the geometric observation update.
+
+  Attributes:
+    w_occupied: α added to a voxel that holds a return (once per observation). The voxel is the one
+      just behind the surface (the return point nudged 1 % of a voxel along the ray), so a surface on
+      a voxel face occupies the voxel inside the object and the shelf floor at the grid's lower face
+      occupies no voxel (it still labels its top-down cell as background).
+    w_free: β added to a voxel that a ray passes entirely before its return (once per observation;
+      a voxel that is both hit and passed in the same observation counts as hit).
+    w_semantic: Dirichlet evidence added to the observed class of a top-down cell; the highest return
+      in the cell's column decides the class (MEM's height-map convention).
+    free_margin: metres before the return within which voxels are not marked free (sensor noise).
+    no_return_range: optical depth (m) to which a ray with no return (NaN/0/inf depth) is taken as free
+      space; ``None`` ignores such rays entirely.
+    near, far: optical-depth limits of usable returns (metres).
+    unroll: voxel steps per loop iteration in the ray marcher.
+  """
+
+  w_occupied: float = 1.0
+  w_free: float = 1.0
+  w_semantic: float = 1.0
+  free_margin: float = 0.0
+  no_return_range: float | None = None
+  near: float = 0.07
+  far: float = 1.5
+  unroll: int = 4
+
+  def __post_init__(self):
+    for name in ("w_occupied", "w_free", "w_semantic", "free_margin"):
+      if not (float(getattr(self, name)) >= 0):
+        raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
+    if not (0 <= float(self.near) < float(self.far)):
+      raise ValueError(f"need 0 ≤ near < far, got near={self.near!r}, far={self.far!r}")
+
+
+#: A return marks the voxel at ray length + this fraction of a voxel.
+_SURFACE_NUDGE = 0.01
+
+
+class _ObsState(struct.PyTreeNode):
+  free_count: jax.Array  # (N,) int32
+  done: jax.Array  # (R,) bool
+
+
+def integrate_rays(belief: Belief, origins, directions, ray_lengths, labels, grid: GridSpec,
+                   params: ObservationParams = ObservationParams(), free_lengths=None) -> Belief:
+  """Geometric evidence update from a batch of rays with known return lengths.
+
+  Args:
+    belief: prior `Belief` on ``grid``.
+    origins, directions: ``(R, 3)``; directions unit.
+    ray_lengths: ``(R,)`` ray length (metres) to the return; non-finite or ≤ 0 means "no return".
+    labels: ``(R,)`` int class id of each return (ignored where there is none; ids outside
+      ``[0, C)`` give no semantic evidence).
+    grid: the belief's `GridSpec`.
+    params: `ObservationParams`.
+    free_lengths: optional ``(R,)`` ray length up to which a no-return ray is free (else none).
+
+  Returns:
+    The updated `Belief`.
+  """
+  n_vox = grid.num_voxels
+  n_cls = belief.n_classes
+  length = jnp.asarray(ray_lengths, jnp.float32)
+  hit = jnp.isfinite(length) & (length > 0)
+  if free_lengths is None:
+    free_end = jnp.where(hit, length - params.free_margin, -1.0)
+  else:
+    free_end = jnp.where(hit, length - params.free_margin, jnp.asarray(free_lengths, jnp.float32))
+
+  # A return marks the voxel just *behind* the surface (ray length + nudge): a surface on a voxel face
+  # then occupies the voxel inside the object, and a floor/wall on the grid's boundary marks no voxel.
+  nudge = _SURFACE_NUDGE * grid.voxel_size
+
+  def step(state: _ObsState, seg: Segment):
+    passes = seg.inside & (seg.t_out <= free_end + 0.5 * nudge)
+    tgt = jnp.where(passes, seg.flat, n_vox)
+    count = state.free_count.at[tgt].add(1, mode="drop")
+    return _ObsState(count, state.done | (seg.t_out > free_end))
+
+  state = _ObsState(jnp.zeros((n_vox,), jnp.int32), free_end <= 0)
+  # march a little past free_end so the voxel holding it keeps its true exit length (not counted free)
+  state = march(origins, directions, grid, step, state, t_max=jnp.maximum(free_end, 0.0) + 2 * grid.voxel_size,
+                alive_fn=lambda s: ~s.done, unroll=params.unroll)
+
+  safe_len = jnp.where(hit, length + nudge, 0.0)
+  pts = origins + safe_len[:, None] * directions
+  ijk = grid.world_to_index(pts)
+  hit_in = hit & grid.in_bounds(ijk)
+  flat = jnp.where(hit_in, grid.flat_index(ijk), n_vox)
+  hit_count = jnp.zeros((n_vox,), jnp.int32).at[flat].add(1, mode="drop")
+  occ = (hit_count > 0).reshape(grid.shape)
+  free = (state.free_count > 0).reshape(grid.shape) & ~occ
+  occupancy = belief.occupancy + jnp.stack(
+      [params.w_occupied * occ.astype(jnp.float32), params.w_free * free.astype(jnp.float32)], axis=-1)
+
+  # semantics: the top-down cell under the return; returns just below or above the grid (the floor)
+  # still label their cell, at the clamped height
+  labels = jnp.asarray(labels, jnp.int32)
+  nx, ny, nz = grid.shape
+  in_xy = (ijk[:, 0] >= 0) & (ijk[:, 0] < nx) & (ijk[:, 1] >= 0) & (ijk[:, 1] < ny)
+  label_ok = hit & in_xy & (labels >= 0) & (labels < n_cls)
+  cell = jnp.where(label_ok, ijk[:, 0] * ny + ijk[:, 1], nx * ny)
+  key = jnp.clip(ijk[:, 2], 0, nz - 1) * n_cls + labels  # the highest return in a column wins
+  best = jnp.full((nx * ny,), -1, jnp.int32).at[cell].max(jnp.where(label_ok, key, -1), mode="drop")
+  seen = (best >= 0).reshape(grid.shape2d)
+  cls = jnp.where(best >= 0, best % n_cls, 0).reshape(grid.shape2d)
+  semantic = belief.semantic + params.w_semantic * (jax.nn.one_hot(cls, n_cls) * seen[..., None])
+  return Belief(occupancy, semantic)
+
+
+def integrate_observation(belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
+                          params: ObservationParams = ObservationParams(), stride: int = 1) -> Belief:
+  """Fuse one depth + class image into the belief (geometric update, not the learned σ_o).
+
+  Args:
+    belief: prior `Belief` on ``grid``.
+    depth: ``(H, W)`` optical-axis depth in metres; NaN, 0 or inf mean "no return". With
+      ``stride > 1`` either the full image (sampled every ``stride`` pixels) or the already-strided
+      ``(H // stride, W // stride)`` image.
+    labels: int class image of the same shape (0 = background/shelf, 1..K objects).
+    intrinsics: the camera's `Intrinsics`; pose: camera-to-world ``(4, 4)``.
+    grid: the belief's `GridSpec`.
+    params: `ObservationParams`.
+    stride: use every ``stride``-th pixel.
+
+  Returns:
+    The updated `Belief`.
+  """
+  belief.validate(grid)
+  check_pose("pose", pose)
+  rows, cols = intrinsics.ray_grid_shape(stride)
+  depth = jnp.asarray(depth, jnp.float32)
+  labels = jnp.asarray(labels)
+  full = (intrinsics.height, intrinsics.width)
+  if depth.shape == full and (rows, cols) != full:
+    depth = depth[stride // 2::stride, stride // 2::stride][:rows, :cols]
+    labels = labels[stride // 2::stride, stride // 2::stride][:rows, :cols]
+  elif depth.shape != (rows, cols):
+    raise ValueError(f"depth must have shape {full} (or the strided {(rows, cols)}), got {depth.shape}")
+  if labels.shape != depth.shape:
+    raise ValueError(f"labels must have the shape of depth {depth.shape}, got {labels.shape}")
+  origins, dirs, factor = camera_rays(intrinsics, pose, stride)
+  d = depth.reshape(-1)
+  usable = jnp.isfinite(d) & (d >= params.near) & (d <= params.far)
+  length = jnp.where(usable, d / factor, jnp.nan)
+  free_len = None
+  if params.no_return_range is not None:
+    no_ret = ~(jnp.isfinite(d) & (d > 0))
+    free_len = jnp.where(no_ret, params.no_return_range / factor, -1.0)
+  return integrate_rays(belief, origins, dirs, length, labels.reshape(-1), grid, params, free_len)
+
+
+def certain_changed_cells(before: Belief, after: Belief, tau_u: float = 0.5, certain_in: str = "after"):
+  """Mask of top-down cells that are certain and whose estimated class changes (Eq. 5).
+
+  A cell counts when its Dirichlet uncertainty K / Σ η is below ``tau_u`` and ρ_after ≠ ρ_before.
+  Eq. 5 evaluates the certainty on the post-action belief (``certain_in="after"``, the default);
+  the text around it speaks of the current belief λ_t, so ``"before"`` and ``"both"`` are offered.
+
+  Returns:
+    ``(nx, ny)`` bool.
+  """
+  if certain_in not in ("after", "before", "both"):
+    raise ValueError(f"certain_in must be 'after', 'before' or 'both', got {certain_in!r}")
+  changed = estimated_class(after) != estimated_class(before)
+  c_after = semantic_uncertainty(after) < tau_u
+  c_before = semantic_uncertainty(before) < tau_u
+  certain = {"after": c_after, "before": c_before, "both": c_after & c_before}[certain_in]
+  return certain & changed

@@ -1,0 +1,158 @@
+"""Voxel grids: `GridSpec` maps between world coordinates (metres, z up) and voxel indices.
+
+Voxel ``[i, j, k]`` has centre ``origin + (idx + 0.5) * voxel_size``. A `GridSpec` is hashable and
+immutable so it can be a static argument of jitted functions; every function that touches a voxel
+array takes one instead of assuming a shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from msmem_jax._validate import check_finite_vector
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSpec:
+  """An axis-aligned voxel grid.
+
+  Attributes:
+    origin: world position (metres) of the grid's minimum corner, ``(x, y, z)``.
+    voxel_size: edge length of a (cubic) voxel in metres, > 0.
+    shape: number of voxels ``(nx, ny, nz)``, each a positive integer.
+  """
+
+  origin: tuple[float, float, float]
+  voxel_size: float
+  shape: tuple[int, int, int]
+
+  def __post_init__(self):
+    origin = check_finite_vector("origin", self.origin, 3)
+    try:
+      vs = float(self.voxel_size)
+    except (TypeError, ValueError):
+      raise ValueError(f"voxel_size must be a positive number, got {self.voxel_size!r}") from None
+    if not math.isfinite(vs) or vs <= 0.0:
+      raise ValueError(f"voxel_size must be a positive finite number of metres, got {self.voxel_size!r}")
+    shape = tuple(self.shape) if isinstance(self.shape, (tuple, list, np.ndarray)) else None
+    if shape is None or len(shape) != 3:
+      raise ValueError(f"shape must be three positive integers (nx, ny, nz), got {self.shape!r}")
+    clean = []
+    for n in shape:
+      if isinstance(n, (bool, np.bool_)) or not float(n).is_integer() or int(n) <= 0:
+        raise ValueError(f"shape must be three positive integers (nx, ny, nz), got {self.shape!r}")
+      clean.append(int(n))
+    object.__setattr__(self, "origin", tuple(float(v) for v in origin))
+    object.__setattr__(self, "voxel_size", vs)
+    object.__setattr__(self, "shape", tuple(clean))
+
+  # ----------------------------------------------------------------------------------- presets
+  @classmethod
+  def from_bounds(cls, lower: Sequence[float], upper: Sequence[float], voxel_size: float) -> "GridSpec":
+    """The grid of ``voxel_size`` voxels covering the box ``[lower, upper]`` (rounded to whole voxels)."""
+    lo = check_finite_vector("lower", lower, 3)
+    hi = check_finite_vector("upper", upper, 3)
+    if np.any(hi <= lo):
+      raise ValueError(f"upper must exceed lower on every axis, got lower={lo}, upper={hi}")
+    if not (float(voxel_size) > 0):
+      raise ValueError(f"voxel_size must be positive, got {voxel_size!r}")
+    shape = tuple(int(n) for n in np.maximum(1, np.round((hi - lo) / float(voxel_size))))
+    return cls(tuple(lo.tolist()), float(voxel_size), shape)
+
+  @classmethod
+  def preset(cls, name: str) -> "GridSpec":
+    """A named grid over the default shelf compartment: ``"small"`` (1 cm) or ``"paper"`` (5 mm).
+
+    Both cover x ∈ [−0.40, 0.40], y ∈ [0, 0.40], z ∈ [0, 0.26] (the 0.78 × 0.40 × 0.255 m interior and
+    the inner faces of its walls).
+    """
+    try:
+      lower, upper, vs = GRID_PRESETS[name]
+    except KeyError:
+      raise ValueError(f"unknown grid preset {name!r}; choose one of {sorted(GRID_PRESETS)}") from None
+    return cls.from_bounds(lower, upper, vs)
+
+  # ------------------------------------------------------------------------------- properties
+  @property
+  def num_voxels(self) -> int:
+    return self.shape[0] * self.shape[1] * self.shape[2]
+
+  @property
+  def lower(self) -> np.ndarray:
+    """Minimum corner, (3,) float64."""
+    return np.asarray(self.origin, dtype=np.float64)
+
+  @property
+  def upper(self) -> np.ndarray:
+    """Maximum corner, (3,) float64."""
+    return self.lower + self.voxel_size * np.asarray(self.shape, dtype=np.float64)
+
+  @property
+  def extent(self) -> np.ndarray:
+    return self.voxel_size * np.asarray(self.shape, dtype=np.float64)
+
+  @property
+  def shape2d(self) -> tuple[int, int]:
+    """Shape of the top-down (x, y) map."""
+    return self.shape[0], self.shape[1]
+
+  # ------------------------------------------------------------------------------ conversions
+  def world_to_index(self, points):
+    """Integer voxel index ``floor((p − origin) / voxel_size)`` of world points ``(..., 3)``.
+
+    Points outside the grid get indices outside ``[0, shape)``; combine with `in_bounds`.
+    """
+    p = jnp.asarray(points)
+    if p.shape[-1:] != (3,):
+      raise ValueError(f"points must have shape (..., 3), got {p.shape}")
+    rel = (p - jnp.asarray(self.origin, p.dtype)) / self.voxel_size
+    return jnp.floor(rel).astype(jnp.int32)
+
+  def index_to_world(self, index):
+    """World position of the centre of voxel ``index`` ``(..., 3)`` (integer or fractional)."""
+    idx = jnp.asarray(index)
+    if idx.shape[-1:] != (3,):
+      raise ValueError(f"index must have shape (..., 3), got {idx.shape}")
+    return jnp.asarray(self.origin, jnp.float32) + (idx.astype(jnp.float32) + 0.5) * self.voxel_size
+
+  def voxel_centers(self):
+    """All voxel centres, ``(nx, ny, nz, 3)`` float32."""
+    axes = [self.origin[a] + (np.arange(n) + 0.5) * self.voxel_size for a, n in enumerate(self.shape)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    return jnp.asarray(grid, dtype=jnp.float32)
+
+  def cell_centers_2d(self):
+    """Top-down cell centres ``(nx, ny, 2)`` float32 (x, y)."""
+    return self.voxel_centers()[:, :, 0, :2]
+
+  def in_bounds(self, index):
+    """Boolean mask of integer indices ``(..., 3)`` that lie inside the grid."""
+    idx = jnp.asarray(index)
+    hi = jnp.asarray(self.shape, idx.dtype)
+    return jnp.all((idx >= 0) & (idx < hi), axis=-1)
+
+  def contains(self, points):
+    """Boolean mask of world points ``(..., 3)`` inside the grid's box."""
+    return self.in_bounds(self.world_to_index(points))
+
+  def flat_index(self, index):
+    """Row-major flat index of integer voxel indices ``(..., 3)``."""
+    idx = jnp.asarray(index)
+    _, ny, nz = self.shape
+    return (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
+
+  def __repr__(self) -> str:
+    o = ", ".join(f"{v:.4g}" for v in self.origin)
+    return f"GridSpec(origin=({o}), voxel_size={self.voxel_size:.4g}, shape={self.shape})"
+
+
+#: Named grids: (lower corner, upper corner, voxel size), metres in the shelf frame (DESIGN.md §1).
+GRID_PRESETS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
+    "small": ((-0.40, 0.0, 0.0), (0.40, 0.40, 0.26), 0.01),
+    "paper": ((-0.40, 0.0, 0.0), (0.40, 0.40, 0.26), 0.005),
+}

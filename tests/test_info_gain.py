@@ -1,0 +1,221 @@
+"""Information gain, VPP, OIG and DOIG against brute-force numpy and hand-computed cases."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msmem_jax import evidential
+from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, expected_occupancy,
+                              integrate_observation, uniform_prior)
+from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool, ViewPoolLayout, viewpoint_pool
+from msmem_jax.info_gain import (DOIGParams, IGParams, all_view_gains, all_view_gains_batch, all_view_gains_jit,
+                                 cdc_penalty, doig, doig_batch, entropy_term, oig, semantic_entropy,
+                                 view_frustum_mask, view_information_gain, vpp)
+from msmem_jax.testing.reference_numpy import bernoulli_entropy, brute_force_view_gain, threshold_probs
+from msmem_jax.testing.synthetic import random_box_world, render_depth
+
+GRID = GridSpec((-0.4, 0.0, 0.0), 0.02, (40, 20, 13))
+K = Intrinsics.from_fov(58.0, 40, 30)
+LAYOUT = ViewPoolLayout(nx=4, nz=3)  # 36 views on MEM's curved grid
+POOL = ViewPool.create(viewpoint_pool(LAYOUT), K, stride=2)  # 20×15 rays per view
+EXACT = IGParams(transmission_eps=0.0)
+
+
+def _mixed_prob(seed, unknown=0.3):
+  rng = np.random.default_rng(seed)
+  u = rng.uniform(size=GRID.shape)
+  p = np.where(u < unknown, rng.uniform(0.06, 0.94, GRID.shape), np.where(u < 0.85, 0.01, 0.99))
+  return p.astype(np.float32)
+
+
+def _ref_gain(prob, v, params=EXACT, entropy=None):
+  o, d, f = (np.asarray(x, np.float64) for x in (POOL.origins[v], POOL.directions[v], POOL.depth_factor[v]))
+  return params.scale * brute_force_view_gain(prob, o, d, GRID.lower, GRID.voxel_size, params.near / f,
+                                              params.far / f, params.opaque, params.transparent, entropy=entropy)
+
+
+@pytest.mark.parametrize("strategy", ["dense", "wavefront"])
+def test_all_view_gains_match_brute_force(strategy):
+  prob = _mixed_prob(0)
+  params = IGParams(transmission_eps=0.0, strategy=strategy, lanes=512, view_chunk=7)
+  gains = np.asarray(all_view_gains_jit(prob, POOL, GRID, params))
+  assert gains.shape == (POOL.num_views,)
+  for v in (0, 5, 17, 35):
+    assert gains[v] == pytest.approx(_ref_gain(prob, v), rel=2e-5)
+  assert np.ptp(gains) > 0.05 * gains.max()  # the views really differ
+
+
+def test_early_stop_error_is_bounded():
+  prob = _mixed_prob(1, unknown=0.8)
+  exact = np.asarray(all_view_gains_jit(prob, POOL, GRID, EXACT))
+  eps = 1e-3
+  approx = np.asarray(all_view_gains_jit(prob, POOL, GRID, IGParams(transmission_eps=eps)))
+  bound = eps * np.log(2) * sum(GRID.shape) * POOL.rays_per_view * EXACT.scale
+  assert np.all(approx <= exact + 1e-4) and np.all(exact - approx <= bound)
+
+
+def test_single_view_and_jit_vmap_agree():
+  prob = _mixed_prob(2)
+  g_all = np.asarray(all_view_gains(prob, POOL, GRID, EXACT))
+  one = view_information_gain(prob, POOL.origins[9], POOL.directions[9], POOL.depth_factor[9], GRID, EXACT)
+  assert float(one) == pytest.approx(g_all[9], rel=1e-5)
+
+
+def test_fully_known_map_has_zero_gain():
+  rng = np.random.default_rng(3)
+  prob = np.where(rng.uniform(size=GRID.shape) < 0.5, 0.02, 0.97).astype(np.float32)
+  np.testing.assert_array_equal(np.asarray(all_view_gains_jit(prob, POOL, GRID, IGParams())), 0.0)
+
+
+def test_opaque_wall_hides_what_is_behind():
+  c = np.asarray(GRID.voxel_centers())
+  wall = (c[..., 1] > 0.10) & (c[..., 1] < 0.14)
+  behind = c[..., 1] >= 0.14
+  base = np.full(GRID.shape, 0.01, np.float32)
+  base[wall] = 0.99
+  rng = np.random.default_rng(4)
+  variants = [np.where(behind, x, base).astype(np.float32) for x in (0.5, rng.uniform(0, 1, GRID.shape), 0.99)]
+  # the wall spans the whole grid, so no ray reaches what is behind it
+  gains = [np.asarray(all_view_gains_jit(p, POOL, GRID, EXACT)) for p in variants]
+  np.testing.assert_array_equal(gains[0], gains[1])
+  np.testing.assert_array_equal(gains[0], gains[2])
+  np.testing.assert_array_equal(gains[0], 0.0)
+  no_wall = np.where(behind, 0.5, 0.01).astype(np.float32)
+  assert np.all(np.asarray(all_view_gains_jit(no_wall, POOL, GRID, EXACT)) > 1.0)
+
+
+def test_adding_unknown_voxels_never_lowers_gain():
+  rng = np.random.default_rng(5)
+  u = rng.uniform(size=GRID.shape)
+  prob = np.where(u < 0.2, 0.5, np.where(u < 0.8, 0.01, 0.99)).astype(np.float32)
+  before = np.asarray(all_view_gains_jit(prob, POOL, GRID, EXACT))
+  for trial in range(3):
+    more = prob.copy()
+    flip = rng.uniform(size=GRID.shape) < 0.1
+    more[flip] = 0.5  # known free or occupied voxels become unknown
+    after = np.asarray(all_view_gains_jit(more, POOL, GRID, EXACT))
+    assert np.all(after >= before - 1e-5 * np.abs(before).max())
+    assert np.any(after > before + 1e-3)
+    prob, before = more, after
+
+
+def test_batched_and_unbatched_agree():
+  probs = np.stack([_mixed_prob(s) for s in range(3)])
+  batch = np.asarray(jax.jit(all_view_gains_batch, static_argnames=("grid", "params"))(probs, POOL, GRID, EXACT))
+  for i in range(3):
+    np.testing.assert_allclose(batch[i], np.asarray(all_view_gains_jit(probs[i], POOL, GRID, EXACT)), rtol=1e-5)
+  with pytest.raises(ValueError, match="occ_probs"):
+    all_view_gains_batch(probs[0], POOL, GRID)
+  with pytest.raises(ValueError, match="occ_prob"):
+    all_view_gains(probs[0][:-1], POOL, GRID)
+
+
+def test_ig_params_validate():
+  with pytest.raises(ValueError, match="transparent"):
+    IGParams(opaque=0.4, transparent=0.6)
+  with pytest.raises(ValueError, match="strategy"):
+    IGParams(strategy="fast")
+
+
+# ------------------------------------------------------------------------------------------------ VPP
+def _observed_belief(seed=0, views=(0, 20)):
+  world = random_box_world(seed, n_objects=6, n_classes=5)
+  b = uniform_prior(GRID, 5)
+  for v in views:
+    depth, labels = render_depth(world, K, POOL.poses[v], 1)
+    b = integrate_observation(b, depth, labels, K, POOL.poses[v], GRID, stride=1)
+  return b
+
+
+def test_frustum_mask_and_vpp_frustum_match_reference():
+  b = _observed_belief()
+  res = jax.jit(vpp, static_argnames=("grid", "params", "top_k", "mode"))(b, POOL, GRID, EXACT, top_k=3)
+  prob = np.asarray(expected_occupancy(b))
+  first = np.asarray(res.first)
+  np.testing.assert_array_equal(np.sort(np.asarray(res.candidates)), np.sort(np.argsort(-first)[:3]))
+  p_t = threshold_probs(prob)
+  h = bernoulli_entropy(p_t)
+  for i, v in enumerate(np.asarray(res.candidates)):
+    mask = np.asarray(view_frustum_mask(POOL, v, GRID, EXACT))
+    assert mask.sum() > 100
+    ent = np.where(mask, 0.0, h)
+    ref = [_ref_gain(prob, w, entropy=ent) for w in range(POOL.num_views)]
+    assert float(res.second[i]) == pytest.approx(max(ref), rel=1e-4)
+    assert int(res.follow_up[i]) == int(np.argmax(ref))
+    assert float(res.utility[i]) == pytest.approx(first[v] + max(ref), rel=1e-4)
+  assert float(res.value) == pytest.approx(float(np.max(np.asarray(res.utility))))
+
+
+def test_vpp_exact_mode_and_exclusion():
+  b = _observed_belief()
+  res = vpp(b, POOL, GRID, IGParams(), top_k=2, mode="exact")
+  # looking again from the chosen view after simulating its observation gains less than before
+  assert float(res.second[0]) < float(res.first[int(res.candidates[0])]) + float(np.max(np.asarray(res.first)))
+  assert np.all(np.isfinite(np.asarray(res.utility)))
+  excl = np.zeros(POOL.num_views, bool)
+  excl[int(res.best_view)] = True
+  res2 = vpp(b, POOL, GRID, IGParams(), top_k=2, mode="exact", exclude=jnp.asarray(excl))
+  assert int(res2.best_view) != int(res.best_view)
+  with pytest.raises(ValueError, match="mode"):
+    vpp(b, POOL, GRID, mode="dream")
+  with pytest.raises(ValueError, match="top_k"):
+    vpp(b, POOL, GRID, top_k=0)
+
+
+# ------------------------------------------------------------------------------------- OIG / DOIG
+def _sem_belief(sem):
+  return Belief(jnp.ones(sem.shape[:2] + (1, 2)), jnp.asarray(sem, jnp.float32))
+
+
+def test_entropy_term_sign_and_clip_hand_computed():
+  sure = np.array([18.0, 1.0, 1.0])
+  flat = np.array([1.0, 1.0, 1.0])
+  before = _sem_belief(np.stack([sure, sure])[None])  # 1×2 cells
+  after = _sem_belief(np.stack([flat, sure])[None])  # one cell loses certainty
+  h_sure = -np.sum(sure / 20 * np.log(sure / 20))
+  dh = 2 * h_sure - (np.log(3) + h_sure)  # H(before) − H(after) < 0
+  assert float(semantic_entropy(before)) == pytest.approx(2 * h_sure, rel=1e-5)
+  p = DOIGParams(zeta_o=0.2)
+  assert float(entropy_term(before, after, p)) == pytest.approx(0.2 * dh, rel=1e-5)
+  # an entropy decrease is not rewarded when one-sided (MEM), but is under the signed Eq. 4
+  assert float(entropy_term(after, before, p)) == 0.0
+  assert float(entropy_term(after, before, DOIGParams(zeta_o=0.2, one_sided=False))) == pytest.approx(-0.2 * dh,
+                                                                                                      rel=1e-5)
+  roi = jnp.array([[False, True]])
+  assert float(entropy_term(before, after, p, roi=roi)) == 0.0
+
+
+def test_doig_differs_from_oig_exactly_by_cdc():
+  world = random_box_world(7, n_objects=6, n_classes=5)
+  b = uniform_prior(GRID, 5)
+  for v in (0, 12, 30):
+    depth, labels = render_depth(world, K, POOL.poses[v], 1)
+    b = integrate_observation(b, depth, labels, K, POOL.poses[v], GRID, params=ObservationParams(w_semantic=10.0))
+  # candidate post-action beliefs: clear a block of cells (as a grasp would) in three places
+  afters = []
+  for x0 in (5, 15, 25):
+    occ = np.array(b.occupancy)
+    sem = np.array(b.semantic)
+    occ[x0:x0 + 6, 2:12, :, :] = [1.0, 30.0]
+    sem[x0:x0 + 6, 2:12, :] = 1.0
+    sem[x0:x0 + 6, 2:12, 0] = 40.0
+    afters.append(Belief(jnp.asarray(occ), jnp.asarray(sem)))
+  stacked = jax.tree.map(lambda *x: jnp.stack(x), *afters)
+  params = DOIGParams(zeta_cdc=0.3, tau_u=0.5)
+  scores = jax.jit(doig_batch, static_argnames=("grid", "params", "doig_params"))(b, stacked, POOL, GRID, EXACT, params)
+  no_cdc = doig_batch(b, stacked, POOL, GRID, EXACT, DOIGParams(zeta_cdc=0.0, tau_u=0.5))
+  np.testing.assert_allclose(np.asarray(scores.oig), np.asarray(no_cdc.doig), rtol=1e-6)
+  n_cells = np.array([int(certain_changed_cells(b, a, 0.5).sum()) for a in afters])
+  assert n_cells.max() > 0
+  np.testing.assert_allclose(np.asarray(scores.cdc), 0.3 * n_cells, rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(scores.oig - scores.doig), 0.3 * n_cells, rtol=1e-5, atol=1e-5)
+  for i, a in enumerate(afters):  # batched == unbatched
+    single = doig(b, a, POOL, GRID, EXACT, params)
+    assert float(single.doig) == pytest.approx(float(scores.doig[i]), rel=1e-5)
+    assert float(oig(b, a, POOL, GRID, EXACT, params)) == pytest.approx(float(scores.oig[i]), rel=1e-5)
+    assert float(cdc_penalty(b, a, params)) == pytest.approx(0.3 * n_cells[i])
+    g = np.asarray(all_view_gains(np.asarray(expected_occupancy(a)), POOL, GRID, EXACT))
+    assert float(single.view_gain) == pytest.approx(g.max(), rel=1e-5) and int(single.best_view) == int(g.argmax())
+  masked = doig_batch(b, stacked, POOL, GRID, EXACT, params, valid=jnp.array([True, False, True]))
+  assert np.isneginf(float(masked.doig[1])) and np.isfinite(float(masked.doig[0]))
