@@ -62,8 +62,11 @@ class IGParams:
     strategy: ``"dense"`` steps every ray of a chunk until the longest is done (`march`);
       ``"wavefront"`` keeps ``lanes`` rays in flight and refills finished lanes (`march_wavefront`),
       which does far less masked work when ray lengths vary; ``"auto"`` picks wavefront on CPU and
-      dense on accelerators.
+      dense on accelerators. ``"pallas"`` runs one fused Pallas/Triton kernel in which each block of
+      ``block`` rays keeps its state in registers and stops as soon as the block is done (GPU; on other
+      backends it runs in the Pallas interpreter, for testing only).
     lanes: rays in flight for the wavefront strategy.
+    block: rays per kernel instance for the pallas strategy (a power of two).
   """
 
   opaque: float = 0.95
@@ -77,10 +80,13 @@ class IGParams:
   view_chunk: int | None = None
   strategy: str = "auto"
   lanes: int = 32768
+  block: int = 128
 
   def __post_init__(self):
-    if self.strategy not in ("auto", "dense", "wavefront"):
-      raise ValueError(f"strategy must be 'auto', 'dense' or 'wavefront', got {self.strategy!r}")
+    if self.strategy not in ("auto", "dense", "wavefront", "pallas"):
+      raise ValueError(f"strategy must be 'auto', 'dense', 'wavefront' or 'pallas', got {self.strategy!r}")
+    if self.block < 1 or self.block & (self.block - 1):
+      raise ValueError(f"block must be a power of two, got {self.block}")
     if not (0.0 <= self.transparent < self.opaque <= 1.0):
       raise ValueError(f"need 0 ≤ transparent < opaque ≤ 1, got transparent={self.transparent}, opaque={self.opaque}")
     if not (0.0 <= self.near < self.far):
@@ -131,7 +137,14 @@ def ray_gains(table, origins, directions, depth_factor, grid: GridSpec, params: 
 
   r = origins.shape[0]
   alive = (lambda s: s.trans > eps) if eps > 0 else None
-  if _resolve_strategy(params) == "wavefront":
+  strategy = _resolve_strategy(params)
+  if strategy == "pallas":
+    from msmem_jax.geometry.raycast_pallas import ray_sums
+
+    return ray_sums(table[:, 0], table[:, 1], origins, directions, params.near / depth_factor,
+                    params.far / depth_factor, grid, eps=eps, block=params.block, unroll=params.unroll,
+                    interpret=jax.default_backend() == "cpu")
+  if strategy == "wavefront":
     return march_wavefront(
         origins, directions, grid, step,
         init_fn=lambda ids: _IGState(jnp.ones(ids.shape, jnp.float32), jnp.zeros(ids.shape, jnp.float32)),

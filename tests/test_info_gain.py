@@ -35,15 +35,19 @@ def _ref_gain(prob, v, params=EXACT, entropy=None):
                                               params.far / f, params.opaque, params.transparent, entropy=entropy)
 
 
-@pytest.mark.parametrize("strategy", ["dense", "wavefront"])
+@pytest.mark.parametrize("strategy", ["dense", "wavefront", "pallas"])
 def test_all_view_gains_match_brute_force(strategy):
   prob = _mixed_prob(0)
-  params = IGParams(transmission_eps=0.0, strategy=strategy, lanes=512, view_chunk=7)
-  gains = np.asarray(all_view_gains_jit(prob, POOL, GRID, params))
-  assert gains.shape == (POOL.num_views,)
-  for v in (0, 5, 17, 35):
-    assert gains[v] == pytest.approx(_ref_gain(prob, v), rel=2e-5)
-  assert np.ptp(gains) > 0.05 * gains.max()  # the views really differ
+  checked = (0, 5, 17, 35)
+  # pallas runs in the Pallas interpreter on CPU (same kernel code, slow), so only the checked views
+  pool = POOL.subset(checked) if strategy == "pallas" else POOL
+  params = IGParams(transmission_eps=0.0, strategy=strategy, lanes=512, view_chunk=7, block=64)
+  gains = np.asarray(all_view_gains_jit(prob, pool, GRID, params))
+  assert gains.shape == (pool.num_views,)
+  mine = gains if strategy == "pallas" else gains[list(checked)]
+  for g, v in zip(mine, checked):
+    assert g == pytest.approx(_ref_gain(prob, v), rel=2e-5)
+  assert np.ptp(mine) > 0.05 * mine.max()  # the views really differ
 
 
 def test_early_stop_error_is_bounded():

@@ -39,13 +39,20 @@ class Traversal(NamedTuple):
 
 
 class Segment(NamedTuple):
-  """What `march` hands to ``step_fn`` for the current voxel of every ray (all ``(R, ...)``)."""
+  """What `march` hands to ``step_fn`` for the current voxel of every ray (all ``(R,)``)."""
 
-  index: jax.Array  # (R, 3) int32 voxel index (clamped into the grid)
-  flat: jax.Array  # (R,) int32 row-major flat index
-  t_in: jax.Array  # (R,) ray length entering the voxel
-  t_out: jax.Array  # (R,) ray length leaving it (clipped to the ray's far limit)
-  inside: jax.Array  # (R,) bool: the ray really is in this voxel (False once it has left the grid)
+  i: jax.Array  # int32 voxel index per axis (clamped into the grid)
+  j: jax.Array
+  k: jax.Array
+  flat: jax.Array  # int32 row-major flat index
+  t_in: jax.Array  # ray length entering the voxel
+  t_out: jax.Array  # ray length leaving it (clipped to the ray's far limit)
+  inside: jax.Array  # bool: the ray really is in this voxel (False once it has left the grid)
+
+  @property
+  def index(self):
+    """``(R, 3)`` int32 voxel index."""
+    return jnp.stack([self.i, self.j, self.k], axis=-1)
 
 
 def max_ray_voxels(grid: GridSpec) -> int:
@@ -64,63 +71,82 @@ def clip_to_grid(origins, directions, grid: GridSpec, t_min=0.0, t_max=_BIG):
   Returns:
     ``(t_enter, t_exit)`` of shape ``(...)``; a ray misses the grid where ``t_enter >= t_exit``.
   """
-  lo = jnp.asarray(grid.lower, jnp.float32)
-  hi = jnp.asarray(grid.upper, jnp.float32)
-  inv = _safe_inverse(directions)
-  ta = (lo - origins) * inv
-  tb = (hi - origins) * inv
-  t_near = jnp.max(jnp.minimum(ta, tb), axis=-1)
-  t_far = jnp.min(jnp.maximum(ta, tb), axis=-1)
-  return jnp.maximum(t_near, t_min), jnp.minimum(t_far, t_max)
+  return slab_axes(_axes(origins), _axes(directions), grid, t_min, t_max)
 
 
-def _safe_inverse(d):
-  tiny = 1e-20
-  d = jnp.where(jnp.abs(d) < tiny, jnp.where(d < 0, -tiny, tiny), d)
-  return 1.0 / d
+def _axes(x):
+  return tuple(x[..., a] for a in range(3))
+
+
+def slab_axes(o, d, grid: GridSpec, t_min, t_max):
+  """`clip_to_grid` on per-axis tuples ``(x, y, z)`` of arrays (elementwise only, kernel-friendly)."""
+  t_near = jnp.asarray(t_min, jnp.float32)
+  t_far = jnp.asarray(t_max, jnp.float32)
+  for a in range(3):
+    flat_d = jnp.abs(d[a]) < 1e-20
+    inv = 1.0 / jnp.where(flat_d, jnp.where(d[a] < 0, -1e-20, 1e-20), d[a])
+    ta = (float(grid.lower[a]) - o[a]) * inv
+    tb = (float(grid.upper[a]) - o[a]) * inv
+    t_near = jnp.maximum(t_near, jnp.minimum(ta, tb))
+    t_far = jnp.minimum(t_far, jnp.maximum(ta, tb))
+  return t_near, t_far
 
 
 class _DDA(NamedTuple):
-  ijk: jax.Array  # (R, 3) int32
-  t_next: jax.Array  # (R, 3) ray length of the next boundary crossing per axis
-  t: jax.Array  # (R,) ray length at the entry of the current voxel
+  """Per-ray DDA state, structure-of-arrays (every field ``(R,)``) so all updates stay elementwise."""
+
+  i: jax.Array  # int32 voxel index per axis
+  j: jax.Array
+  k: jax.Array
+  tx: jax.Array  # ray length of the next boundary crossing per axis
+  ty: jax.Array
+  tz: jax.Array
+  t: jax.Array  # ray length at the entry of the current voxel
 
 
 def _dda_init(origins, directions, t_enter, grid: GridSpec):
-  lo = jnp.asarray(grid.lower, jnp.float32)
-  n = jnp.asarray(grid.shape, jnp.int32)
+  """Initial state at ray length ``t_enter`` plus the per-axis (step, t_delta) constants."""
+  return dda_init_axes(_axes(origins), _axes(directions), t_enter, grid)
+
+
+def dda_init_axes(origins, directions, t_enter, grid: GridSpec):
+  """`_dda_init` on per-axis tuples ``(x, y, z)`` of arrays (elementwise only, kernel-friendly)."""
   vs = grid.voxel_size
-  inv = _safe_inverse(directions)
-  step = jnp.where(directions >= 0, 1, -1).astype(jnp.int32)
   t0 = jnp.maximum(t_enter, 0.0)
-  p = origins + t0[..., None] * directions
-  ijk = jnp.clip(jnp.floor((p - lo) / vs).astype(jnp.int32), 0, n - 1)
-  boundary = lo + (ijk + (step > 0)).astype(jnp.float32) * vs
-  t_next = (boundary - origins) * inv
-  t_next = jnp.where(jnp.abs(directions) < 1e-20, _BIG, t_next)
-  t_delta = jnp.where(jnp.abs(directions) < 1e-20, _BIG, vs * jnp.abs(inv))
-  return _DDA(ijk, t_next, t0), step, t_delta
+  idx, t_next, steps, deltas = [], [], [], []
+  for a in range(3):
+    o, d = origins[a], directions[a]
+    lo, n = float(grid.lower[a]), grid.shape[a]
+    flat_d = jnp.abs(d) < 1e-20
+    inv = 1.0 / jnp.where(flat_d, 1e-20, d)
+    step = jnp.where(d >= 0, 1, -1).astype(jnp.int32)
+    cell = jnp.clip(jnp.floor((o + t0 * d - lo) / vs).astype(jnp.int32), 0, n - 1)
+    boundary = lo + (cell + (step > 0)).astype(jnp.float32) * vs
+    idx.append(cell)
+    t_next.append(jnp.where(flat_d, _BIG, (boundary - o) * inv))
+    steps.append(step)
+    deltas.append(jnp.where(flat_d, _BIG, vs * jnp.abs(inv)))
+  return _DDA(*idx, *t_next, t0), tuple(steps), tuple(deltas)
 
 
 def _dda_advance(s: _DDA, step, t_delta) -> _DDA:
-  tx, ty, tz = s.t_next[..., 0], s.t_next[..., 1], s.t_next[..., 2]
-  ax0 = (tx <= ty) & (tx <= tz)
-  ax1 = ~ax0 & (ty <= tz)
+  ax0 = (s.tx <= s.ty) & (s.tx <= s.tz)
+  ax1 = ~ax0 & (s.ty <= s.tz)
   ax2 = ~ax0 & ~ax1
-  onehot = jnp.stack([ax0, ax1, ax2], axis=-1)
-  t_new = jnp.maximum(s.t, jnp.minimum(jnp.minimum(tx, ty), tz))
-  return _DDA(s.ijk + jnp.where(onehot, step, 0), s.t_next + jnp.where(onehot, t_delta, 0.0), t_new)
+  t_new = jnp.maximum(s.t, jnp.minimum(jnp.minimum(s.tx, s.ty), s.tz))
+  return _DDA(jnp.where(ax0, s.i + step[0], s.i), jnp.where(ax1, s.j + step[1], s.j),
+              jnp.where(ax2, s.k + step[2], s.k), jnp.where(ax0, s.tx + t_delta[0], s.tx),
+              jnp.where(ax1, s.ty + t_delta[1], s.ty), jnp.where(ax2, s.tz + t_delta[2], s.tz), t_new)
 
 
 def _segment(s: _DDA, t_exit, grid: GridSpec) -> Segment:
-  n = jnp.asarray(grid.shape, jnp.int32)
-  in_grid = jnp.all((s.ijk >= 0) & (s.ijk < n), axis=-1)
+  nx, ny, nz = grid.shape
+  in_grid = (s.i >= 0) & (s.i < nx) & (s.j >= 0) & (s.j < ny) & (s.k >= 0) & (s.k < nz)
   inside = in_grid & (s.t < t_exit)
-  ijk = jnp.clip(s.ijk, 0, n - 1)
-  _, ny, nz = grid.shape
-  flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
-  t_out = jnp.minimum(jnp.min(s.t_next, axis=-1), t_exit)
-  return Segment(ijk, flat, s.t, t_out, inside)
+  i, j, k = jnp.clip(s.i, 0, nx - 1), jnp.clip(s.j, 0, ny - 1), jnp.clip(s.k, 0, nz - 1)
+  flat = (i * ny + j) * nz + k
+  t_out = jnp.minimum(jnp.minimum(jnp.minimum(s.tx, s.ty), s.tz), t_exit)
+  return Segment(i, j, k, flat, s.t, t_out, inside)
 
 
 def traverse(origin, direction, grid: GridSpec, max_steps: int | None = None, t_min=0.0, t_max=_BIG) -> Traversal:
@@ -218,8 +244,8 @@ def march(
 class _Lanes(NamedTuple):
   ray: jax.Array  # (L,) int32 ray id held by each lane (≥ R: none)
   dda: _DDA
-  step: jax.Array  # (L, 3) int32
-  t_delta: jax.Array  # (L, 3)
+  step: tuple  # 3 × (L,) int32
+  t_delta: tuple  # 3 × (L,)
   t_exit: jax.Array  # (L,)
   user: Any
 

@@ -12,6 +12,7 @@ import numpy as np
 from flax import struct
 
 from msmem_jax.geometry.camera import Intrinsics, camera_rays
+from msmem_jax.sim.types import ShelfSpec
 
 
 @struct.dataclass
@@ -23,24 +24,11 @@ class BoxWorld:
   label: jax.Array
 
 
-def shelf_boxes(interior_lower=(-0.39, 0.0, 0.0), interior_upper=(0.39, 0.40, 0.255), thickness=0.02):
-  """Floor, ceiling, side and back walls around the interior box, as (lower, upper) arrays (class 0)."""
-  lo, hi, t = np.asarray(interior_lower, float), np.asarray(interior_upper, float), float(thickness)
-  boxes = [
-      ((lo[0] - t, lo[1], lo[2] - t), (hi[0] + t, hi[1] + t, lo[2])),  # floor
-      ((lo[0] - t, lo[1], hi[2]), (hi[0] + t, hi[1] + t, hi[2] + t)),  # ceiling board
-      ((lo[0] - t, lo[1], lo[2]), (lo[0], hi[1] + t, hi[2])),  # left wall
-      ((hi[0], lo[1], lo[2]), (hi[0] + t, hi[1] + t, hi[2])),  # right wall
-      ((lo[0], hi[1], lo[2]), (hi[0], hi[1] + t, hi[2])),  # back wall
-  ]
-  return np.array([b[0] for b in boxes]), np.array([b[1] for b in boxes])
-
-
 def random_box_world(seed: int, n_objects: int = 8, n_classes: int = 6, interior_lower=(-0.39, 0.0, 0.0),
                      interior_upper=(0.39, 0.40, 0.255)) -> BoxWorld:
   """Shelf plus ``n_objects`` non-overlapping upright boxes with labels in ``1..n_classes-1``."""
   rng = np.random.default_rng(seed)
-  lo_s, hi_s = shelf_boxes(interior_lower, interior_upper)
+  lo_s, hi_s = ShelfSpec(tuple(interior_lower), tuple(interior_upper)).boxes()
   lo, hi = np.asarray(interior_lower), np.asarray(interior_upper)
   objs_lo, objs_hi, labels = [], [], []
   tries = 0
