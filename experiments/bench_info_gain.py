@@ -89,6 +89,8 @@ def main(argv=None):
   ap.add_argument("--strategies", default="dense,wavefront")
   ap.add_argument("--unroll", type=int, default=4)
   ap.add_argument("--lanes", type=int, default=32768)
+  ap.add_argument("--block", type=int, default=128, help="rays per kernel instance (pallas)")
+  ap.add_argument("--kernel-unroll", type=int, default=8, help="steps between termination checks (pallas)")
   ap.add_argument("--view-chunk", type=int, default=0, help="views per loop for the dense strategy (0 = all)")
   ap.add_argument("--fixed-trip", action="store_true", help="dense: fixed-trip loop instead of early exit")
   ap.add_argument("--skip-reference", action="store_true", help="skip the numpy reference (no ratio)")
@@ -123,8 +125,10 @@ def main(argv=None):
                    median_s=ref_s, per_belief_s=ref_s, ratio=1.0,
                    note=f"timed on {n_ref} views, x{pool.num_views / n_ref:.0f} extrapolated"))
 
+  first_gains = None  # per-view IG of the first strategy, to check that the others agree
   for strategy in args.strategies.split(","):
-    params = IGParams(strategy=strategy, unroll=args.unroll, lanes=args.lanes,
+    params = IGParams(strategy=strategy, unroll=args.unroll, lanes=args.lanes, block=args.block,
+                      kernel_unroll=args.kernel_unroll,
                       view_chunk=args.view_chunk or None, early_exit=not args.fixed_trip)
     one = jax.jit(all_view_gains, static_argnames=("grid", "params"))
     batch = jax.jit(all_view_gains_batch, static_argnames=("grid", "params"))
@@ -140,12 +144,23 @@ def main(argv=None):
                  device=dev, candidates=n, views=pool.num_views,
                  rays=pool.rays_per_view, grid=list(grid.shape), median_s=med, per_belief_s=med / n,
                  ratio=ref_s / (med / n), compile_s=round(first, 2), unroll=args.unroll,
-                 lanes=args.lanes if strategy == "wavefront" else None, jax=jax.__version__)
+                 lanes=args.lanes if strategy == "wavefront" else None,
+                 block=args.block if strategy == "pallas" else None,
+                 kernel_unroll=args.kernel_unroll if strategy == "pallas" else None, jax=jax.__version__)
       if n == 1:
+        full = np.asarray(gains)
+        first_gains = full if first_gains is None else first_gains
+        row["max_rel_diff_vs_first"] = float(np.max(np.abs(full - first_gains) / np.maximum(np.abs(first_gains), 1e-6)))
         row["agreement_vs_mem_style"] = dict(
             corr=float(np.corrcoef(mine, ref_gains)[0, 1]),
             median_rel_diff=float(np.median(np.abs(mine - ref_gains) / np.maximum(np.abs(ref_gains), 1e-9))))
       rows.append(row)
+
+  # all strategies compute the same function: report their largest disagreement on the single belief
+  singles = {r["name"]: r for r in rows if r["candidates"] == 1 and r["name"].startswith("ig_jax")}
+  if len(singles) > 1:
+    print("strategies agree: max |rel diff| of per-view IG = "
+          f"{max(r['max_rel_diff_vs_first'] for r in singles.values()):.2e}")
 
   print(f"\nall-view IG: {pool.num_views} views × {pool.rays_per_view} rays, grid {grid.shape} "
         f"({grid.voxel_size * 1000:.0f} mm), device {dev}, jax {jax.__version__}")

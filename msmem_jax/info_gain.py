@@ -61,12 +61,13 @@ class IGParams:
       earlier on CPUs, larger ones fill GPUs.
     strategy: ``"dense"`` steps every ray of a chunk until the longest is done (`march`);
       ``"wavefront"`` keeps ``lanes`` rays in flight and refills finished lanes (`march_wavefront`),
-      which does far less masked work when ray lengths vary; ``"auto"`` picks wavefront on CPU and
-      dense on accelerators. ``"pallas"`` runs one fused Pallas/Triton kernel in which each block of
+      which does far less masked work when ray lengths vary; ``"auto"`` picks wavefront on CPU, pallas
+      on GPU and dense elsewhere. ``"pallas"`` runs one fused Pallas/Triton kernel in which each block of
       ``block`` rays keeps its state in registers and stops as soon as the block is done (GPU; on other
       backends it runs in the Pallas interpreter, for testing only).
     lanes: rays in flight for the wavefront strategy.
     block: rays per kernel instance for the pallas strategy (a power of two).
+    kernel_unroll: DDA steps between the pallas kernel's termination checks.
   """
 
   opaque: float = 0.95
@@ -81,6 +82,7 @@ class IGParams:
   strategy: str = "auto"
   lanes: int = 32768
   block: int = 128
+  kernel_unroll: int = 8
 
   def __post_init__(self):
     if self.strategy not in ("auto", "dense", "wavefront", "pallas"):
@@ -142,7 +144,7 @@ def ray_gains(table, origins, directions, depth_factor, grid: GridSpec, params: 
     from msmem_jax.geometry.raycast_pallas import ray_sums
 
     return ray_sums(table[:, 0], table[:, 1], origins, directions, params.near / depth_factor,
-                    params.far / depth_factor, grid, eps=eps, block=params.block, unroll=params.unroll,
+                    params.far / depth_factor, grid, eps=eps, block=params.block, unroll=params.kernel_unroll,
                     interpret=jax.default_backend() == "cpu")
   if strategy == "wavefront":
     return march_wavefront(
@@ -160,7 +162,10 @@ def ray_gains(table, origins, directions, depth_factor, grid: GridSpec, params: 
 def _resolve_strategy(params: IGParams) -> str:
   if params.strategy != "auto":
     return params.strategy
-  return "wavefront" if jax.default_backend() == "cpu" else "dense"
+  backend = jax.default_backend()
+  if backend == "cpu":
+    return "wavefront"
+  return "pallas" if backend == "gpu" else "dense"
 
 
 def view_information_gain(occ_prob, origins, directions, depth_factor, grid: GridSpec,

@@ -223,3 +223,35 @@ def test_doig_differs_from_oig_exactly_by_cdc():
     assert float(single.view_gain) == pytest.approx(g.max(), rel=1e-5) and int(single.best_view) == int(g.argmax())
   masked = doig_batch(b, stacked, POOL, GRID, EXACT, params, valid=jnp.array([True, False, True]))
   assert np.isneginf(float(masked.doig[1])) and np.isfinite(float(masked.doig[0]))
+
+
+def test_simulated_observation_returns_at_the_median_termination():
+  from msmem_jax.info_gain import expected_return, simulate_observation
+
+  c = np.asarray(GRID.voxel_centers())
+  occ = np.ones(GRID.shape + (2,), np.float32)
+  occ[..., 1] = 30.0  # known free (p ≈ 0.03 → transparent)
+  occ[c[..., 1] > 0.2] = [30.0, 1.0]  # an opaque wall from y = 0.2
+  belief = Belief(jnp.asarray(occ), jnp.ones(GRID.shape2d + (3,)))
+  v = 14
+  o, d, f = POOL.origins[v], POOL.directions[v], POOL.depth_factor[v]
+  t = np.asarray(expected_return(np.asarray(expected_occupancy(belief)), o, d, f, GRID))
+  # independent: the return is inside the first wall voxel along each ray (brute-force traversal)
+  from msmem_jax.testing.reference_numpy import brute_force_traversal
+  checked = 0
+  for r in range(0, len(t), 2):
+    idx, t_in, t_out = brute_force_traversal(np.asarray(o[r], float), np.asarray(d[r], float), GRID.lower,
+                                             GRID.voxel_size, GRID.shape, 0.07 / float(f[r]), 1.5 / float(f[r]))
+    wall = [k for k, ix in enumerate(idx) if c[tuple(ix)][1] > 0.2]
+    if not wall:
+      assert np.isnan(t[r])
+      continue
+    k = wall[0]
+    assert t_in[k] - 1e-5 <= t[r] <= t_out[k] + 1e-5
+    checked += 1
+  assert checked > 20
+  after = simulate_observation(belief, POOL, v, GRID)
+  gained = np.asarray(after.occupancy) - occ
+  assert np.all(gained[..., 0][c[..., 1] <= 0.2] == 0)  # no return before the wall
+  assert gained[..., 0][c[..., 1] > 0.2].sum() > 20  # returns on the wall
+  assert gained[..., 1][c[..., 1] <= 0.2].sum() > 100  # free space in front of it

@@ -1,0 +1,573 @@
+"""MJCF generation: shelf compartment, objects and the kinematic 2F-85-like gripper, all from specs.
+
+Nothing here is a hand-written XML literal: the shelf comes from `ShelfSpec`, the objects from the
+`ObjectLibrary`, the gripper from `GripperSpec`, the physics options and contact capacities from
+`ModelConfig` and the scene. The shipped files under ``assets/`` are written by::
+
+  python -m msmem_jax.sim.mjcf --export assets
+
+(``assets/shelf.xml``, ``assets/gripper.xml``, ``assets/objects/*.obj``), and a test checks they have
+not drifted from the code.
+
+Model layout (names are part of the contract with `physics` and `skills`):
+
+* shelf boards: world geoms ``shelf_floor``, ``shelf_ceiling``, ``shelf_left``, ``shelf_right``,
+  ``shelf_back`` (`ShelfSpec.boxes` order).
+* scene slot ``i`` with ``class_id > 0``: body and free joint ``obj{i}``, geom ``obj{i}`` (a box, or a
+  mesh ``mesh_<class>``). Slots with ``valid == False`` but a class keep their body (the model structure
+  stays fixed when an object is removed) and are parked far from the shelf by `physics`.
+* gripper: body ``gripper`` whose frame is the grasp frame (origin between the finger pads,
+  z = approach ``a``, x = closing direction ``b``, y = a × b). It is driven kinematically by the mocap
+  body ``gripper_target`` through a stiff weld (a free, gravity-compensated body, so its contacts carry
+  friction: a bare mocap body can push but never lift an object); slide joints ``finger_left`` (moves to −x)
+  and ``finger_right`` (+x), coupled by an equality so the opening is ``2 q``; one position actuator
+  ``grip`` whose control is the opening width in metres. A wrist capsule is part of ``gripper``; the
+  forearm proxy is a second mocap body ``forearm`` (a capsule from the wrist back towards −y, out of the
+  shelf), placed by `forearm_pose`.
+
+Collision filtering: shelf × objects, objects × objects and gripper × objects collide; the gripper never
+collides with the shelf (it is kinematic — shelf clearance is the planner's job, checked on the swept
+volume), and the two fingers never collide with each other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import os
+import xml.etree.ElementTree as ET
+from typing import Sequence
+
+import mujoco
+import numpy as np
+
+from msmem_jax.sim.library import default_library, export_meshes
+from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
+
+SHELF_BOARDS = ("shelf_floor", "shelf_ceiling", "shelf_left", "shelf_right", "shelf_back")
+
+#: Collision bitmasks (contype = conaffinity): shelf and gripper each collide with objects only.
+CONTACT_BITS_SHELF = 1
+CONTACT_BITS_GRIPPER = 2
+CONTACT_BITS_OBJECT = CONTACT_BITS_SHELF | CONTACT_BITS_GRIPPER
+
+
+# ------------------------------------------------------------------------------------ gripper
+@dataclasses.dataclass(frozen=True)
+class GripperSpec:
+  """A parallel-jaw gripper with Robotiq 2F-85 dimensions, as boxes and capsules in the grasp frame.
+
+  The grasp frame has its origin at the centre between the finger pads, z along the approach direction
+  (towards the fingertips), x along the closing direction. All sizes are full extents in metres.
+
+  Attributes:
+    max_width: stroke (finger opening) of the 2F-85.
+    pad_size: finger pad ``(thickness x, width y, length z)`` — the 2F-85 pads are ≈ 22 × 38 mm.
+    finger_size: the finger link behind each pad (towards the palm), same inner face as the pad.
+    palm_size: the gripper base housing ``(x, y, z)``.
+    wrist_radius, wrist_length: the wrist/tool-flange capsule behind the palm (along −z).
+    forearm_radius, forearm_length: the forearm proxy capsule, from the wrist end towards −y (world).
+    finger_mass: kg per finger. grip_force: maximum actuator force (N). grip_kp, grip_kv: position gains.
+    pad_friction: sliding friction of the pads. pad_torsion: their torsional friction (metres, ≈ μ ×
+      contact patch radius), which keeps a grasped object from pivoting about the closing axis.
+    drive_timeconst: time constant (s) of the weld that makes the gripper body track its mocap target
+      (≥ 2 timesteps).
+  """
+
+  max_width: float = 0.085
+  pad_size: tuple[float, float, float] = (0.008, 0.022, 0.038)
+  finger_size: tuple[float, float, float] = (0.014, 0.027, 0.050)
+  palm_size: tuple[float, float, float] = (0.125, 0.065, 0.080)
+  wrist_radius: float = 0.0375
+  wrist_length: float = 0.09
+  forearm_radius: float = 0.045
+  forearm_length: float = 0.40
+  finger_mass: float = 0.05
+  grip_force: float = 60.0
+  grip_kp: float = 1500.0
+  grip_kv: float = 40.0
+  pad_friction: float = 1.0
+  pad_torsion: float = 0.02
+  drive_timeconst: float = 0.01
+
+  def __post_init__(self):
+    for name in ("max_width", "wrist_radius", "wrist_length", "forearm_radius", "forearm_length",
+                 "finger_mass", "grip_force", "grip_kp", "pad_friction", "drive_timeconst"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"GripperSpec.{name} must be positive, got {getattr(self, name)!r}")
+    for name in ("pad_size", "finger_size", "palm_size"):
+      v = getattr(self, name)
+      if len(v) != 3 or any(not x > 0 for x in v):
+        raise ValueError(f"GripperSpec.{name} must be three positive sizes, got {v!r}")
+
+  @property
+  def palm_z(self) -> tuple[float, float]:
+    """``(bottom, top)`` z of the palm box in the grasp frame (the top faces the fingers)."""
+    top = -0.5 * self.pad_size[2] - self.finger_size[2]
+    return top - self.palm_size[2], top
+
+  @property
+  def wrist_end(self) -> float:
+    """z (grasp frame) of the far end of the wrist capsule's axis, where the forearm proxy starts."""
+    return self.palm_z[0] - self.wrist_length
+
+  @property
+  def tip_z(self) -> float:
+    """z (grasp frame) of the fingertips."""
+    return 0.5 * self.pad_size[2]
+
+  def finger_boxes(self) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
+    """``(name, centre, half)`` of one finger's boxes in its body frame, for the +x (right) finger.
+
+    The finger body sits at ``x = +width/2`` (its inner pad face); the left finger is the mirror image.
+    """
+    pt, _, pl = self.pad_size
+    ft, _, fl = self.finger_size
+    return (("pad", np.array([0.5 * pt, 0.0, 0.0]), 0.5 * np.array(self.pad_size)),
+            ("link", np.array([0.5 * ft, 0.0, -0.5 * pl - 0.5 * fl]), 0.5 * np.array(self.finger_size)))
+
+  def boxes(self, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """All gripper boxes at opening ``width`` as grasp-frame ``(centres (M, 3), halves (M, 3))``."""
+    w = float(np.clip(width, 0.0, self.max_width))
+    cs, hs = [], []
+    for sign in (-1.0, 1.0):
+      for _, c, h in self.finger_boxes():
+        cs.append(np.array([sign * (0.5 * w + c[0]), c[1], c[2]]))
+        hs.append(h)
+    zb, zt = self.palm_z
+    cs.append(np.array([0.0, 0.0, 0.5 * (zb + zt)]))
+    hs.append(0.5 * np.array(self.palm_size))
+    return np.array(cs), np.array(hs)
+
+  def wrist_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
+    """Grasp-frame ``(p0, p1, radius)`` of the wrist capsule axis."""
+    return np.array([0.0, 0.0, self.palm_z[0]]), np.array([0.0, 0.0, self.wrist_end]), self.wrist_radius
+
+
+def grasp_rotation(approach, baseline) -> np.ndarray:
+  """Rotation ``R = [b, a × b, a]`` (columns) of the grasp frame; ``b`` is orthogonalised against ``a``.
+
+  Raises:
+    ValueError: ``approach`` or ``baseline`` is not a finite non-zero 3-vector, or they are parallel.
+  """
+  a = np.asarray(approach, np.float64).reshape(-1)
+  b = np.asarray(baseline, np.float64).reshape(-1)
+  if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-9:
+    raise ValueError(f"approach must be a finite non-zero 3-vector, got {approach!r}")
+  if b.shape != (3,) or not np.all(np.isfinite(b)) or np.linalg.norm(b) < 1e-9:
+    raise ValueError(f"baseline must be a finite non-zero 3-vector, got {baseline!r}")
+  a = a / np.linalg.norm(a)
+  b = b - a * (a @ b)
+  if np.linalg.norm(b) < 1e-6:
+    raise ValueError("baseline must not be parallel to approach")
+  b = b / np.linalg.norm(b)
+  return np.stack([b, np.cross(a, b), a], axis=1)
+
+
+def mat_to_quat(rot: np.ndarray) -> np.ndarray:
+  """MuJoCo (w, x, y, z) quaternion of a rotation matrix."""
+  q = np.zeros(4)
+  mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, np.float64).reshape(9))
+  return q
+
+
+def forearm_pose(spec: GripperSpec, pos, rot) -> np.ndarray:
+  """World position of the forearm mocap body (the wrist end) for a grasp-frame pose ``(pos, rot)``.
+
+  The forearm body keeps the identity orientation; its capsule runs from there towards −y.
+  """
+  return np.asarray(pos, np.float64) + np.asarray(rot, np.float64) @ np.array([0.0, 0.0, spec.wrist_end])
+
+
+# -------------------------------------------------------------------------------------- config
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Physics options and contact capacities of generated models.
+
+  Attributes:
+    timestep: seconds per step.
+    integrator: MuJoCo integrator name (``"implicitfast"``, ``"Euler"``, ``"RK4"``).
+    solver: ``"Newton"`` or ``"CG"``.
+    iterations, ls_iterations: solver / line-search iterations (MJX-JAX cost grows with them).
+    cone: ``"pyramidal"`` or ``"elliptic"``. Elliptic cones need many more Newton iterations than the
+      default 10 (with 10, a sliding box in C MuJoCo 4.0.1 slid 75 mm instead of the analytic 4 mm and
+      diverged from MJX), so the default is pyramidal, which converges with few iterations and agrees
+      between C and MJX.
+    impratio: frictional-to-normal impedance ratio (elliptic cones).
+    noslip_iterations: C MuJoCo NoSlip post-solver iterations: without them a grasped object slowly slips
+      out of the soft-contact grip. MJX has no NoSlip solver; `physics.mjx_model` steps without it.
+    gripper: the gripper, or None for a model without one.
+    contacts_per_object: contact slots per object body: sets ``nconmax`` (C and MJX-Warp) and MJX-JAX's
+      ``max_contact_points`` (per condim group).
+    pairs_per_object: MJX-JAX ``max_geom_pairs`` per object (per geom-type group), clipped to the group.
+    contact_slack: contact slots added on top of ``contacts_per_object × bodies``.
+    mjx_caps: write the MJX-JAX ``max_contact_points`` / ``max_geom_pairs`` custom numerics.
+    object_condim: contact dimensionality of object contacts (pads use 4 for torsional grip).
+    park_distance: how far in front of the shelf (−y, metres) the idle gripper's fingertips wait.
+  """
+
+  timestep: float = 0.004
+  integrator: str = "implicitfast"
+  solver: str = "Newton"
+  iterations: int = 10
+  ls_iterations: int = 8
+  cone: str = "pyramidal"
+  impratio: float = 1.0
+  noslip_iterations: int = 3
+  gripper: GripperSpec | None = GripperSpec()
+  contacts_per_object: int = 12
+  pairs_per_object: int = 10
+  contact_slack: int = 16
+  mjx_caps: bool = True
+  object_condim: int = 3
+  park_distance: float = 0.15
+
+  def __post_init__(self):
+    if not self.timestep > 0:
+      raise ValueError(f"ModelConfig.timestep must be positive, got {self.timestep!r}")
+    if self.integrator not in ("implicitfast", "Euler", "RK4", "implicit"):
+      raise ValueError(f"ModelConfig.integrator must be implicitfast/Euler/RK4/implicit, got {self.integrator!r}")
+    if self.solver not in ("Newton", "CG", "PGS"):
+      raise ValueError(f"ModelConfig.solver must be Newton/CG/PGS, got {self.solver!r}")
+    if self.cone not in ("pyramidal", "elliptic"):
+      raise ValueError(f"ModelConfig.cone must be pyramidal/elliptic, got {self.cone!r}")
+    for name in ("iterations", "ls_iterations", "contacts_per_object", "pairs_per_object"):
+      if int(getattr(self, name)) < 1:
+        raise ValueError(f"ModelConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
+    if int(self.noslip_iterations) < 0:
+      raise ValueError(f"ModelConfig.noslip_iterations must be ≥ 0, got {self.noslip_iterations!r}")
+    if not self.impratio >= 1:
+      raise ValueError(f"ModelConfig.impratio must be ≥ 1, got {self.impratio!r}")
+    if int(self.contact_slack) < 0:
+      raise ValueError(f"ModelConfig.contact_slack must be ≥ 0, got {self.contact_slack!r}")
+    if self.object_condim not in (1, 3, 4, 6):
+      raise ValueError(f"ModelConfig.object_condim must be 1, 3, 4 or 6, got {self.object_condim!r}")
+    if not self.park_distance > 0:
+      raise ValueError(f"ModelConfig.park_distance must be positive, got {self.park_distance!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactCaps:
+  """Contact capacities of one model (from the scene's object count and `ModelConfig`).
+
+  Attributes:
+    nconmax: contacts per world (C MuJoCo discards extra contacts with a warning; MJX-Warp ``naconmax``
+      is ``nconmax × nworld``).
+    njmax: constraint rows per world (MJX-Warp, C memory sizing).
+    max_contact_points: MJX-JAX contact slots per condim group (−1: not set).
+    max_geom_pairs: MJX-JAX geom pairs per geom-type group (−1: not set).
+  """
+
+  nconmax: int
+  njmax: int
+  max_contact_points: int
+  max_geom_pairs: int
+
+
+def contact_caps(n_objects: int, config: ModelConfig) -> ContactCaps:
+  """Capacities for a model with ``n_objects`` object bodies."""
+  n = max(int(n_objects), 1)
+  nconmax = config.contacts_per_object * (n + (2 if config.gripper is not None else 0)) + int(config.contact_slack)
+  rows = 2 * (max(config.object_condim, 4) - 1) if config.cone == "pyramidal" else max(config.object_condim, 4)
+  njmax = rows * nconmax + 16
+  mcp = nconmax if config.mjx_caps else -1
+  mgp = config.pairs_per_object * n + 8 if config.mjx_caps else -1
+  return ContactCaps(nconmax=nconmax, njmax=njmax, max_contact_points=mcp, max_geom_pairs=mgp)
+
+
+# ---------------------------------------------------------------------------------- MJCF build
+def _fmt(v) -> str:
+  return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+def _root(model_name: str, config: ModelConfig, caps: ContactCaps | None) -> ET.Element:
+  root = ET.Element("mujoco", model=model_name)
+  ET.SubElement(root, "compiler", angle="radian", autolimits="true")
+  opt = ET.SubElement(root, "option", timestep=f"{config.timestep:.9g}", integrator=config.integrator,
+                      solver=config.solver, iterations=str(config.iterations),
+                      ls_iterations=str(config.ls_iterations), cone=config.cone,
+                      impratio=f"{config.impratio:.9g}", noslip_iterations=str(config.noslip_iterations))
+  ET.SubElement(opt, "flag", eulerdamp="disable")
+  if caps is not None:
+    ET.SubElement(root, "size", nconmax=str(caps.nconmax), njmax=str(caps.njmax))
+    if caps.max_contact_points > 0:
+      custom = ET.SubElement(root, "custom")
+      ET.SubElement(custom, "numeric", name="max_contact_points", data=str(caps.max_contact_points))
+      ET.SubElement(custom, "numeric", name="max_geom_pairs", data=str(caps.max_geom_pairs))
+  asset = ET.SubElement(root, "asset")
+  ET.SubElement(asset, "material", name="dummy")  # mjx.ray crashes on models without any material
+  return root
+
+
+def _add_shelf(world: ET.Element, shelf: ShelfSpec, friction: float = 0.5) -> None:
+  lo, hi = shelf.boxes()
+  for name, a, b in zip(SHELF_BOARDS, lo, hi):
+    ET.SubElement(world, "geom", name=name, type="box", pos=_fmt(0.5 * (a + b)), size=_fmt(0.5 * (b - a)),
+                  friction=f"{friction:.9g}", contype=str(CONTACT_BITS_SHELF),
+                  conaffinity=str(CONTACT_BITS_SHELF), rgba="0.8 0.75 0.65 1", material="dummy")
+
+
+def gripper_park_pose(shelf: ShelfSpec, config: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+  """Idle gripper pose (grasp-frame ``pos``, ``rot``): pointing +y, fingertips ``park_distance`` in front."""
+  lo, hi = np.asarray(shelf.interior_lower), np.asarray(shelf.interior_upper)
+  spec = config.gripper or GripperSpec()
+  rot = grasp_rotation((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
+  pos = np.array([0.5 * (lo[0] + hi[0]), lo[1] - config.park_distance - spec.tip_z, 0.5 * (lo[2] + hi[2])])
+  return pos, rot
+
+
+def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, rot) -> None:
+  bits = dict(contype=str(CONTACT_BITS_GRIPPER), conaffinity=str(CONTACT_BITS_GRIPPER))
+  quat = _fmt(mat_to_quat(rot))
+  # The kinematic driver: a geometry-free mocap body. The gripper itself is a free, gravity-compensated
+  # body welded to it, so that it has velocities and its contacts carry friction (a mocap body's
+  # contacts would push but never drag or lift anything).
+  ET.SubElement(world, "body", name="gripper_target", mocap="true", pos=_fmt(pos), quat=quat)
+  body = ET.SubElement(world, "body", name="gripper", pos=_fmt(pos), quat=quat, gravcomp="1")
+  ET.SubElement(body, "freejoint", name="gripper")
+  zb, zt = spec.palm_z
+  ET.SubElement(body, "geom", name="palm", type="box", pos=_fmt([0, 0, 0.5 * (zb + zt)]),
+                size=_fmt(0.5 * np.array(spec.palm_size)), rgba="0.2 0.2 0.2 1", mass="0.5", **bits)
+  p0, p1, r = spec.wrist_capsule()
+  ET.SubElement(body, "geom", name="wrist", type="capsule", fromto=_fmt(np.r_[p0, p1]), size=f"{r:.9g}",
+                rgba="0.5 0.5 0.55 1", mass="0.5", **bits)
+  half = 0.5 * spec.max_width
+  for side, sign in (("left", -1.0), ("right", 1.0)):
+    fb = ET.SubElement(body, "body", name=f"finger_{side}", gravcomp="1")
+    ET.SubElement(fb, "joint", name=f"finger_{side}", type="slide", axis=_fmt([sign, 0, 0]),
+                  range=f"0 {half:.9g}", damping="2", armature="0.01")
+    for gname, c, h in spec.finger_boxes():
+      c = c * np.array([sign, 1.0, 1.0])
+      attrs = dict(bits)
+      if gname == "pad":
+        attrs.update(friction=f"{spec.pad_friction:.9g} {spec.pad_torsion:.9g} 0.0001", condim="4")
+      ET.SubElement(fb, "geom", name=f"{gname}_{side}", type="box", pos=_fmt(c), size=_fmt(h),
+                    mass=f"{0.5 * spec.finger_mass:.9g}", rgba="0.1 0.1 0.1 1", **attrs)
+  fa = ET.SubElement(world, "body", name="forearm", mocap="true", pos=_fmt(forearm_pose(spec, pos, rot)))
+  ET.SubElement(fa, "geom", name="forearm", type="capsule",
+                fromto=_fmt([0, 0, 0, 0, -spec.forearm_length, 0]), size=f"{spec.forearm_radius:.9g}",
+                rgba="0.6 0.6 0.65 1", mass="1", **bits)
+  contact = ET.SubElement(root, "contact")
+  for b1, b2 in (("finger_left", "finger_right"), ("forearm", "gripper"), ("forearm", "finger_left"),
+                 ("forearm", "finger_right")):
+    ET.SubElement(contact, "exclude", body1=b1, body2=b2)
+  eq = ET.SubElement(root, "equality")
+  ET.SubElement(eq, "weld", name="gripper_drive", body1="gripper", body2="gripper_target",
+                relpose="0 0 0 1 0 0 0", solref=f"{spec.drive_timeconst:.9g} 1")
+  ET.SubElement(eq, "joint", joint1="finger_right", joint2="finger_left", polycoef="0 1 0 0 0",
+                solref="0.01 1")
+  act = ET.SubElement(root, "actuator")
+  ET.SubElement(act, "position", name="grip", joint="finger_left", gear="2", kp=f"{spec.grip_kp:.9g}",
+                kv=f"{spec.grip_kv:.9g}", ctrlrange=f"0 {spec.max_width:.9g}",
+                forcerange=f"{-spec.grip_force:.9g} {spec.grip_force:.9g}")
+
+
+def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
+               shelf: ShelfSpec | None = None, config: ModelConfig | None = None,
+               model_name: str = "msmem_shelf") -> str:
+  """The MJCF text of a shelf world: shelf boards, the scene's objects and (optionally) the gripper.
+
+  Args:
+    scene: objects to add (an unbatched `Scene`); slots with ``class_id > 0`` get a free body ``obj{i}``
+      at their pose. None: the empty shelf.
+    library: the object library (default: `default_library()`).
+    shelf: the compartment (default: `ShelfSpec()`).
+    config: options and capacities (default: `ModelConfig()`).
+    model_name: the ``<mujoco model>`` name.
+
+  Returns:
+    MJCF XML as a string (self-contained; meshes are inline vertex lists).
+  """
+  library = library or default_library()
+  shelf = shelf or ShelfSpec()
+  config = config or ModelConfig()
+  cls, pos, quat = _scene_arrays(scene, library)
+  caps = contact_caps(int(np.sum(cls > 0)), config)
+  root = _root(model_name, config, caps)
+  asset = root.find("asset")
+  used = sorted({int(c) for c in cls if c > 0})
+  for cid in used:
+    obj = library.classes[cid - 1]
+    if obj.kind != "box":
+      ET.SubElement(asset, "mesh", name=f"mesh_{obj.name}", vertex=_fmt(obj.vertices))
+  world = ET.SubElement(root, "worldbody")
+  _add_shelf(world, shelf)
+  for i, cid in enumerate(cls):
+    if cid <= 0:
+      continue
+    obj = library.classes[int(cid) - 1]
+    body = ET.SubElement(world, "body", name=f"obj{i}", pos=_fmt(pos[i]), quat=_fmt(quat[i]))
+    ET.SubElement(body, "freejoint", name=f"obj{i}")
+    geom = dict(name=f"obj{i}", mass=f"{obj.mass:.9g}", friction=f"{obj.friction:.9g} 0.005 0.0001",
+                rgba=_fmt(obj.rgba), contype=str(CONTACT_BITS_OBJECT), conaffinity=str(CONTACT_BITS_OBJECT),
+                condim=str(config.object_condim), material="dummy")
+    if obj.kind == "box":
+      ET.SubElement(body, "geom", type="box", size=_fmt(obj.half_extents), **geom)
+    else:
+      ET.SubElement(body, "geom", type="mesh", mesh=f"mesh_{obj.name}", **geom)
+  if config.gripper is not None:
+    p, r = gripper_park_pose(shelf, config)
+    _add_gripper(root, world, config.gripper, p, r)
+  ET.indent(root, space="  ")
+  return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _scene_arrays(scene: Scene | None, library: ObjectLibrary):
+  if scene is None:
+    return np.zeros((0,), int), np.zeros((0, 3)), np.zeros((0, 4))
+  cls = np.asarray(scene.class_id)
+  if cls.ndim != 1:
+    raise ValueError(f"scene must be unbatched (class_id shape (N,)), got class_id shape {cls.shape}")
+  if np.any(cls > len(library.classes)) or np.any(cls < 0):
+    raise ValueError(f"scene.class_id must lie in 0..{len(library.classes)}, got {cls.tolist()}")
+  return cls, np.asarray(scene.pos, np.float64), np.asarray(scene.quat, np.float64)
+
+
+def gripper_mjcf(config: ModelConfig | None = None, shelf: ShelfSpec | None = None) -> str:
+  """A standalone MJCF of the gripper and forearm proxy (at the park pose), for inspection."""
+  config = config or ModelConfig()
+  if config.gripper is None:
+    raise ValueError("config.gripper must be a GripperSpec for gripper_mjcf")
+  root = _root("msmem_gripper", config, None)
+  world = ET.SubElement(root, "worldbody")
+  p, r = gripper_park_pose(shelf or ShelfSpec(), config)
+  _add_gripper(root, world, config.gripper, p, r)
+  ET.indent(root, space="  ")
+  return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def shelf_mjcf(shelf: ShelfSpec | None = None, config: ModelConfig | None = None) -> str:
+  """The MJCF of the empty shelf compartment (no objects, no gripper)."""
+  config = dataclasses.replace(config or ModelConfig(), gripper=None)
+  return scene_mjcf(None, shelf=shelf, config=config, model_name="msmem_shelf")
+
+
+# ------------------------------------------------------------------------------------- layout
+@dataclasses.dataclass(frozen=True, eq=False)
+class ModelLayout:
+  """Index maps of a compiled scene model (host-side numpy, read from the model by name).
+
+  Attributes:
+    body: ``(N,)`` body id of scene slot i (−1: no body). qpos: ``(N,)`` qpos address of its free joint.
+    dof: ``(N,)`` dof address. geom: ``(N,)`` geom id.
+    shelf_geoms: ``(5,)`` geom ids of the shelf boards.
+    gripper_mocap, forearm_mocap: mocap indices of ``gripper_target`` and ``forearm`` (−1 without gripper).
+    gripper_qpos, gripper_dof: qpos / dof address of the gripper body's free joint (−1 without gripper).
+    finger_qpos: ``(2,)`` qpos addresses of ``finger_left``, ``finger_right`` (−1 without gripper).
+    grip_actuator: actuator index of ``grip`` (−1 without gripper).
+    gripper_geoms: geom ids of all gripper geoms; pad_geoms: ``(2,)`` left/right pad geom ids.
+  """
+
+  body: np.ndarray
+  qpos: np.ndarray
+  dof: np.ndarray
+  geom: np.ndarray
+  shelf_geoms: np.ndarray
+  gripper_mocap: int
+  forearm_mocap: int
+  gripper_qpos: int
+  gripper_dof: int
+  finger_qpos: np.ndarray
+  grip_actuator: int
+  gripper_geoms: np.ndarray
+  pad_geoms: np.ndarray
+
+  @property
+  def capacity(self) -> int:
+    return len(self.body)
+
+  @property
+  def has_gripper(self) -> bool:
+    return self.gripper_mocap >= 0
+
+
+def model_layout(model: mujoco.MjModel, capacity: int) -> ModelLayout:
+  """The `ModelLayout` of a model built by `scene_mjcf` for a scene of ``capacity`` slots."""
+  def nid(kind, name):
+    return mujoco.mj_name2id(model, kind, name)
+
+  body = np.array([nid(mujoco.mjtObj.mjOBJ_BODY, f"obj{i}") for i in range(capacity)], np.int64)
+  jnt = np.array([nid(mujoco.mjtObj.mjOBJ_JOINT, f"obj{i}") for i in range(capacity)], np.int64)
+  geom = np.array([nid(mujoco.mjtObj.mjOBJ_GEOM, f"obj{i}") for i in range(capacity)], np.int64)
+  qpos = np.where(jnt >= 0, model.jnt_qposadr[np.maximum(jnt, 0)], -1)
+  dof = np.where(jnt >= 0, model.jnt_dofadr[np.maximum(jnt, 0)], -1)
+  shelf = np.array([nid(mujoco.mjtObj.mjOBJ_GEOM, n) for n in SHELF_BOARDS], np.int64)
+  g_body = nid(mujoco.mjtObj.mjOBJ_BODY, "gripper")
+  if g_body >= 0:
+    t_body = nid(mujoco.mjtObj.mjOBJ_BODY, "gripper_target")
+    f_body = nid(mujoco.mjtObj.mjOBJ_BODY, "forearm")
+    gj = nid(mujoco.mjtObj.mjOBJ_JOINT, "gripper")
+    fj = [nid(mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}") for s in ("left", "right")]
+    gbodies = {g_body, f_body, *(nid(mujoco.mjtObj.mjOBJ_BODY, f"finger_{s}") for s in ("left", "right"))}
+    ggeoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in gbodies], np.int64)
+    pads = np.array([nid(mujoco.mjtObj.mjOBJ_GEOM, f"pad_{s}") for s in ("left", "right")], np.int64)
+    return ModelLayout(body, qpos, dof, geom, shelf, int(model.body_mocapid[t_body]),
+                       int(model.body_mocapid[f_body]), int(model.jnt_qposadr[gj]), int(model.jnt_dofadr[gj]),
+                       model.jnt_qposadr[fj].astype(np.int64),
+                       nid(mujoco.mjtObj.mjOBJ_ACTUATOR, "grip"), ggeoms, pads)
+  return ModelLayout(body, qpos, dof, geom, shelf, -1, -1, -1, -1, np.array([-1, -1]), -1,
+                     np.zeros((0,), np.int64), np.array([-1, -1]))
+
+
+def build_model(scene: Scene | None = None, library: ObjectLibrary | None = None,
+                shelf: ShelfSpec | None = None, config: ModelConfig | None = None
+                ) -> tuple[mujoco.MjModel, ModelLayout]:
+  """Compile the MJCF of `scene_mjcf` into an ``MjModel`` and read its `ModelLayout`."""
+  model = mujoco.MjModel.from_xml_string(scene_mjcf(scene, library, shelf, config))
+  capacity = 0 if scene is None else int(np.asarray(scene.class_id).shape[0])
+  return model, model_layout(model, capacity)
+
+
+def candidate_pairs(model: mujoco.MjModel) -> np.ndarray:
+  """Geom pairs ``(G, 2)`` that can collide (bitmask, body, weld and exclusion filters of MuJoCo)."""
+  excl = {(int(s >> 16), int(s & 0xFFFF)) for s in model.exclude_signature}
+  pairs = []
+  for g1, g2 in itertools.combinations(range(model.ngeom), 2):
+    b1, b2 = int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2])
+    if b1 == b2:
+      continue
+    ok = (model.geom_contype[g1] & model.geom_conaffinity[g2]) or (model.geom_contype[g2] & model.geom_conaffinity[g1])
+    if not ok:
+      continue
+    w1, w2 = int(model.body_weldid[b1]), int(model.body_weldid[b2])
+    if w1 == w2:
+      continue
+    static1 = w1 == 0 or model.body_mocapid[w1] >= 0
+    static2 = w2 == 0 or model.body_mocapid[w2] >= 0
+    if static1 and static2:
+      continue  # static and mocap geometry never collide with each other
+    p1, p2 = int(model.body_weldid[model.body_parentid[w1]]), int(model.body_weldid[model.body_parentid[w2]])
+    if w1 != 0 and w2 != 0 and (p1 == w2 or p2 == w1):
+      continue  # MuJoCo's default parent-child filter (not applied to the world body)
+    if (min(b1, b2), max(b1, b2)) in excl:
+      continue
+    pairs.append((g1, g2))
+  return np.array(pairs, np.int64).reshape(-1, 2)
+
+
+# ------------------------------------------------------------------------------------- export
+def export_assets(directory: str, shelf: ShelfSpec | None = None, config: ModelConfig | None = None,
+                  library: ObjectLibrary | None = None) -> list[str]:
+  """Write ``shelf.xml``, ``gripper.xml`` and ``objects/*.obj`` under ``directory``; returns the paths."""
+  os.makedirs(directory, exist_ok=True)
+  paths = []
+  for name, text in (("shelf.xml", shelf_mjcf(shelf, config)), ("gripper.xml", gripper_mjcf(config, shelf))):
+    path = os.path.join(directory, name)
+    with open(path, "w") as f:
+      f.write(text)
+    paths.append(path)
+  paths += export_meshes(os.path.join(directory, "objects"), library)
+  return paths
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+  parser = argparse.ArgumentParser(description="Write the generated shelf/gripper MJCF and object meshes.")
+  parser.add_argument("--export", metavar="DIR", default="assets", help="output folder (default: assets)")
+  args = parser.parse_args(argv)
+  for p in export_assets(args.export):
+    print("wrote", p)
+
+
+if __name__ == "__main__":
+  main()

@@ -1,0 +1,216 @@
+"""Physics: generated MuJoCo models, settling, overflow/escape detection, C rollout, MJX vs C.
+
+References: C MuJoCo itself (contact distances, compiled geometry and masses), the object library, and
+for MJX a C MuJoCo rollout of the same model from the same state.
+"""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from msmem_jax.sim import mjcf
+from msmem_jax.sim import physics as P
+from msmem_jax.sim.library import default_library
+from msmem_jax.sim.scene import SceneConfig, sample_scene
+from msmem_jax.sim.types import Scene, ShelfSpec
+
+LIB = default_library()
+
+
+def make_scene(items, capacity=4):
+  """Upright objects ``(name, x, y, lift)`` resting ``lift`` above the floor."""
+  cls = np.zeros(capacity, np.int32)
+  pos = np.zeros((capacity, 3))
+  quat = np.tile([1.0, 0, 0, 0], (capacity, 1))
+  valid = np.zeros(capacity, bool)
+  for i, (name, x, y, lift) in enumerate(items):
+    c = LIB.by_name(name)
+    cls[i], pos[i], valid[i] = c.class_id, (x, y, c.half_extents[2] + lift), True
+  return Scene(jnp.asarray(cls), jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(valid))
+
+
+@pytest.fixture(scope="module")
+def settled():
+  scene = sample_scene(jax.random.key(11), SceneConfig())
+  state = P.init_state(scene)
+  with warnings.catch_warnings():
+    warnings.simplefilter("error", P.PhysicsWarning)  # a problem here fails the test
+    new, report = P.settle(state, 0.6)
+  return scene, state, new, report
+
+
+def test_model_matches_scene_and_library():
+  scene = make_scene([("cracker_box", -0.2, 0.2, 0.0), ("mustard_bottle", 0.1, 0.25, 0.0),
+                      ("tomato_soup_can", 0.25, 0.1, 0.0)])
+  model, layout = mjcf.build_model(scene)
+  d = mujoco.MjData(model)
+  mujoco.mj_forward(model, d)
+  assert model.nmat >= 1
+  assert model.nconmax > 0 and model.njmax > 0
+  assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points") >= 0
+  assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs") >= 0
+  assert not np.any(model.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)  # MJX-JAX cannot collide them
+  for i in range(3):
+    c = LIB.classes[int(scene.class_id[i]) - 1]
+    b = layout.body[i]
+    assert model.body_mass[b] == pytest.approx(c.mass)
+    assert model.geom_friction[layout.geom[i], 0] == pytest.approx(c.friction)
+    # world geometry of the compiled geom equals the library polytope at the scene pose
+    g = layout.geom[i]
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+      mid = model.geom_dataid[g]
+      v = model.mesh_vert[model.mesh_vertadr[mid]:model.mesh_vertadr[mid] + model.mesh_vertnum[mid]]
+    else:
+      s = model.geom_size[g]
+      v = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T * s
+    world = d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T
+    expect = np.asarray(c.vertices, np.float64) + np.asarray(scene.pos[i], np.float64)
+    np.testing.assert_allclose(np.sort(world, 0), np.sort(expect, 0), atol=1e-5)
+  # the idle gripper is entirely in front of the shelf
+  ggeoms = layout.gripper_geoms
+  assert np.all(d.geom_xpos[ggeoms, 1] < ShelfSpec().interior_lower[1])
+
+
+def test_settle_no_penetration_and_nothing_leaves(settled):
+  scene, state, new, report = settled
+  lo, hi = np.asarray(ShelfSpec().interior_lower), np.asarray(ShelfSpec().interior_upper)
+  # independent C MuJoCo check of the settled state: contact distances and positions
+  m = new.world.model
+  d = mujoco.MjData(m)
+  mujoco.mj_setState(m, d, new.physics[0], P.FULLPHYSICS)
+  mujoco.mj_forward(m, d)
+  assert d.ncon > 0
+  dist = np.array([c.dist for c in d.contact[: d.ncon]])
+  assert dist.min() > -0.002
+  assert report.max_penetration[0] < 0.002
+  assert not report.contact_overflow[0] and not report.left_shelf.any() and not report.dropped.any()
+  pos = new.object_pos()[0][np.asarray(scene.valid)]
+  assert np.all(pos >= lo) and np.all(pos <= hi)
+  # upright objects stay upright and on the floor: centre height ≈ half height
+  half = np.array([LIB.classes[int(c) - 1].half_extents[2] for c in np.asarray(scene.class_id)[np.asarray(scene.valid)]])
+  np.testing.assert_allclose(pos[:, 2], lo[2] + half, atol=2e-3)
+  # every contact is between candidate pairs, and the settled scene is at rest
+  pairs = {tuple(p) for p in new.world.pairs.tolist()}
+  for c in d.contact[: d.ncon]:
+    assert (min(c.geom1, c.geom2), max(c.geom1, c.geom2)) in pairs
+  assert np.abs(new.qvel).max() == 0.0  # settle zeroes velocities
+  rest, rep2 = P.rollout(new, 50)
+  assert np.nanmax(np.abs(rest.object_pos() - new.object_pos())) < 1e-3
+
+
+def test_contact_overflow_is_reported():
+  scene = make_scene([("cracker_box", -0.2, 0.2, 0.0), ("sugar_box", 0.0, 0.2, 0.0), ("gelatin_box", 0.2, 0.2, 0.0)])
+  cfg = mjcf.ModelConfig(contacts_per_object=1, contact_slack=0)
+  state = P.init_state(scene, config=cfg)
+  assert state.world.model.nconmax < 12  # three boxes on a floor need ≥ 12 contacts
+  with pytest.warns(P.PhysicsWarning, match="contact buffer full"):
+    _, report = P.settle(state, 0.2)
+  assert report.contact_overflow.all()
+
+
+def test_object_leaving_the_shelf_is_reported():
+  scene = make_scene([("sugar_box", 0.0, 0.2, 0.0), ("tomato_soup_can", 0.0, -0.1, 0.0)])  # can floats in front
+  state = P.init_state(scene)
+  with pytest.warns(P.PhysicsWarning) as record:
+    fallen, report = P.settle(state, 0.4)
+  messages = " ".join(str(r.message) for r in record)
+  assert "objects [1] left the shelf" in messages and "objects [1] dropped" in messages
+  np.testing.assert_array_equal(report.left_shelf[0], [False, True, False, False])
+  assert report.dropped[0, 1] and not report.dropped[0, 0]
+  cleaned = P.remove_fallen(fallen)
+  np.testing.assert_array_equal(cleaned.valid[0], [True, False, False, False])
+
+
+def test_scene_from_data_and_batched_rollout(settled):
+  scene, _, new, _ = settled
+  m = new.world.model
+  d = mujoco.MjData(m)
+  mujoco.mj_setState(m, d, new.physics[0], P.FULLPHYSICS)
+  back = P.scene_from_data(m, d, scene)
+  np.testing.assert_allclose(np.asarray(back.pos), np.asarray(jax.tree.map(lambda x: x[0], new.scene()).pos), atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(back.valid), np.asarray(scene.valid))
+  # a batch of 3 worlds: identical starts give identical results, independent of the thread count
+  batch = P.SimState(new.world, np.repeat(new.physics, 3, 0), np.repeat(new.valid, 3, 0))
+  kick = batch.physics.copy()
+  v = new.world.layout.dof[0]
+  kick[1, new.world.state_slices["qvel"].start + v] = 0.3  # push object 0 of world 1 along +x
+  batch = batch.replace(physics=kick)
+  one, _ = P.rollout(batch, 100, nthread=1, warn=False)
+  two, _ = P.rollout(batch, 100, nthread=2, warn=False)
+  np.testing.assert_array_equal(one.physics[:, 1:], two.physics[:, 1:])
+  np.testing.assert_array_equal(one.physics[0], one.physics[2])
+  assert not np.allclose(one.physics[0], one.physics[1])
+  # the same 100 steps with mj_step reproduce world 0
+  mujoco.mj_setState(m, d, batch.physics[0], P.FULLPHYSICS)
+  d.mocap_pos[:], d.mocap_quat[:] = new.world.park_pose
+  for _ in range(100):
+    mujoco.mj_step(m, d)
+  np.testing.assert_allclose(d.qpos, one.qpos[0], atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["sugar_box", "tomato_soup_can"])
+def test_sliding_friction_matches_coulomb(name):
+  """A resting object launched at v slides v² / (2 μ g) (μ = max of the two geoms' frictions)."""
+  state, _ = P.settle(P.init_state(make_scene([(name, 0.0, 0.2, 0.0)]), config=mjcf.ModelConfig(gripper=None)), 0.3)
+  v0 = 0.2
+  ph = state.physics.copy()
+  ph[0, state.world.state_slices["qvel"].start + state.world.layout.dof[0] + 1] = v0
+  new, _ = P.rollout(state.replace(physics=ph), 150)
+  mu = max(LIB.by_name(name).friction, 0.5)
+  slide = new.object_pos()[0, 0, 1] - state.object_pos()[0, 0, 1]
+  assert slide == pytest.approx(v0 ** 2 / (2 * mu * 9.81), rel=0.15)
+  assert abs(new.object_pos()[0, 0, 2] - state.object_pos()[0, 0, 2]) < 1e-3  # no hop or tilt
+
+
+def test_removed_objects_are_parked():
+  scene = make_scene([("sugar_box", 0.0, 0.2, 0.0), ("gelatin_box", 0.2, 0.2, 0.0)])
+  scene = scene.replace(valid=scene.valid.at[1].set(False))
+  state = P.init_state(scene)
+  new, report = P.settle(state, 0.2)
+  pos = new.object_pos()[0]
+  assert pos[1, 2] < -1.0  # far below the shelf
+  assert not report.left_shelf.any()  # removed objects are not reported
+  np.testing.assert_array_equal(np.asarray(new.scene().valid)[0], [True, False, False, False])
+
+
+def test_bad_arguments():
+  scene = make_scene([("sugar_box", 0.0, 0.2, 0.0)])
+  state = P.init_state(scene)
+  with pytest.raises(ValueError, match="impl"):
+    P.mjx_model(state.world, impl="cuda")
+  if not P.warp_available():
+    with pytest.raises(ValueError, match="warp"):
+      P.mjx_model(state.world, impl="warp")
+  other = make_scene([("chips_can", 0.0, 0.2, 0.0)])
+  with pytest.raises(ValueError, match="class_id"):
+    P.state_from_scene(state.world, other)
+  with pytest.raises(ValueError, match="nstep"):
+    P.rollout(state, -1)
+  with pytest.raises(ValueError, match="timestep"):
+    mjcf.ModelConfig(timestep=0.0)
+
+
+@pytest.mark.slow
+def test_mjx_matches_c_mujoco():
+  """MJX-JAX (float32) and C MuJoCo agree on a short rollout of a small falling scene (≤ 1 mm)."""
+  scene = make_scene([("sugar_box", -0.1, 0.2, 0.01), ("tomato_soup_can", 0.1, 0.2, 0.005),
+                      ("gelatin_box", 0.0, 0.3, 0.02)], capacity=3)
+  cfg = mjcf.ModelConfig(gripper=None, noslip_iterations=0)
+  state = P.init_state(scene, config=cfg)
+  state = P.SimState(state.world, np.repeat(state.physics, 2, 0), np.repeat(state.valid, 2, 0))
+  ph = state.physics.copy()
+  ph[1, state.world.state_slices["qvel"].start + state.world.layout.dof[1] + 1] = 0.2  # slide the can in y
+  state = state.replace(physics=ph)
+  nstep = 40
+  new, report, mreport = P.mjx_rollout(state, nstep)
+  ref, _ = P.rollout(state, nstep)
+  moved = np.nanmax(np.abs(ref.object_pos() - state.object_pos()))
+  assert moved > 5e-3  # the objects really fall / slide
+  np.testing.assert_allclose(new.object_pos(), ref.object_pos(), atol=1e-3)
+  assert not mreport.contact_overflow.any() and not mreport.pair_overflow.any()
+  assert mreport.peak_active.max() > 0  # contacts happened and were counted
+  assert report.max_penetration.max() < 0.002
