@@ -11,3 +11,10 @@ from msmem_jax.sim.physics import (MjxReport, PhysicsReport, PhysicsWarning, Sim
                                    init_state, make_world, mjx_rollout, remove_fallen, rollout, scene_from_data, settle,
                                    state_from_scene, warp_available)
 from msmem_jax.sim.skills import Grasp, SkillConfig, SkillResult, execute_grasp, execute_push, rasterize_gripper
+# `render` (one camera image) stays in its module, `msmem_jax.sim.render.render`: re-exporting it here
+# would shadow the submodule of the same name.
+from msmem_jax.sim.render import (CastConfig, Hits, Polytopes, cast_ray, cast_rays, render_rays, render_views,
+                                  render_worlds, scene_polytopes)
+from msmem_jax.sim.groundtruth import GroundTruth, GroundTruthConfig, column_fill, ground_truth, ground_truth_batch
+from msmem_jax.sim.metrics import (DropConfig, OccupancyIoU, SemanticIoU, beta_ece, dirichlet_ece, dropped_objects,
+                                   expected_calibration_error, object_displacement, occupancy_iou, semantic_iou)
