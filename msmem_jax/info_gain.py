@@ -61,8 +61,8 @@ class IGParams:
       earlier on CPUs, larger ones fill GPUs.
     strategy: ``"dense"`` steps every ray of a chunk until the longest is done (`march`);
       ``"wavefront"`` keeps ``lanes`` rays in flight and refills finished lanes (`march_wavefront`),
-      which does far less masked work when ray lengths vary; ``"auto"`` picks wavefront on CPU, pallas
-      on GPU and dense elsewhere. ``"pallas"`` runs one fused Pallas/Triton kernel in which each block of
+      which does far less masked work when ray lengths vary (on a 2-core CPU: ~10 % faster for one
+      belief, slower under vmap); ``"auto"`` picks pallas on GPU and dense elsewhere. ``"pallas"`` runs one fused Pallas/Triton kernel in which each block of
       ``block`` rays keeps its state in registers and stops as soon as the block is done (GPU; on other
       backends it runs in the Pallas interpreter, for testing only).
     lanes: rays in flight for the wavefront strategy.
@@ -162,10 +162,7 @@ def ray_gains(table, origins, directions, depth_factor, grid: GridSpec, params: 
 def _resolve_strategy(params: IGParams) -> str:
   if params.strategy != "auto":
     return params.strategy
-  backend = jax.default_backend()
-  if backend == "cpu":
-    return "wavefront"
-  return "pallas" if backend == "gpu" else "dense"
+  return "pallas" if jax.default_backend() == "gpu" else "dense"
 
 
 def view_information_gain(occ_prob, origins, directions, depth_factor, grid: GridSpec,
