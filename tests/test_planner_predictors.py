@@ -1,0 +1,108 @@
+"""Geometric belief predictors: hand-built beliefs with known outcomes; flood fill vs scipy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.ndimage
+
+from msmem_jax.belief import Belief, expected_occupancy, estimated_class
+from msmem_jax.geometry import GridSpec
+from msmem_jax.planner import GeometricPredictor, flood_fill, predict_grasps, predict_pushes
+
+GRID = GridSpec((0.0, 0.0, 0.0), 0.01, (30, 24, 10))
+K = 4
+OBJ = (slice(10, 14), slice(6, 10), slice(0, 6))  # cells x 10..13, y 6..9, z 0..5 (class 2)
+BACK = (slice(2, 28), slice(20, 22), slice(0, 8))  # a wall of class 3 at the back
+
+
+def _belief():
+  occ = np.zeros(GRID.shape + (2,), np.float32)
+  occ[...] = [1.0, 20.0]  # known free
+  occ[:, 10:20] = [1.0, 1.0]  # unknown band between the object and the back wall
+  occ[OBJ] = [20.0, 1.0]
+  occ[BACK] = [20.0, 1.0]
+  sem = np.ones(GRID.shape2d + (K,), np.float32)
+  sem[..., 0] = 20.0
+  sem[OBJ[:2]] = [1, 1, 20, 1]
+  sem[BACK[:2]] = [1, 1, 1, 20]
+  return Belief(jnp.asarray(occ), jnp.asarray(sem))
+
+
+def test_flood_fill_matches_scipy_label():
+  rng = np.random.default_rng(0)
+  mask = rng.uniform(size=(40, 30)) < 0.55
+  labels, _ = scipy.ndimage.label(mask)  # 4-connectivity by default
+  for seed_cell in map(tuple, np.argwhere(mask)[::97]):
+    seed = np.zeros_like(mask)
+    seed[seed_cell] = True
+    comp = np.asarray(flood_fill(jnp.asarray(seed), jnp.asarray(mask), 40 * 30))
+    np.testing.assert_array_equal(comp, labels == labels[seed_cell])
+
+
+def test_grasp_removes_the_object_and_resets_its_shadow():
+  b = _belief()
+  swept = np.zeros(GRID.shape, bool)
+  swept[11:13, 0:8, 2:4] = True  # fingers/forearm corridor from the front
+  post = GeometricPredictor().grasp(b, (0.12, 0.08), jnp.asarray(swept), GRID)
+  p = np.asarray(expected_occupancy(post))
+  assert np.all(p[OBJ] < 0.1)  # the object is gone
+  assert np.all(p[swept] < 0.1)
+  assert np.all(p[BACK] > 0.9)  # the back wall is untouched
+  # what the object occluded (behind it along +y, before the wall) is back at the prior
+  np.testing.assert_allclose(np.asarray(post.occupancy)[10:14, 10:20, 0:6], 1.0)
+  # cells of the object return to the prior Dirichlet; the others keep their class
+  np.testing.assert_allclose(np.asarray(post.semantic)[OBJ[:2]], 1.0)
+  cls = np.asarray(estimated_class(post))
+  assert np.all(cls[BACK[:2]] == 3) and cls[0, 0] == 0
+  # nothing else changed
+  changed = np.any(np.asarray(post.occupancy) != np.asarray(b.occupancy), -1)
+  allowed = np.zeros(GRID.shape, bool)
+  allowed[OBJ] = True
+  allowed[swept] = True
+  allowed[10:14, 10:20, 0:6] = True
+  assert not np.any(changed & ~allowed)
+
+
+def test_push_moves_the_object_by_end_minus_contact():
+  b = _belief()
+  swept = np.zeros(GRID.shape, bool)
+  swept[11:13, 0:12, 2:4] = True
+  start, end = (0.12, 0.02), (0.12, 0.10)  # into the shelf; first contact at the object's front, y = 0.06
+  post = GeometricPredictor().push(b, start, end, jnp.asarray(swept), GRID)
+  p = np.asarray(expected_occupancy(post))
+  # contact cell centre y = 0.065 (row 6) -> shift round((0.10 - 0.0650)/0.01) = 4 rows (sampling may hit 6.0x)
+  new = (slice(10, 14), slice(10, 14), slice(0, 6))
+  assert np.all(p[new] > 0.9)
+  np.testing.assert_allclose(np.asarray(post.occupancy)[new], 20.0 * (np.asarray(b.occupancy)[OBJ] == 20.0)
+                             + 1.0 * (np.asarray(b.occupancy)[OBJ] == 1.0))
+  assert np.all(p[10:14, 6:10, 0:6] < 0.1)  # the old place is free
+  cls = np.asarray(estimated_class(post))
+  assert np.all(cls[10:14, 10:14] == 2)
+  assert np.all(np.asarray(post.semantic)[10:14, 6:10] == 1.0)
+  assert np.all(p[BACK] > 0.9)
+
+
+def test_push_touching_nothing_only_frees_the_swept_voxels():
+  b = _belief()
+  swept = np.zeros(GRID.shape, bool)
+  swept[25:27, 0:8, 2:4] = True
+  post = GeometricPredictor().push(b, (0.255, 0.01), (0.255, 0.07), jnp.asarray(swept), GRID)
+  changed = np.any(np.asarray(post.occupancy) != np.asarray(b.occupancy), -1)
+  assert not np.any(changed & ~swept)
+  np.testing.assert_array_equal(np.asarray(post.semantic), np.asarray(b.semantic))
+
+
+def test_batched_predictions_equal_single_ones():
+  b = _belief()
+  sw = np.zeros((2,) + GRID.shape, bool)
+  sw[0, 11:13, 0:12, 2:4] = True
+  sw[1, 25:27, 0:8, 2:4] = True
+  pred = GeometricPredictor()
+  starts = jnp.array([[0.12, 0.02], [0.255, 0.01]])
+  ends = jnp.array([[0.12, 0.10], [0.255, 0.07]])
+  batch = jax.jit(predict_pushes, static_argnames=("predictor", "grid"))(pred, b, starts, ends, jnp.asarray(sw), GRID)
+  for k in range(2):
+    single = pred.push(b, starts[k], ends[k], jnp.asarray(sw[k]), GRID)
+    np.testing.assert_array_equal(np.asarray(batch.occupancy[k]), np.asarray(single.occupancy))
+  g = predict_grasps(pred, b, jnp.array([[0.12, 0.08], [0.255, 0.05]]), jnp.asarray(sw), GRID)
+  assert g.occupancy.shape == (2,) + GRID.shape + (2,)
