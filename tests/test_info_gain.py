@@ -94,8 +94,8 @@ def test_adding_unknown_voxels_never_lowers_gain():
 
   This holds for maps of known and unknown voxels: behind a voxel at transmission T the rest of the ray
   carries at most 2·ln 2·T, so an unknown voxel adds T·ln 2 and, by halving what follows, removes at
-  most as much. With
-  arbitrary mid probabilities (e.g. long runs of p = 0.06) it is false, so the map is built that way.
+  most as much. With arbitrary mid probabilities (e.g. long runs of p = 0.06) it is false, so the map
+  is built that way.
   """
   rng = np.random.default_rng(5)
   u = rng.uniform(size=GRID.shape)
