@@ -108,8 +108,10 @@ class ObservationParams:
       occupies no voxel (it still labels its top-down cell as background).
     w_free: β added to a voxel that a ray passes entirely before its return (once per observation;
       a voxel that is both hit and passed in the same observation counts as hit).
-    w_semantic: Dirichlet evidence added to the observed class of a top-down cell; the highest return
-      in the cell's column decides the class (MEM's height-map convention).
+    w_semantic: Dirichlet evidence added to the observed class of a top-down cell. Object returns
+      take precedence over background returns (class 0: floor, walls, ceiling board) in a cell's
+      column, and the highest return of that kind decides the class (MEM's height map, which
+      excludes the ceiling).
     free_margin: metres before the return within which voxels are not marked free (sensor noise).
     no_return_range: optical depth (m) to which a ray with no return (NaN/0/inf depth) is taken as free
       space; ``None`` ignores such rays entirely.
@@ -202,7 +204,9 @@ def integrate_rays(belief: Belief, origins, directions, ray_lengths, labels, gri
   in_xy = (ijk[:, 0] >= 0) & (ijk[:, 0] < nx) & (ijk[:, 1] >= 0) & (ijk[:, 1] < ny)
   label_ok = hit & in_xy & (labels >= 0) & (labels < n_cls)
   cell = jnp.where(label_ok, ijk[:, 0] * ny + ijk[:, 1], nx * ny)
-  key = jnp.clip(ijk[:, 2], 0, nz - 1) * n_cls + labels  # the highest return in a column wins
+  # an object return beats any background return (floor, walls, the ceiling board above the objects);
+  # among returns of the same kind the highest in the column wins
+  key = (labels > 0) * (nz * n_cls) + jnp.clip(ijk[:, 2], 0, nz - 1) * n_cls + labels
   best = jnp.full((nx * ny,), -1, jnp.int32).at[cell].max(jnp.where(label_ok, key, -1), mode="drop")
   seen = (best >= 0).reshape(grid.shape2d)
   cls = jnp.where(best >= 0, best % n_cls, 0).reshape(grid.shape2d)

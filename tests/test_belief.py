@@ -75,13 +75,13 @@ def _reference_update(belief, depth, labels, intr, pose, grid, params, stride):
     if np.all(v >= 0) and np.all(v < grid.shape):
       hit[tuple(v)] = True
     if np.all(v[:2] >= 0) and np.all(v[:2] < grid.shape[:2]) and 0 <= labels[r] < n_cls:
-      key = (min(max(v[2], 0), grid.shape[2] - 1), labels[r])
+      key = (int(labels[r] > 0), min(max(v[2], 0), grid.shape[2] - 1), labels[r])
       cell = (v[0], v[1])
-      top[cell] = max(top.get(cell, (-1, -1)), key)
+      top[cell] = max(top.get(cell, (-1, -1, -1)), key)
   free &= ~hit
   occ[..., 0] += params.w_occupied * hit
   occ[..., 1] += params.w_free * free
-  for cell, (_, lab) in top.items():
+  for cell, (_, _, lab) in top.items():
     sem[cell + (lab,)] += params.w_semantic
   return occ, sem
 

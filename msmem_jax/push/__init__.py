@@ -1,0 +1,20 @@
+"""Push side of MS-MEM: push candidates and their swept volumes.
+
+* `PushCandidates` — padded fixed-capacity push sets (start/end/height/valid + provenance).
+* `ups_pushes` — uncertainty-informed push sampling with visibility corridors (arXiv 2506.02286, MS-MEM
+  §III-D); `ups_analysis` exposes its intermediate maps and choices.
+* `random_frontier_pushes` — MEM's random frontier sampler.
+* `push_swept_volumes` — gripper + forearm swept volumes along `sim.skills.execute_push`'s path.
+
+Importing this package loads MuJoCo (the shelf and gripper specs live in `msmem_jax.sim`).
+"""
+
+from msmem_jax.push.candidates import PushCandidates, concatenate
+from msmem_jax.push.corridors import CorridorWeights, Corridors, RayFeatures, cast_ray_features, group_corridors
+from msmem_jax.push.frontier import FrontierConfig, frontier_cells, random_frontier_pushes, random_frontier_pushes_jit
+from msmem_jax.push.maps import (instance_labels, multi_source_costs, points_of_interest, shelf_roi,
+                                 uncertainty_field)
+from msmem_jax.push.swept import (push_path_samples, push_swept_volume, push_swept_volume_reference,
+                                  push_swept_volumes, push_swept_volumes_for, push_swept_volumes_for_jit,
+                                  push_swept_volumes_jit, push_waypoints)
+from msmem_jax.push.ups import UPSConfig, UPSInfo, direction_from_angle, ups_analysis, ups_pushes, ups_pushes_jit
