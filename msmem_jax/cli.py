@@ -149,6 +149,15 @@ def main(argv=None) -> int:
   r.add_argument("--out", default="runs/demo", help="output folder for summary.json and figures ('' = none)")
   r.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   r.add_argument("--quiet", action="store_true")
+  g = sub.add_parser("generate", help="data-generation jobs (sharded, atomic, resumable)")
+  g.add_argument("dataset", choices=("grasps",), help="grasps: the FE-vMF training data (MS-MEM App. C)")
+  g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps --help)")
+  if argv is None:
+    argv = sys.argv[1:]
+  if len(argv) >= 2 and argv[0] == "generate" and argv[1] == "grasps":
+    from msmem_jax.data.generate_cli import main as generate_grasps
+
+    return generate_grasps(list(argv[2:]))
   args = parser.parse_args(argv)
   if args.command == "run":
     _configure_jax(args.cache)

@@ -1,0 +1,170 @@
+"""Generate the FE-vMF training data (MS-MEM App. C): sharded, atomic, checksummed and resumable.
+
+  msmem generate grasps --out data/grasps                 # 4000 scenes (App. C)
+  msmem generate grasps --out data/grasps --resume        # continue after a crash
+  msmem generate grasps --out /tmp/tiny --preset tiny     # 4 scenes, seconds
+  msmem generate grasps --bench --scenes 6                # scenes/hour on this device
+
+The dataset layout and its guarantees are those of `msmem_jax.data.shards`; what an example holds is
+documented in `msmem_jax.data.grasp_data`. Shard ``i`` is a pure function of ``(--seed, i)`` and the
+config, so a resumed job writes the same bytes a clean run would. The object-frame antipodal grasps
+(1e5 per class by default) are computed once and cached under ``<out>/antipodal``.
+
+``--bench`` times the job on a throwaway folder: the antipodal tables and the first (compiling) shard
+are reported separately, then the steady-state scenes/hour with a per-stage breakdown; it prints one
+JSON line per measurement (and appends them to ``--bench-out`` when given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from typing import Callable, Sequence
+
+
+def _parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="msmem generate grasps", description=__doc__.split("\n")[0])
+  p.add_argument("--out", help="dataset folder (required unless --bench)")
+  p.add_argument("--scenes", type=int, default=None, help="number of scenes (default: the preset's)")
+  p.add_argument("--seed", type=int, default=0, help="job seed (default 0)")
+  p.add_argument("--shard-size", type=int, default=None, help="scenes per shard (default: the preset's)")
+  p.add_argument("--preset", choices=("default", "tiny"), default="default", help="config preset")
+  p.add_argument("--resume", action="store_true", help="continue the job in --out (keeps valid shards)")
+  p.add_argument("--source", choices=("views", "fpp"), default=None, help="point source (default: views)")
+  p.add_argument("--no-progress", action="store_true", help="no progress bar")
+  p.add_argument("--jax-cache", default=None, help="persistent JAX compilation cache folder")
+  p.add_argument("--bench", action="store_true", help="measure scenes/hour instead of writing --out")
+  p.add_argument("--bench-out", default=None, help="append the benchmark's JSON lines to this file")
+  return p
+
+
+def config_from_args(args):
+  """The `GraspDataConfig` of parsed arguments."""
+  from msmem_jax.data.grasp_data import GraspDataConfig  # pylint: disable=import-outside-toplevel
+
+  over = {}
+  if args.scenes is not None:
+    over["num_scenes"] = args.scenes
+  if args.shard_size is not None:
+    over["shard_size"] = args.shard_size
+  if args.source is not None:
+    over["source"] = args.source
+  return GraspDataConfig.preset(args.preset, **over)
+
+
+def _device() -> str:
+  import jax  # pylint: disable=import-outside-toplevel
+
+  d = jax.devices()[0]
+  return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
+
+
+def _emit(rows: list[dict], path: str | None) -> None:
+  for r in rows:
+    line = json.dumps(r, sort_keys=True)
+    print(line)
+    if path:
+      with open(path, "a") as f:
+        f.write(line + "\n")
+
+
+def bench(args, collision_fn: Callable | None = None) -> list[dict]:
+  """Time the job: antipodal tables, the first (compiling) shard, then steady-state scenes/hour."""
+  import jax  # pylint: disable=import-outside-toplevel
+
+  from msmem_jax.data import grasp_data as gd  # pylint: disable=import-outside-toplevel
+
+  over = dict(num_scenes=args.scenes or 6)
+  over["shard_size"] = args.shard_size or 1
+  if args.source:
+    over["source"] = args.source
+  cfg = gd.GraspDataConfig.preset(args.preset, **over)
+  root = args.out or tempfile.mkdtemp(prefix="msmem-grasp-bench-")
+  cache = os.path.join(root, "antipodal")
+  t0 = time.perf_counter()
+  res = gd.build_resources(args.seed, cfg, collision_fn=collision_fn, cache_dir=cache)
+  t_table = time.perf_counter() - t0
+  per_class = {int(k): len(v) for k, v in res.table.items()}
+  timings: dict = {}
+  t0 = time.perf_counter()
+  first = gd.make_shard(0, args.seed, cfg, res, {})
+  t_first = time.perf_counter() - t0
+  n_first = len(first["scene_index"])
+  t0 = time.perf_counter()
+  done, shapes, stats = 0, {}, dict(points=[], positives=[], gt=[], free=[], checked=[], candidates=[])
+  for i in range(1, cfg.num_shards):
+    sh = gd.make_shard(i, args.seed, cfg, res, timings)
+    done += len(sh["scene_index"])
+    shapes = {k: [list(v.shape[1:]), v.dtype.str] for k, v in sh.items()}
+    stats["points"] += sh["point_mask"].sum(1).tolist()
+    stats["positives"] += sh["q"].sum(1).tolist()
+    stats["gt"] += sh["gt_mask"].sum(1).tolist()
+    stats["free"] += sh["num_free"].tolist()
+    stats["checked"] += sh["num_checked"].tolist()
+    stats["candidates"] += sh["num_candidates"].tolist()
+  t_steady = time.perf_counter() - t0
+  if args.out is None:
+    shutil.rmtree(root, ignore_errors=True)
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  common = dict(device=_device(), preset=args.preset, source=cfg.source, jax=jax.__version__,
+                date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                cpu_count=os.cpu_count())
+  rows = [dict(name="grasp_data_antipodal_tables", seconds=t_table, grasps_per_class=per_class,
+               num_grasps_config=cfg.antipodal.num_grasps, **common),
+          dict(name="grasp_data_first_shard", seconds=t_first, scenes=n_first,
+               note="includes jit compilation of the renderer and the collision check", **common)]
+  if done:
+    mean = {k: float(np.mean(v)) for k, v in stats.items() if v}
+    rows.append(dict(name="grasp_data_scenes_per_hour", scenes=done, seconds=t_steady,
+                     scenes_per_hour=3600.0 * done / max(t_steady, 1e-9),
+                     stage_seconds_per_scene={k: v / done for k, v in timings.items()}, per_scene_mean=mean,
+                     example_shapes=shapes, **common))
+  _emit(rows, args.bench_out)
+  return rows
+
+
+def main(argv: Sequence[str] | None = None, collision_fn: Callable | None = None) -> int:
+  """Entry point (``msmem generate grasps``); returns the exit status.
+
+  Args:
+    argv: command-line arguments (default ``sys.argv[1:]``).
+    collision_fn: replace the exact collision check (library use and tests; not on the command line).
+  """
+  args = _parser().parse_args(argv)
+  if args.jax_cache:
+    import jax  # pylint: disable=import-outside-toplevel
+
+    jax.config.update("jax_compilation_cache_dir", args.jax_cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  for name in ("scenes", "shard_size"):
+    v = getattr(args, name)
+    if v is not None and v < 1:
+      _parser().error(f"--{name.replace('_', '-')} must be a positive integer, got {v}")
+  if args.bench:
+    bench(args, collision_fn)
+    return 0
+  if not args.out:
+    _parser().error("--out is required (or use --bench)")
+  from msmem_jax.data.grasp_data import generate_grasp_data  # pylint: disable=import-outside-toplevel
+
+  cfg = config_from_args(args)
+  try:
+    man = generate_grasp_data(args.out, cfg, seed=args.seed, resume=args.resume, progress=not args.no_progress,
+                              collision_fn=collision_fn)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(json.dumps(dict(out=args.out, complete=man["complete"], shards=len(man["shards"]),
+                        num_shards=man["num_shards"], scenes=man["num_examples"], resumed=man.get("resumed", 0))))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

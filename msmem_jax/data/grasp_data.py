@@ -1,0 +1,488 @@
+r"""FE-vMF training data (MS-MEM App. B–C): shelf point clouds with per-point contact-grasp labels.
+
+One example = one random shelf scene (`msmem_jax.sim.scene.sample_scene`, 30–45 % fill; resting poses,
+optionally settled with C MuJoCo):
+
+1. **point cloud** — depth from 3–10 random views of the 300-view pool (`msmem_jax.sim.render`,
+   ray-cast), back-projected, merged, cropped to the grid of ``config.grid`` (the shelf interior and the
+   inner faces of its boards), voxel-downsampled on that grid (one measured point per voxel, chosen at
+   random) and subsampled/padded to ``num_points`` with a mask. ``source="fpp"`` instead fuses the same
+   views into a geometric belief (`msmem_jax.belief.integrate_observation`) and takes its frontier point
+   projection (`msmem_jax.grasp.fpp`, Eq. 12; voxel centres).
+2. **ground-truth grasps** — the object-frame antipodal grasps of every object
+   (`msmem_jax.grasp.antipodal`, 1e5 per class, cached) are moved to the object poses; candidates are
+   drawn per object, screened by a fast conservative box test (`prefilter_collisions`: gripper boxes
+   swept along the pre-grasp approach and the forearm, against every object and shelf board), and the
+   survivors are checked exactly with `msmem_jax.grasp.collision.scene_grasp_collisions` (gripper, the
+   whole approach path from outside the shelf, the shelf boards) in fixed-size batches until enough
+   collision-free grasps are found. 100–400 of them are kept (the count drawn uniformly per scene).
+3. **labels** — every GT grasp gives two contacts, ``c`` with baseline ``b`` and ``c' = c + w·b`` with
+   ``−b`` (so ``b†`` always points towards the other finger), both with the grasp's approach and width.
+   A point is positive (``q† = 1``) when its nearest GT contact lies within ``label_radius``; its
+   ``a†``, ``b†``, ``w†`` are those of that contact. The paper uses 2 mm (App. B), which is below the
+   point spacing here (one point per 5 mm voxel, ≈ 4.6 mm between camera rays at stride 4 and 0.5 m):
+   with 2 mm almost no point would be positive, so the default radius is 5 mm (≥ the half-diagonal of
+   a 5 mm voxel, 4.3 mm, so every visible contact has a point within reach; Contact-GraspNet's value).
+
+Shapes of one example (``N = num_points``, ``M = num_gt[1]``, ``S = scene.capacity``, ``V = num_views[1]``):
+
+==================  ==========  ========  ====================================================
+key                 shape       dtype     meaning
+==================  ==========  ========  ====================================================
+points              (N, 3)      float32   world points (metres); zeros where ``point_mask`` is off
+point_mask          (N,)        bool      real (True) or padding
+point_class         (N,)        int16     class id of the surface (0 shelf, 1..K objects, −1 padding)
+q                   (N,)        bool      q†: a GT contact lies within ``label_radius``
+approach            (N, 3)      float32   a† of the nearest GT contact (zeros where q† is 0)
+baseline            (N, 3)      float32   b† (towards the other finger; zeros where q† is 0)
+width               (N,)        float32   w† (0 where q† is 0)
+contact_index       (N,)        int32     nearest GT contact (``2·gt + finger``; −1 padding/no GT)
+contact_distance    (N,)        float32   distance to it (inf where none)
+gt_contact1         (M, 3)      float32   GT grasps: first contact c
+gt_contact2         (M, 3)      float32   second contact c + w·b
+gt_baseline         (M, 3)      float32   b (unit, c → c')
+gt_approach         (M, 3)      float32   a (unit, ⟂ b)
+gt_width            (M,)        float32   w
+gt_slot             (M,)        int16     scene slot of the grasped object (−1 padding)
+gt_mask             (M,)        bool      real GT grasp
+scene_class_id      (S,)        int32     the scene (`Scene` fields)
+scene_pos           (S, 3)      float32
+scene_quat          (S, 4)      float32   (w, x, y, z)
+scene_valid         (S,)        bool
+view_ids            (V,)        int32     pool views used (−1 padding)
+num_views           ()          int32
+scene_index         ()          int64     global scene index (shard = f(seed, index))
+num_candidates      ()          int32     candidates drawn / prefilter survivors / exactly checked /
+num_prefiltered     ()          int32       free among the checked
+num_checked         ()          int32
+num_free            ()          int32
+==================  ==========  ========  ====================================================
+
+A shard stacks ``shard_size`` examples along a leading axis. Everything in example ``j`` derives from
+``(seed, j)`` — the scene key is ``fold_in(key(seed), j)``, host randomness ``SeedSequence([seed, j])``
+— and the antipodal tables from ``antipodal_seed`` (default: the job seed), so shards regenerate
+bit for bit (`msmem_jax.data.shards`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import time
+from typing import Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+from msmem_jax.data import shards as shard_io
+from msmem_jax.data.pointcloud import contact_labels, merged_point_cloud, voxel_downsample
+from msmem_jax.data.scene_grasps import (SHELF_INWARD, CollisionFn, SceneGrasps, draw_candidates, prefilter_collisions,
+                                         scene_ground_truth)
+from msmem_jax.geometry.camera import MEM_FAR, ViewPool
+from msmem_jax.geometry.grid import GridSpec
+from msmem_jax.grasp import antipodal as ap
+from msmem_jax.sim.library import default_library
+from msmem_jax.sim.render import CastConfig, render_views
+from msmem_jax.sim.scene import SceneConfig, sample_scene
+from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
+
+__all__ = ["DATASET_NAME", "SHELF_INWARD", "GraspDataConfig", "GraspResources", "SceneGrasps", "build_resources",
+           "contact_labels", "draw_candidates", "generate_grasp_data", "make_shard", "merged_point_cloud",
+           "prefilter_collisions", "scene_ground_truth", "scene_key", "scene_rng", "voxel_downsample"]
+
+DATASET_NAME = "msmem_grasp_data"
+
+
+# ---------------------------------------------------------------------------------------- config
+@dataclasses.dataclass(frozen=True)
+class GraspDataConfig:
+  """The FE-vMF data job (frozen; recorded in the dataset manifest).
+
+  Attributes:
+    num_scenes: scenes (examples) in the dataset (App. C: 4000).
+    shard_size: scenes per shard file.
+    scene: `SceneConfig` of the sampled scenes (default 30–45 % fill).
+    settle_duration: seconds of C-MuJoCo settling after sampling (0: use the sampled resting poses).
+    grid: `GridSpec` preset whose box crops the cloud and whose voxels downsample it (and hold the FPP
+      belief).
+    view_stride: pixel stride of the rendered views (4: 160 × 120 rays of MEM's 640 × 480 camera).
+    num_views: ``(low, high)`` views per scene, drawn uniformly (App. C: 3–10).
+    num_points: points per example ``N`` (Eq. 12: 1e4).
+    source: ``"views"`` (merged camera points) or ``"fpp"`` (frontier point projection of the fused
+      geometric belief).
+    label_radius: q† radius (metres); see the module docstring for why not the paper's 2 mm.
+    num_gt: ``(low, high)`` GT grasps kept per scene; the target count is drawn uniformly in the range,
+      fewer are kept when fewer are free.
+    antipodal: `AntipodalConfig` of the per-object grasps (App. C: 1e5 per object).
+    antipodal_seed: seed of the antipodal tables (None: the job seed).
+    candidates_per_object: grasps drawn per object per round (before the prefilter).
+    check_batch: survivors checked exactly per call (fixed, so the checker compiles once).
+    max_checks: exact-check batches per scene at most.
+    candidate_rounds: candidate draws per scene at most (when the survivors run out).
+    min_inward_approach: skip candidates whose approach has ``a · inward < this`` (inward = into the
+      shelf through its open front); None keeps all. Hands that approach away from the open front do
+      not fit the 0.255 m compartment (the hand alone is 0.24 m long), so 0 loses nothing in practice.
+    collision_margin: safety margin (metres) by which the exact check inflates the obstacles
+      (`CollisionConfig.margin`; the prefilter only flags certain collisions, so it needs none).
+    render_batch: views rendered per jitted call (fixed, padded).
+    fpp_threshold: E[occupancy] threshold of the FPP surface (``source="fpp"``).
+    far: far clip of the cameras (metres).
+  """
+
+  num_scenes: int = 4000
+  shard_size: int = 50
+  scene: SceneConfig = SceneConfig()
+  settle_duration: float = 0.0
+  grid: str = "paper"
+  view_stride: int = 4
+  num_views: tuple[int, int] = (3, 10)
+  num_points: int = 10_000
+  source: str = "views"
+  label_radius: float = 0.005
+  num_gt: tuple[int, int] = (100, 400)
+  antipodal: ap.AntipodalConfig = ap.AntipodalConfig()
+  antipodal_seed: int | None = None
+  candidates_per_object: int = 256
+  check_batch: int = 256
+  max_checks: int = 6
+  candidate_rounds: int = 3
+  min_inward_approach: float | None = 0.0
+  collision_margin: float = 0.0
+  render_batch: int = 16
+  fpp_threshold: float = 0.5
+  far: float = MEM_FAR
+
+  def __post_init__(self):
+    for name in ("num_scenes", "shard_size", "view_stride", "num_points", "candidates_per_object", "check_batch",
+                 "max_checks", "candidate_rounds", "render_batch"):
+      v = getattr(self, name)
+      if isinstance(v, bool) or not float(v).is_integer() or int(v) < 1:
+        raise ValueError(f"{name} must be a positive integer, got {v!r}")
+      object.__setattr__(self, name, int(v))
+    for name in ("num_views", "num_gt"):
+      v = tuple(getattr(self, name))
+      if len(v) != 2 or any(isinstance(x, bool) or not float(x).is_integer() for x in v) or not 1 <= v[0] <= v[1]:
+        raise ValueError(f"{name} must be (low, high) integers with 1 <= low <= high, got {getattr(self, name)!r}")
+      object.__setattr__(self, name, (int(v[0]), int(v[1])))
+    if self.num_views[1] > 300:
+      raise ValueError(f"num_views must not exceed the pool's 300 views, got {self.num_views!r}")
+    if not isinstance(self.scene, SceneConfig):
+      raise ValueError(f"scene must be a SceneConfig, got {type(self.scene).__name__}")
+    if not isinstance(self.antipodal, ap.AntipodalConfig):
+      raise ValueError(f"antipodal must be an AntipodalConfig, got {type(self.antipodal).__name__}")
+    if self.source not in ("views", "fpp"):
+      raise ValueError(f"source must be 'views' or 'fpp', got {self.source!r}")
+    GridSpec.preset(self.grid)  # raises ValueError naming the preset
+    for name in ("label_radius", "far"):
+      v = float(getattr(self, name))
+      if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive number of metres, got {getattr(self, name)!r}")
+    for name in ("settle_duration", "collision_margin"):
+      v = float(getattr(self, name))
+      if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
+    if self.min_inward_approach is not None and not -1.0 <= float(self.min_inward_approach) <= 1.0:
+      raise ValueError(f"min_inward_approach must lie in [-1, 1] or be None, got {self.min_inward_approach!r}")
+    if not 0.0 < float(self.fpp_threshold) < 1.0:
+      raise ValueError(f"fpp_threshold must lie in (0, 1), got {self.fpp_threshold!r}")
+
+  @classmethod
+  def tiny(cls, **overrides) -> "GraspDataConfig":
+    """A seconds-scale preset for tests: 4 scenes in 2 shards, 1 cm grid, 2048 points, 2000 grasps/class.
+
+    The label radius is 1 cm, the analogue of the default's 5 mm on this grid's 1 cm voxels.
+    """
+    base = dict(num_scenes=4, shard_size=2, grid="small", view_stride=8, num_views=(3, 4), num_points=2048,
+                label_radius=0.01, num_gt=(20, 60), candidates_per_object=64, check_batch=128, max_checks=2,
+                candidate_rounds=2, render_batch=8,
+                antipodal=ap.AntipodalConfig(num_grasps=2000, rays_per_round=2000, backend="polytope"))
+    base.update(overrides)
+    return cls(**base)
+
+  @classmethod
+  def preset(cls, name: str, **overrides) -> "GraspDataConfig":
+    """``"default"`` (App. C sizes) or ``"tiny"``, with field overrides.
+
+    Raises:
+      ValueError: unknown ``name``.
+    """
+    if name == "default":
+      return cls(**overrides)
+    if name == "tiny":
+      return cls.tiny(**overrides)
+    raise ValueError(f"preset must be 'default' or 'tiny', got {name!r}")
+
+  @property
+  def num_shards(self) -> int:
+    return -(-self.num_scenes // self.shard_size)
+
+  @property
+  def grid_spec(self) -> GridSpec:
+    return GridSpec.preset(self.grid)
+
+  def shard_scenes(self, index: int) -> range:
+    """Global scene indices of shard ``index``."""
+    return range(index * self.shard_size, min((index + 1) * self.shard_size, self.num_scenes))
+
+
+# ------------------------------------------------------------------------------------ randomness
+def scene_key(seed: int, index: int):
+  """The `jax.random` key of scene ``index`` of a job: ``fold_in(key(seed), index)``."""
+  return jax.random.fold_in(jax.random.key(int(seed)), int(index))
+
+
+def scene_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
+  """Host randomness of scene ``index`` (views, candidates, subsampling)."""
+  return np.random.default_rng(np.random.SeedSequence([int(seed), int(index), int(stream)]))
+
+
+# ------------------------------------------------------------------------------------- rendering
+@functools.lru_cache(maxsize=8)
+def _renderer(library: ObjectLibrary, shelf: ShelfSpec, far: float):
+  """jit(vmap) over (scene, one-view pool) pairs: ``(scenes (B, ...), pools (B, 1, ...)) -> (depth, cls)``."""
+  cast = CastConfig()
+
+  def one(scene, pool):
+    d, c = render_views(scene, pool, library, shelf, far, True, cast)
+    return d[0], c[0]
+
+  return jax.jit(jax.vmap(one))
+
+
+def _render_pairs(scenes: Sequence[Scene], pairs: np.ndarray, pool: ViewPool, config: GraspDataConfig,
+                  library: ObjectLibrary, shelf: ShelfSpec):
+  """Depth/class images ``(P, rows·cols)`` of (scene, view) ``pairs`` ``(P, 2)``, ``render_batch`` per call."""
+  fn = _renderer(library, shelf, float(config.far))
+  stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *scenes)
+  b = config.render_batch
+  depth, cls = [], []
+  for s in range(0, len(pairs), b):
+    chunk = pairs[s:s + b]
+    k = len(chunk)
+    chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - k, 0)])
+    sc = jax.tree.map(lambda x: jnp.asarray(x[chunk[:, 0]]), stacked)
+    v = chunk[:, 1]
+    arr = _pool_arrays(config.view_stride)
+    sub = pool.replace(**{name: jnp.asarray(a[v][:, None]) for name, a in arr.items()})
+    d, c = fn(sc, sub)
+    depth.append(np.asarray(d).reshape(b, -1)[:k])
+    cls.append(np.asarray(c).reshape(b, -1)[:k])
+  return np.concatenate(depth), np.concatenate(cls)
+
+
+@functools.lru_cache(maxsize=4)
+def _pool(stride: int) -> ViewPool:
+  return ViewPool.default(stride=stride)
+
+
+@functools.lru_cache(maxsize=4)
+def _pool_arrays(stride: int) -> dict[str, np.ndarray]:
+  """The pool's arrays on the host (indexing them never compiles a gather)."""
+  pool = _pool(stride)
+  return dict(poses=np.asarray(pool.poses), origins=np.asarray(pool.origins), directions=np.asarray(pool.directions),
+              depth_factor=np.asarray(pool.depth_factor))
+
+
+@functools.lru_cache(maxsize=4)
+def _fpp_fns(grid: GridSpec, stride: int, num_points: int, threshold: float, far: float):
+  from msmem_jax.belief import integrate_observation  # pylint: disable=import-outside-toplevel
+  from msmem_jax.grasp.fpp import frontier_point_projection  # pylint: disable=import-outside-toplevel
+
+  intr = _pool(stride).intrinsics
+  observe = jax.jit(lambda bel, d, c, pose: integrate_observation(bel, d, c, intr, pose, grid, stride=stride))
+  fpp = jax.jit(lambda bel, sub, key: frontier_point_projection(bel, sub, grid, key, num_points, threshold, far=far))
+  return observe, fpp
+
+
+def _fpp_cloud(depth, cls, views, raw, raw_cls, config: GraspDataConfig, library: ObjectLibrary, key):
+  from msmem_jax.belief import uniform_prior  # pylint: disable=import-outside-toplevel
+
+  grid = config.grid_spec
+  pool = _pool(config.view_stride)
+  observe, fpp = _fpp_fns(grid, config.view_stride, config.num_points, float(config.fpp_threshold), float(config.far))
+  rows, cols = pool.image_shape
+  bel = uniform_prior(grid, library.n_classes)
+  poses = _pool_arrays(config.view_stride)["poses"]
+  for d, c, v in zip(depth, cls, views):
+    bel = observe(bel, jnp.asarray(d.reshape(rows, cols)), jnp.asarray(c.reshape(rows, cols)), jnp.asarray(poses[v]))
+  vv = np.r_[views, np.repeat(views[:1], config.num_views[1] - len(views))]  # fixed count; repeats change nothing
+  sub = pool.replace(**{name: jnp.asarray(a[vv]) for name, a in _pool_arrays(config.view_stride).items()})
+  sp = fpp(bel, sub, key)
+  pts = np.array(sp.points, np.float32)
+  mask = np.array(sp.valid, bool)
+  pcls = np.full(len(pts), -1, np.int16)
+  if mask.any() and len(raw):
+    _, j = cKDTree(raw).query(pts[mask].astype(np.float64), k=1)
+    pcls[mask] = raw_cls[j]
+  pts[~mask] = 0.0
+  return pts, mask, pcls
+
+
+# ----------------------------------------------------------------------------------------- shards
+@dataclasses.dataclass(frozen=True, eq=False)
+class GraspResources:
+  """What every shard of a job shares (built once per process by `build_resources`).
+
+  Attributes:
+    library: the object library. shelf: the shelf.
+    table: class id → object-frame `antipodal.ObjectGrasps`.
+    collision_fn: the exact collision check (None: `scene_grasp_collisions`).
+  """
+
+  library: ObjectLibrary
+  shelf: ShelfSpec
+  table: Mapping[int, ap.ObjectGrasps]
+  collision_fn: CollisionFn | None
+
+
+def _sample(seed: int, index: int, config: GraspDataConfig, library: ObjectLibrary, shelf: ShelfSpec) -> Scene:
+  key = scene_key(seed, index)
+  for attempt in range(8):  # a failed placement draws again, deterministically
+    try:
+      scene = sample_scene(jax.random.fold_in(key, attempt) if attempt else key, config.scene, library, shelf)
+      break
+    except RuntimeError:
+      if attempt == 7:
+        raise
+  if config.settle_duration > 0:
+    from msmem_jax.sim import physics  # pylint: disable=import-outside-toplevel
+
+    state = physics.init_state(scene, library, shelf)
+    state, _ = physics.settle(state, config.settle_duration, nthread=1, warn=False)
+    state = physics.remove_fallen(state)
+    scene = state.scene(0)
+  return scene
+
+
+def make_shard(index: int, seed: int, config: GraspDataConfig, resources: "GraspResources | None" = None,
+               timings: dict | None = None, advance: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+  """The arrays of shard ``index`` of the job ``(seed, config)`` (a pure function of these).
+
+  Args:
+    index: shard index.
+    seed: job seed.
+    config: `GraspDataConfig`.
+    resources: library, shelf, antipodal table and collision function (built from the config when None).
+    timings: optional dict that accumulates seconds per stage (scene, render, cloud, grasps, labels).
+    advance: optional progress callback, called with 1 after every scene.
+
+  Returns:
+    ``{key: (S, ...)}`` stacked examples (see the module docstring).
+  """
+  res = resources or build_resources(seed, config)
+  timings = timings if timings is not None else {}
+  clock = time.perf_counter
+
+  def tick(name, t0):
+    timings[name] = timings.get(name, 0.0) + clock() - t0
+
+  lib, shelf = res.library, res.shelf
+  pool = _pool(config.view_stride)
+  grid = config.grid_spec
+  idx = list(config.shard_scenes(index))
+  t0 = clock()
+  scenes = [_sample(seed, j, config, lib, shelf) for j in idx]
+  rngs = [scene_rng(seed, j) for j in idx]
+  vmax = config.num_views[1]
+  views = []
+  for rng in rngs:
+    k = int(rng.integers(config.num_views[0], vmax + 1))
+    views.append(np.sort(rng.choice(pool.num_views, k, replace=False)))
+  pairs = np.array([(s, v) for s, vs in enumerate(views) for v in vs], np.int64)
+  tick("scene", t0)
+  t0 = clock()
+  depth, cls = _render_pairs(scenes, pairs, pool, config, lib, shelf)
+  tick("render", t0)
+  examples = []
+  for s, (j, scene, rng, vs) in enumerate(zip(idx, scenes, rngs, views)):
+    t0 = clock()
+    rows = np.flatnonzero(pairs[:, 0] == s)
+    arr = _pool_arrays(config.view_stride)
+    pts, mask, pcls, raw, raw_cls = merged_point_cloud(
+        depth[rows], cls[rows], arr["poses"][vs, :3, 3], arr["directions"][vs], arr["depth_factor"][vs], grid,
+        config.num_points, rng)
+    if config.source == "fpp":
+      pts, mask, pcls = _fpp_cloud(depth[rows], cls[rows], vs, raw, raw_cls, config, lib,
+                                   jax.random.fold_in(scene_key(seed, j), 1))
+    tick("cloud", t0)
+    t0 = clock()
+    gt, stats = scene_ground_truth(scene, res.table, rng, config, lib, shelf, res.collision_fn)
+    tick("grasps", t0)
+    t0 = clock()
+    m = config.num_gt[1]
+    n_gt = len(gt)
+    pad3 = lambda x: np.concatenate([np.asarray(x, np.float32), np.zeros((m - n_gt, 3), np.float32)])  # noqa: E731
+    gt_mask = np.arange(m) < n_gt
+    ex = dict(
+        points=pts, point_mask=mask, point_class=pcls,
+        gt_contact1=pad3(gt.contact1), gt_contact2=pad3(gt.contact2), gt_baseline=pad3(gt.baseline),
+        gt_approach=pad3(gt.approach),
+        gt_width=np.r_[np.asarray(gt.width, np.float32), np.zeros(m - n_gt, np.float32)],
+        gt_slot=np.r_[np.asarray(gt.slot, np.int16), np.full(m - n_gt, -1, np.int16)], gt_mask=gt_mask,
+        scene_class_id=np.asarray(scene.class_id, np.int32), scene_pos=np.asarray(scene.pos, np.float32),
+        scene_quat=np.asarray(scene.quat, np.float32), scene_valid=np.asarray(scene.valid, bool),
+        view_ids=np.r_[vs, np.full(vmax - len(vs), -1)].astype(np.int32), num_views=np.int32(len(vs)),
+        scene_index=np.int64(j), num_candidates=np.int32(stats["candidates"]),
+        num_prefiltered=np.int32(stats["prefiltered"]), num_checked=np.int32(stats["checked"]),
+        num_free=np.int32(stats["free"]))
+    ex.update(contact_labels(pts, mask, ex["gt_contact1"], ex["gt_contact2"], ex["gt_baseline"], ex["gt_approach"],
+                             ex["gt_width"], gt_mask, config.label_radius))
+    tick("labels", t0)
+    examples.append(ex)
+    if advance is not None:
+      advance(1)
+  return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
+
+
+def build_resources(seed: int, config: GraspDataConfig, library: ObjectLibrary | None = None,
+                    shelf: ShelfSpec | None = None, collision_fn: CollisionFn | None = None,
+                    cache_dir: str | None = None) -> GraspResources:
+  """Library, shelf, the antipodal grasp table (cached in ``cache_dir``) and the collision function."""
+  library = library or default_library()
+  shelf = shelf or ShelfSpec()
+  aseed = seed if config.antipodal_seed is None else int(config.antipodal_seed)
+  table = ap.grasp_table(library, config.antipodal, aseed, cache_dir=cache_dir)
+  return GraspResources(library, shelf, table, collision_fn)
+
+
+def generate_grasp_data(out: str, config: GraspDataConfig | None = None, seed: int = 0, resume: bool = False,
+                        progress: bool = True, collision_fn: CollisionFn | None = None,
+                        library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
+                        shards: Sequence[int] | None = None, timings: dict | None = None) -> dict:
+  """Run (or resume) the FE-vMF data job into the folder ``out``.
+
+  Args:
+    out: dataset folder (`msmem_jax.data.shards` layout; the antipodal tables are cached in
+      ``out/antipodal``).
+    config: `GraspDataConfig` (default: App. C sizes).
+    seed: job seed.
+    resume: continue an interrupted job (complete, checksum-valid shards are kept).
+    progress: tqdm bar over scenes.
+    collision_fn: the exact grasp collision check (default `scene_grasp_collisions`).
+    library, shelf: object library and shelf (defaults).
+    shards: only these shard indices.
+    timings: optional dict accumulating seconds per stage.
+
+  Returns:
+    The manifest dict.
+  """
+  config = config or GraspDataConfig()
+  library = library or default_library()
+  shelf = shelf or ShelfSpec()
+  cfg_record = dict(data=config, library=[c.name for c in library.classes], shelf=shelf,
+                    collision=("default" if collision_fn is None else getattr(collision_fn, "__name__", "custom")))
+  job = shard_io.ShardJob(DATASET_NAME, config.num_shards, int(seed), cfg_record, config.num_scenes)
+  os.makedirs(out, exist_ok=True)
+  holder: dict = {}
+
+  def make(i, advance):
+    if "res" not in holder:  # built lazily: nothing to do when every shard is already complete
+      holder["res"] = build_resources(seed, config, library, shelf, collision_fn, os.path.join(out, "antipodal"))
+    return make_shard(i, seed, config, holder["res"], timings, advance)
+
+  return shard_io.write_shards(out, job, make, resume=resume, progress=progress, desc="grasp data", shards=shards,
+                               report_examples=True)

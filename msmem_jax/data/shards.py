@@ -1,0 +1,444 @@
+"""A small sharded-dataset writer and reader: atomic shards, a checksummed manifest, exact resume.
+
+Layout of a dataset folder::
+
+  <root>/manifest.json        the manifest (JSON, rewritten atomically after every completed shard)
+  <root>/shard-00000.npz      shard 0: arrays that share a leading example axis
+  <root>/shard-00001.npz      ...
+  <root>/.lock                held (``flock``) while a writer runs
+
+Guarantees (DESIGN.md §4, anchors.md §D):
+
+* **shard = f(seed, index)** — the writer calls ``make_shard(index)``; the caller derives everything in
+  it from the job seed and the index, so any shard can be regenerated identically.
+* **atomic shards** — each shard is written to a temporary name in the same folder, flushed,
+  ``fsync``'d and renamed over its final name (``os.replace``), then the folder is ``fsync``'d. A crash
+  leaves either the old state or the complete new file, never a partial ``shard-*.npz``.
+* **deterministic bytes** — shards are ``.npz`` (zip, deflate) files written with fixed member order
+  and timestamps, so equal arrays give byte-identical files (equal sha256) in every run.
+* **manifest** — records the job (name, seed, number of shards, config and its hash, library
+  versions) and, per completed shard, its file, byte size, sha256, example count and array
+  shapes/dtypes; ``complete`` turns true when every shard is there. It is written atomically too.
+* **resume** — a shard counts as done only when the manifest lists it *and* its file exists with the
+  recorded size and sha256; anything else (missing, partial, corrupted, or written but not yet in the
+  manifest) is regenerated. Leftover temporary files are removed. Resuming with a different job
+  (seed, shard count or config) is refused.
+
+Reading: `ShardedDataset` (``len``, ``shard(i)``, iteration over shards or examples, `load` to
+concatenate, `verify`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import fcntl
+import hashlib
+import io
+import json
+import os
+import platform
+import sys
+import zipfile
+from typing import Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["MANIFEST_NAME", "ShardJob", "ShardedDataset", "config_hash", "file_sha256", "library_versions",
+           "npz_bytes", "read_manifest", "shard_filename", "write_atomic", "write_shards"]
+
+MANIFEST_NAME = "manifest.json"
+FORMAT = "msmem_jax.shards"
+FORMAT_VERSION = 1
+_TMP_PREFIX = ".tmp-"
+_LOCK_NAME = ".lock"
+#: Zip member timestamp of every shard (the zip format's epoch): fixed, so bytes are reproducible.
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+# ------------------------------------------------------------------------------------- helpers
+def shard_filename(index: int, num_shards: int | None = None) -> str:
+  """``shard-00042.npz`` (at least 5 digits, more when ``num_shards`` needs them)."""
+  digits = max(5, len(str(max(int(num_shards or 0) - 1, 0))))
+  return f"shard-{int(index):0{digits}d}.npz"
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray], compresslevel: int = 6) -> bytes:
+  """A deterministic compressed ``.npz`` image of ``arrays`` (members sorted, fixed timestamps).
+
+  `numpy.load` reads it like any ``np.savez_compressed`` file. Object arrays are refused (no pickles).
+
+  Raises:
+    ValueError: an array name is empty or has a ``/``, or an array has dtype ``object``.
+  """
+  buf = io.BytesIO()
+  with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+    for name in sorted(arrays):
+      if not name or "/" in name:
+        raise ValueError(f"arrays: invalid array name {name!r}")
+      arr = np.asarray(arrays[name])
+      if arr.dtype == object:
+        raise ValueError(f"arrays[{name!r}] has dtype object; store numeric or fixed-width string arrays")
+      member = io.BytesIO()
+      np.lib.format.write_array(member, np.ascontiguousarray(arr), allow_pickle=False)
+      info = zipfile.ZipInfo(name + ".npy", date_time=_ZIP_EPOCH)
+      info.external_attr = 0o644 << 16
+      zf.writestr(info, member.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=compresslevel)
+  return buf.getvalue()
+
+
+def _fsync_dir(directory: str) -> None:
+  try:
+    fd = os.open(directory, os.O_RDONLY)
+  except OSError:  # pragma: no cover - platforms without directory fds
+    return
+  try:
+    os.fsync(fd)
+  except OSError:  # pragma: no cover
+    pass
+  finally:
+    os.close(fd)
+
+
+def write_atomic(path: str, data: bytes) -> None:
+  """Write ``data`` to ``path`` atomically: temporary file in the same folder, fsync, rename, fsync folder."""
+  directory = os.path.dirname(os.path.abspath(path))
+  tmp = os.path.join(directory, f"{_TMP_PREFIX}{os.getpid()}-{os.path.basename(path)}")
+  try:
+    with open(tmp, "wb") as f:
+      f.write(data)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.unlink(tmp)
+    raise
+  _fsync_dir(directory)
+
+
+def file_sha256(path: str, block: int = 1 << 20) -> str:
+  """Hex sha256 of a file."""
+  h = hashlib.sha256()
+  with open(path, "rb") as f:
+    while chunk := f.read(block):
+      h.update(chunk)
+  return h.hexdigest()
+
+
+def library_versions() -> dict[str, str]:
+  """Versions of Python, the platform and the installed scientific stack (those importable)."""
+  out = {"python": sys.version.split()[0], "platform": platform.platform()}
+  from importlib import metadata  # pylint: disable=import-outside-toplevel
+
+  for mod, dist in (("numpy", "numpy"), ("jax", "jax"), ("jaxlib", "jaxlib"), ("mujoco", "mujoco"),
+                    ("trimesh", "trimesh"), ("scipy", "scipy"), ("msmem_jax", "msmem-jax")):
+    try:
+      out[mod] = metadata.version(dist)
+    except metadata.PackageNotFoundError:
+      continue
+  return out
+
+
+def _jsonable(x):
+  """``x`` as plain JSON types (tuples → lists, numpy scalars → Python, dataclasses → dicts)."""
+  if dataclasses.is_dataclass(x) and not isinstance(x, type):
+    return {f.name: _jsonable(getattr(x, f.name)) for f in dataclasses.fields(x)}
+  if isinstance(x, Mapping):
+    return {str(k): _jsonable(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_jsonable(v) for v in x]
+  if isinstance(x, np.generic):
+    return x.item()
+  if isinstance(x, np.ndarray):
+    return x.tolist()
+  if x is None or isinstance(x, (bool, int, float, str)):
+    return x
+  return repr(x)
+
+
+def config_hash(config) -> str:
+  """sha256 of the canonical JSON of ``config``."""
+  return hashlib.sha256(json.dumps(_jsonable(config), sort_keys=True).encode()).hexdigest()
+
+
+def _now() -> str:
+  return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def read_manifest(root: str) -> dict:
+  """The manifest of the dataset folder ``root``.
+
+  Raises:
+    ValueError: ``root`` has no manifest, or it is not a shards manifest.
+  """
+  path = os.path.join(root, MANIFEST_NAME)
+  if not os.path.exists(path):
+    raise ValueError(f"root: no {MANIFEST_NAME} in {root!r}")
+  with open(path) as f:
+    man = json.load(f)
+  if man.get("format") != FORMAT:
+    raise ValueError(f"root: {path!r} is not a {FORMAT} manifest (format={man.get('format')!r})")
+  return man
+
+
+def _write_manifest(root: str, man: dict) -> None:
+  man["updated"] = _now()
+  man["complete"] = len(man["shards"]) == man["num_shards"]
+  man["num_examples"] = int(sum(s["num_examples"] for s in man["shards"].values()))
+  write_atomic(os.path.join(root, MANIFEST_NAME), (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
+
+
+# ------------------------------------------------------------------------------------- writing
+@dataclasses.dataclass(frozen=True)
+class ShardJob:
+  """A sharded generation job.
+
+  Attributes:
+    name: dataset name (recorded; resume requires the same).
+    num_shards: number of shards.
+    seed: the job seed (``make_shard(i)`` must depend only on it, the config and ``i``).
+    config: JSON-serialisable description of everything that determines the data (a dataclass or a
+      mapping); its hash must match on resume.
+    num_examples: expected total examples (for the progress bar; optional).
+  """
+
+  name: str
+  num_shards: int
+  seed: int
+  config: object = None
+  num_examples: int | None = None
+
+  def __post_init__(self):
+    if not isinstance(self.name, str) or not self.name:
+      raise ValueError(f"name must be a non-empty string, got {self.name!r}")
+    for attr in ("num_shards", "seed"):
+      v = getattr(self, attr)
+      if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or (attr == "num_shards" and v < 1) or v < 0:
+        raise ValueError(f"{attr} must be a {'positive' if attr == 'num_shards' else 'non-negative'} integer, "
+                         f"got {v!r}")
+
+
+def _shard_ok(root: str, entry: Mapping) -> bool:
+  path = os.path.join(root, entry["file"])
+  try:
+    return os.path.getsize(path) == entry["bytes"] and file_sha256(path) == entry["sha256"]
+  except OSError:
+    return False
+
+
+def _cleanup_tmp(root: str) -> None:
+  for name in os.listdir(root):
+    if name.startswith(_TMP_PREFIX):
+      try:
+        os.unlink(os.path.join(root, name))
+      except OSError:  # pragma: no cover - raced by another cleaner
+        pass
+
+
+def _check_arrays(arrays: Mapping[str, np.ndarray], index: int) -> tuple[dict[str, np.ndarray], int]:
+  if not isinstance(arrays, Mapping) or not arrays:
+    raise ValueError(f"make_shard({index}) must return a non-empty mapping of arrays, got {type(arrays).__name__}")
+  out = {str(k): np.asarray(v) for k, v in arrays.items()}
+  lead = {k: (v.shape[0] if v.ndim else None) for k, v in out.items()}
+  sizes = set(lead.values())
+  if len(sizes) != 1 or None in sizes:
+    raise ValueError(f"make_shard({index}): every array needs the same leading (example) axis, got "
+                     f"{ {k: out[k].shape for k in out} }")
+  return out, int(sizes.pop())
+
+
+def write_shards(root: str, job: ShardJob, make_shard: Callable[..., Mapping[str, np.ndarray]],
+                 resume: bool = False, progress: bool = True, desc: str | None = None,
+                 shards: Sequence[int] | None = None, compresslevel: int = 6, report_examples: bool = False) -> dict:
+  """Generate the shards of ``job`` into ``root`` (atomically, with a manifest), or resume doing so.
+
+  Args:
+    root: dataset folder (created if needed).
+    job: the `ShardJob`.
+    make_shard: ``index -> {name: array}``, all arrays with the same leading example axis; must be a
+      deterministic function of (job seed, config, index).
+    resume: continue a dataset already in ``root``: keep shards whose file matches the manifest's size
+      and sha256, regenerate every other shard. Without it, a folder that already holds a manifest is
+      refused.
+    progress: show a tqdm bar (examples when ``job.num_examples`` is set, else shards).
+    desc: the bar's label (default ``job.name``).
+    shards: only generate these shard indices (default all); the manifest still expects all.
+    compresslevel: zlib level of the shard files.
+    report_examples: call ``make_shard(index, advance)`` with a callable ``advance(n)`` that moves the
+      progress bar by ``n`` examples as they are made (finer than once per shard); the bar is squared
+      with the shard's true example count when it is written.
+
+  Returns:
+    The final manifest (a dict; ``manifest["complete"]`` tells whether all shards exist).
+
+  Raises:
+    ValueError: ``root`` already holds a dataset and ``resume`` is False; the manifest in ``root``
+      belongs to a different job (name, seed, shard count or config); a shard index is out of range;
+      ``make_shard`` returned inconsistent arrays.
+    RuntimeError: another process holds the folder's writer lock.
+  """
+  if not isinstance(job, ShardJob):
+    raise ValueError(f"job must be a ShardJob, got {type(job).__name__}")
+  os.makedirs(root, exist_ok=True)
+  lock = open(os.path.join(root, _LOCK_NAME), "a+")  # noqa: SIM115 - held for the whole job
+  try:
+    try:
+      fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+      raise RuntimeError(f"root: another process is writing {root!r} (lock {_LOCK_NAME} held)") from None
+    return _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples)
+  finally:
+    lock.close()
+
+
+def _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples):
+  chash = config_hash(job.config)
+  path = os.path.join(root, MANIFEST_NAME)
+  if os.path.exists(path):
+    if not resume:
+      raise ValueError(f"root: {root!r} already holds a dataset ({MANIFEST_NAME}); pass resume=True to "
+                       f"continue it or choose another folder")
+    man = read_manifest(root)
+    for key, want in (("name", job.name), ("seed", int(job.seed)), ("num_shards", int(job.num_shards)),
+                      ("config_hash", chash)):
+      if man.get(key) != want:
+        raise ValueError(f"root: the dataset in {root!r} has {key}={man.get(key)!r}, this job has {want!r}; "
+                         f"resume needs the same job")
+  else:
+    man = dict(format=FORMAT, format_version=FORMAT_VERSION, name=job.name, seed=int(job.seed),
+               num_shards=int(job.num_shards), config=_jsonable(job.config), config_hash=chash,
+               versions=library_versions(), created=_now(), shards={}, resumed=0)
+  _cleanup_tmp(root)
+  done = {}
+  for key, entry in man["shards"].items():
+    if _shard_ok(root, entry):
+      done[key] = entry
+  if resume and os.path.exists(path):
+    man["resumed"] = int(man.get("resumed", 0)) + 1
+    man["versions_resumed"] = library_versions()
+  man["shards"] = done
+  _write_manifest(root, man)
+
+  wanted = range(job.num_shards) if shards is None else [int(i) for i in shards]
+  for i in wanted:
+    if not 0 <= i < job.num_shards:
+      raise ValueError(f"shards: index {i} outside 0..{job.num_shards - 1}")
+  todo = [i for i in wanted if str(i) not in done]
+  bar = None
+  if progress:
+    from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+
+    if job.num_examples:
+      bar = tqdm(total=int(job.num_examples), initial=sum(e["num_examples"] for e in done.values()),
+                 desc=desc or job.name, unit="ex", dynamic_ncols=True)
+    else:
+      bar = tqdm(total=job.num_shards, initial=len(done), desc=desc or job.name, unit="shard", dynamic_ncols=True)
+  moved = [0]
+
+  def advance(n: int = 1) -> None:
+    if bar is not None and job.num_examples:
+      bar.update(n)
+      moved[0] += n
+
+  try:
+    for i in todo:
+      moved[0] = 0
+      arrays, n = _check_arrays(make_shard(i, advance) if report_examples else make_shard(i), i)
+      name = shard_filename(i, job.num_shards)
+      data = npz_bytes(arrays, compresslevel)
+      write_atomic(os.path.join(root, name), data)
+      man["shards"][str(i)] = dict(file=name, bytes=len(data), sha256=hashlib.sha256(data).hexdigest(),
+                                   num_examples=n,
+                                   arrays={k: dict(shape=list(v.shape), dtype=v.dtype.str) for k, v in arrays.items()})
+      _write_manifest(root, man)
+      if bar is not None:
+        bar.update(n - moved[0] if job.num_examples else 1)
+  finally:
+    if bar is not None:
+      bar.close()
+  return man
+
+
+# ------------------------------------------------------------------------------------- reading
+class ShardedDataset:
+  """Read a dataset written by `write_shards`.
+
+  Args:
+    root: the dataset folder.
+    allow_incomplete: open a dataset whose manifest is not complete (only its finished shards).
+    verify: check every shard's size and sha256 on open (else only when `verify` is called).
+
+  Raises:
+    ValueError: no manifest; an incomplete dataset without ``allow_incomplete``; a failed verification.
+  """
+
+  def __init__(self, root: str, allow_incomplete: bool = False, verify: bool = False):
+    self.root = root
+    self.manifest = read_manifest(root)
+    if not self.manifest.get("complete") and not allow_incomplete:
+      have, want = len(self.manifest["shards"]), self.manifest["num_shards"]
+      raise ValueError(f"root: dataset {root!r} is incomplete ({have}/{want} shards); resume its job or pass "
+                       f"allow_incomplete=True")
+    self.indices = sorted(int(k) for k in self.manifest["shards"])
+    if verify:
+      bad = self.verify()
+      if bad:
+        raise ValueError(f"root: shards {bad} of {root!r} fail their size/sha256 check")
+
+  @property
+  def config(self) -> dict:
+    return self.manifest["config"]
+
+  @property
+  def num_shards(self) -> int:
+    return len(self.indices)
+
+  @property
+  def num_examples(self) -> int:
+    return int(sum(self.manifest["shards"][str(i)]["num_examples"] for i in self.indices))
+
+  def __len__(self) -> int:
+    return self.num_shards
+
+  def verify(self) -> list[int]:
+    """Indices of listed shards whose file is missing or whose size/sha256 differs from the manifest."""
+    return [i for i in self.indices if not _shard_ok(self.root, self.manifest["shards"][str(i)])]
+
+  def path(self, index: int) -> str:
+    return os.path.join(self.root, self.manifest["shards"][str(int(index))]["file"])
+
+  def shard(self, index: int) -> dict[str, np.ndarray]:
+    """The arrays of shard ``index`` (read fully into memory).
+
+    Raises:
+      ValueError: ``index`` is not a completed shard.
+    """
+    if str(int(index)) not in self.manifest["shards"]:
+      raise ValueError(f"index: shard {index} is not in the dataset (have {self.indices})")
+    with np.load(self.path(index), allow_pickle=False) as z:
+      return {k: np.asarray(z[k]) for k in z.files}
+
+  def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+    """Shards in index order."""
+    for i in self.indices:
+      yield self.shard(i)
+
+  def examples(self, shuffle_shards: bool = False, seed: int = 0) -> Iterator[dict[str, np.ndarray]]:
+    """One example (each array indexed along its leading axis) at a time, shard by shard."""
+    order = list(self.indices)
+    if shuffle_shards:
+      np.random.default_rng(seed).shuffle(order)
+    for i in order:
+      arrays = self.shard(i)
+      n = self.manifest["shards"][str(i)]["num_examples"]
+      for j in range(n):
+        yield {k: v[j] for k, v in arrays.items()}
+
+  def load(self, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """All shards concatenated along the example axis (optionally only ``keys``)."""
+    parts = [self.shard(i) for i in self.indices]
+    if not parts:
+      return {}
+    names = keys if keys is not None else sorted(parts[0])
+    return {k: np.concatenate([p[k] for p in parts]) for k in names}

@@ -1,0 +1,142 @@
+"""Sharded datasets (`msmem_jax.data.shards`): atomic shards, manifest, checksums, exact resume."""
+
+import fcntl
+import hashlib
+import json
+import os
+
+import numpy as np
+import pytest
+
+from msmem_jax.data import shards as S
+
+
+def _make(seed):
+  calls = []
+
+  def make(i):
+    calls.append(i)
+    rng = np.random.default_rng([seed, i])
+    n = 3 if i < 4 else 2  # the last shard is shorter
+    return dict(x=rng.normal(size=(n, 5)).astype(np.float32), y=rng.integers(0, 9, size=(n,)).astype(np.int16),
+                idx=np.arange(i * 3, i * 3 + n, dtype=np.int64), flag=rng.random((n, 4)) > 0.5)
+
+  return make, calls
+
+
+def _job(seed=0, config=None):
+  return S.ShardJob("toy", 5, seed, config if config is not None else dict(a=1, b=[1, 2]), 14)
+
+
+def _sha(path):
+  return hashlib.sha256(open(path, "rb").read()).hexdigest()
+
+
+def test_roundtrip_manifest_and_loader(tmp_path):
+  make, calls = _make(0)
+  man = S.write_shards(str(tmp_path), _job(), make, progress=False)
+  assert calls == [0, 1, 2, 3, 4]
+  assert man["complete"] and man["num_examples"] == 14 and man["num_shards"] == 5
+  on_disk = json.load(open(tmp_path / S.MANIFEST_NAME))
+  assert on_disk == man
+  for i in range(5):
+    e = man["shards"][str(i)]
+    path = tmp_path / e["file"]
+    assert e["sha256"] == _sha(path) and e["bytes"] == os.path.getsize(path)
+    assert e["arrays"]["x"]["shape"] == [e["num_examples"], 5] and e["arrays"]["y"]["dtype"] == "<i2"
+  assert man["config"] == dict(a=1, b=[1, 2]) and "numpy" in man["versions"]
+  ds = S.ShardedDataset(str(tmp_path), verify=True)
+  assert len(ds) == 5 and ds.num_examples == 14
+  full = ds.load()
+  np.testing.assert_array_equal(full["idx"], np.r_[np.arange(12), 12, 13])
+  assert full["x"].dtype == np.float32 and full["flag"].dtype == bool and full["x"].shape == (14, 5)
+  ref = make(2)
+  np.testing.assert_array_equal(ds.shard(2)["x"], ref["x"])
+  ex = list(ds.examples())
+  assert len(ex) == 14 and ex[4]["x"].shape == (5,)
+  assert sorted(os.listdir(tmp_path)) == [".lock", S.MANIFEST_NAME] + [S.shard_filename(i) for i in range(5)]
+
+
+def test_bytes_are_deterministic_and_numpy_readable(tmp_path):
+  arrays = dict(b=np.arange(10.0), a=np.eye(3, dtype=np.float32), s=np.array(["ab", "c"]))
+  one, two = S.npz_bytes(arrays), S.npz_bytes(dict(reversed(list(arrays.items()))))
+  assert one == two
+  (tmp_path / "f.npz").write_bytes(one)
+  with np.load(tmp_path / "f.npz", allow_pickle=False) as z:
+    assert sorted(z.files) == ["a", "b", "s"]
+    np.testing.assert_array_equal(z["a"], np.eye(3))
+  with pytest.raises(ValueError, match="object"):
+    S.npz_bytes(dict(o=np.array([{}], dtype=object)))
+
+
+def test_resume_regenerates_missing_corrupt_partial_and_unlisted_shards(tmp_path):
+  clean, bad = tmp_path / "clean", tmp_path / "bad"
+  make, _ = _make(1)
+  S.write_shards(str(clean), _job(1), make, progress=False)
+  S.write_shards(str(bad), _job(1), make, progress=False)
+  man = S.read_manifest(str(bad))
+  os.unlink(bad / man["shards"]["0"]["file"])  # missing
+  data = bytearray((bad / man["shards"]["1"]["file"]).read_bytes())
+  data[len(data) // 2] ^= 0xFF
+  (bad / man["shards"]["1"]["file"]).write_bytes(bytes(data))  # corrupted, same size
+  p2 = bad / man["shards"]["2"]["file"]
+  p2.write_bytes(p2.read_bytes()[:-7])  # truncated (partial)
+  del man["shards"]["3"]  # written but the manifest update was lost (crash between rename and manifest)
+  man["complete"] = False
+  (bad / S.MANIFEST_NAME).write_text(json.dumps(man))
+  (bad / ".tmp-123-shard-00004.npz").write_bytes(b"half a shard")  # a temporary file left by a crash
+  with pytest.raises(ValueError, match="incomplete"):
+    S.ShardedDataset(str(bad))
+  partial = S.ShardedDataset(str(bad), allow_incomplete=True)
+  assert partial.indices == [0, 1, 2, 4] and partial.verify() == [0, 1, 2]
+  make2, calls = _make(1)
+  man2 = S.write_shards(str(bad), _job(1), make2, resume=True, progress=False)
+  assert sorted(calls) == [0, 1, 2, 3]
+  assert man2["complete"] and man2["resumed"] == 1
+  assert not any(n.startswith(".tmp-") for n in os.listdir(bad))
+  for i in range(5):
+    f = S.shard_filename(i)
+    assert _sha(bad / f) == _sha(clean / f)
+  assert S.ShardedDataset(str(bad)).verify() == []
+  # resuming a complete dataset generates nothing
+  make3, calls3 = _make(1)
+  S.write_shards(str(bad), _job(1), make3, resume=True, progress=False)
+  assert calls3 == []
+
+
+def test_refuses_existing_dataset_and_foreign_jobs(tmp_path):
+  make, _ = _make(0)
+  S.write_shards(str(tmp_path), _job(), make, progress=False)
+  with pytest.raises(ValueError, match="resume=True"):
+    S.write_shards(str(tmp_path), _job(), make, progress=False)
+  with pytest.raises(ValueError, match="seed"):
+    S.write_shards(str(tmp_path), _job(seed=5), make, resume=True, progress=False)
+  with pytest.raises(ValueError, match="config_hash"):
+    S.write_shards(str(tmp_path), _job(config=dict(a=2)), make, resume=True, progress=False)
+  with pytest.raises(ValueError, match="root"):
+    S.ShardedDataset(str(tmp_path / "nothing"))
+
+
+def test_lock_blocks_a_second_writer(tmp_path):
+  make, _ = _make(0)
+  with open(tmp_path / ".lock", "a+") as f:
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with pytest.raises(RuntimeError, match="another process"):
+      S.write_shards(str(tmp_path), _job(), make, progress=False)
+
+
+def test_inconsistent_arrays_and_bad_jobs_are_refused(tmp_path):
+  with pytest.raises(ValueError, match="leading"):
+    S.write_shards(str(tmp_path), _job(), lambda i: dict(a=np.zeros(3), b=np.zeros(4)), progress=False)
+  with pytest.raises(ValueError, match="num_shards"):
+    S.ShardJob("toy", 0, 0)
+  with pytest.raises(ValueError, match="shards"):
+    S.write_shards(str(tmp_path / "x"), _job(), _make(0)[0], shards=[7], progress=False)
+
+
+def test_partial_job_with_shard_subset(tmp_path):
+  make, calls = _make(0)
+  man = S.write_shards(str(tmp_path), _job(), make, shards=[1, 3], progress=False)
+  assert calls == [1, 3] and not man["complete"] and man["num_examples"] == 6
+  man = S.write_shards(str(tmp_path), _job(), make, resume=True, progress=False)
+  assert calls == [1, 3, 0, 2, 4] and man["complete"]
