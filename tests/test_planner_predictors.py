@@ -7,7 +7,7 @@ import scipy.ndimage
 
 from msmem_jax.belief import Belief, expected_occupancy, estimated_class
 from msmem_jax.geometry import GridSpec
-from msmem_jax.planner import GeometricPredictor, flood_fill, predict_grasps, predict_pushes
+from msmem_jax.planner import GeometricPredictor, GeometricPredictorConfig, flood_fill, predict_grasps, predict_pushes
 
 GRID = GridSpec((0.0, 0.0, 0.0), 0.01, (30, 24, 10))
 K = 4
@@ -50,8 +50,13 @@ def test_grasp_removes_the_object_and_resets_its_shadow():
   assert np.all(p[BACK] > 0.9)  # the back wall is untouched
   # what the object occluded (behind it along +y, before the wall) is back at the prior
   np.testing.assert_allclose(np.asarray(post.occupancy)[10:14, 10:20, 0:6], 1.0)
-  # cells of the object return to the prior Dirichlet; the others keep their class
-  np.testing.assert_allclose(np.asarray(post.semantic)[OBJ[:2]], 1.0)
+  # cells of the object become background with the cell's total evidence (23 = 20 + 3 × 1); the others keep
+  # their class; with vacated="prior" they return to the prior Dirichlet
+  np.testing.assert_allclose(np.asarray(post.semantic)[OBJ[:2]], np.broadcast_to([20.0, 1, 1, 1], (4, 4, K)))
+  prior = GeometricPredictor(GeometricPredictorConfig(vacated="prior")).grasp(b, (0.12, 0.08), jnp.asarray(swept),
+                                                                              GRID)
+  np.testing.assert_allclose(np.asarray(prior.semantic)[OBJ[:2]], 1.0)
+  np.testing.assert_array_equal(np.asarray(prior.occupancy), np.asarray(post.occupancy))
   cls = np.asarray(estimated_class(post))
   assert np.all(cls[BACK[:2]] == 3) and cls[0, 0] == 0
   # nothing else changed
@@ -78,7 +83,7 @@ def test_push_moves_the_object_by_end_minus_contact():
   assert np.all(p[10:14, 6:10, 0:6] < 0.1)  # the old place is free
   cls = np.asarray(estimated_class(post))
   assert np.all(cls[10:14, 10:14] == 2)
-  assert np.all(np.asarray(post.semantic)[10:14, 6:10] == 1.0)
+  np.testing.assert_allclose(np.asarray(post.semantic)[10:14, 6:10], np.broadcast_to([20.0, 1, 1, 1], (4, 4, K)))
   assert np.all(p[BACK] > 0.9)
 
 

@@ -11,8 +11,9 @@ The learned CNABUs (observation, push and grasp U-Nets) are one implementation o
 
 For both, the voxels the tool sweeps become free; the object's old voxels become free (the object left
 them); the voxels it occluded — those behind it along +y (away from the cameras), up to the next occupied
-voxel — return to the prior; its old top-down cells return to the prior Dirichlet, and (push) its new
-cells take its Dirichlet. Only the contacted object is moved: chain pushes of neighbours are not modelled.
+voxel — return to the prior; its old top-down cells become background (its voxels are now known free, so
+the floor is what a camera would see there; ``vacated="background"``, the cell's total evidence moves to
+class 0) or return to the prior Dirichlet (``vacated="prior"``), and (push) its new cells take its Dirichlet. Only the contacted object is moved: chain pushes of neighbours are not modelled.
 All functions are pure and single-candidate; batch with `jax.vmap` (see `predict_pushes`, `predict_grasps`).
 """
 
@@ -52,6 +53,8 @@ class GeometricPredictorConfig:
     prior_evidence: the Beta/Dirichlet prior that reset voxels and cells return to.
     max_object_size: metres; bounds the footprint flood fill (its iterations = size / voxel).
     segment_samples: points sampled along a push segment to find the first contact.
+    vacated: what the object's old top-down cells become: ``"background"`` (class 0 with the cell's total
+      evidence) or ``"prior"`` (the prior Dirichlet).
     observation: parameters of σ_o.
   """
 
@@ -60,6 +63,7 @@ class GeometricPredictorConfig:
   prior_evidence: float = 1.0
   max_object_size: float = 0.25
   segment_samples: int = 64
+  vacated: str = "background"
   observation: ObservationParams = ObservationParams()
 
   def __post_init__(self):
@@ -67,6 +71,8 @@ class GeometricPredictorConfig:
       raise ValueError(f"occupied must be in (0, 1), got {self.occupied}")
     if self.free_evidence <= 0 or self.prior_evidence <= 0:
       raise ValueError("free_evidence and prior_evidence must be positive")
+    if self.vacated not in ("background", "prior"):
+      raise ValueError(f"vacated must be 'background' or 'prior', got {self.vacated!r}")
     if self.max_object_size <= 0 or self.segment_samples < 2:
       raise ValueError("max_object_size must be positive and segment_samples ≥ 2")
 
@@ -122,7 +128,14 @@ def _remove(belief: Belief, comp, swept, cfg: GeometricPredictorConfig):
   free = prior.at[..., 1].set(cfg.free_evidence)
   occupancy = jnp.where(shadow[..., None], prior, belief.occupancy)
   occupancy = jnp.where((obj | swept)[..., None], free, occupancy)
-  semantic = jnp.where(comp[..., None], cfg.prior_evidence, belief.semantic)
+  if cfg.vacated == "prior":
+    vacated = jnp.full(belief.semantic.shape, cfg.prior_evidence, belief.semantic.dtype)
+  else:
+    k = belief.semantic.shape[-1]
+    total = jnp.sum(belief.semantic, -1, keepdims=True)
+    extra = jnp.maximum(total - k * cfg.prior_evidence, 0.0)
+    vacated = cfg.prior_evidence + extra * (jnp.arange(k) == 0)
+  semantic = jnp.where(comp[..., None], vacated, belief.semantic)
   return Belief(occupancy, semantic), obj
 
 

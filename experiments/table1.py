@@ -1,0 +1,154 @@
+"""Table I harness: N seeded scenes × the four policies, mean ± std at the last step, Fig. 5-style curves.
+
+    python experiments/table1.py --scenes 20 --steps 40 --out runs/table1      # the real run
+    python experiments/table1.py --tiny --out /tmp/t1                          # seconds-scale smoke run (CI)
+
+Every (policy, scene) episode uses scene key ``seed + scene``, so all policies see the same scenes. Each
+finished episode is appended to ``episodes.jsonl`` at once (``--resume`` skips the ones already there), and
+``table1.md`` (Markdown table), ``summary.json`` and ``curves.png`` are written at the end. The predictors
+are the geometric ones (`msmem_jax.planner.GeometricPredictor`); the table says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+  sys.path.insert(0, ROOT)
+
+POLICY_ORDER = ("grasp-only", "push-only", "no-cdc", "ms-mem")
+COLUMNS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupied", "Occ. IoU (occupied) ↑", 1.0),
+           ("semantic_miou", "Semantic mIoU ↑", 1.0), ("displacement", "Σ displacement (cm) ↓", 100.0),
+           ("drops", "Drops ↓", 1.0), ("removed", "Grasped", 1.0))
+
+
+def tiny_config():
+  """The ``tiny`` episode preset and its sparse scene (seconds-scale; CI and tests)."""
+  from msmem_jax.planner.episode import TINY_SCENE, EpisodeConfig
+
+  return EpisodeConfig.preset("tiny"), TINY_SCENE
+
+
+def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out: str | None, resume: bool = False,
+        quiet: bool = False) -> dict:
+  """Run the grid of episodes; returns ``{policy: [per-episode dict of metric arrays]}``."""
+  import jax
+
+  from msmem_jax.planner.episode import run_episode
+
+  done: dict[tuple[str, int], dict] = {}
+  path = os.path.join(out, "episodes.jsonl") if out else None
+  if path and resume and os.path.exists(path):
+    with open(path) as f:
+      for line in f:
+        if line.strip():
+          rec = json.loads(line)
+          done[(rec["policy"], rec["scene"])] = rec
+  elif path:
+    os.makedirs(out, exist_ok=True)
+    open(path, "w").close()
+  total = len(policies) * scenes
+  from tqdm import tqdm
+
+  bar = tqdm(total=total, desc="table I episodes", unit="episode", disable=quiet, initial=len(done))
+  for scene in range(scenes):
+    for policy in policies:
+      if (policy, scene) in done:
+        continue
+      t0 = time.time()
+      r = run_episode(jax.random.key(seed + scene), scene_config, policy, steps, config)
+      rec = dict(policy=policy, scene=scene, seed=seed + scene, seconds=time.time() - t0,
+                 actions=[s.action for s in r.steps], compiles=r.compiles,
+                 **{k: r.metric(k).tolist() for k, _, _ in COLUMNS},
+                 t_decide=r.metric("t_decide").tolist())
+      done[(policy, scene)] = rec
+      if path:
+        with open(path, "a") as f:
+          f.write(json.dumps(rec) + "\n")
+      bar.update(1)
+      bar.set_postfix(policy=policy, scene=scene)
+  bar.close()
+  return {p: [done[(p, s)] for s in range(scenes)] for p in policies}
+
+
+def table(results: dict, steps: int, scenes: int, command: str) -> str:
+  """Markdown Table I: mean ± std over scenes at the last step."""
+  head = "| Policy | " + " | ".join(c for _, c, _ in COLUMNS) + " | Actions (view/push/grasp) |"
+  lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+  for policy, eps in results.items():
+    cells = []
+    for key, _, scale in COLUMNS:
+      v = np.asarray([e[key][-1] for e in eps], float) * scale
+      cells.append(f"{v.mean():.3f} ± {v.std():.3f}")
+    acts = [a for e in eps for a in e["actions"][1:]]
+    cells.append(f"{acts.count('view')}/{acts.count('push')}/{acts.count('grasp')}")
+    lines.append(f"| {policy} | " + " | ".join(cells) + " |")
+  note = (f"\n{scenes} scenes × {steps} steps, last step; geometric predictors (rule-based σ_o/σ_p/σ_g), geometric "
+          f"grasp proposer (not FE-vMF). Occupancy mIoU = mean of free and occupied IoU, unresolved voxels counted "
+          f"as occupied. Σ displacement: objects still in the shelf and not grasped.\n\nCommand: `{command}`\n")
+  return "\n".join(lines) + "\n" + note
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  ap.add_argument("--scenes", type=int, default=20)
+  ap.add_argument("--steps", type=int, default=40)
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--preset", default="small", choices=("small", "paper"))
+  ap.add_argument("--policies", default=",".join(POLICY_ORDER))
+  ap.add_argument("--tiny", action="store_true", help="2 cm grid, few rays/candidates (CI smoke run)")
+  ap.add_argument("--out", default="runs/table1")
+  ap.add_argument("--resume", action="store_true", help="skip episodes already in out/episodes.jsonl")
+  ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
+  ap.add_argument("--quiet", action="store_true")
+  args = ap.parse_args(argv)
+  if args.scenes < 1 or args.steps < 1:
+    ap.error("--scenes and --steps must be positive")
+  policies = tuple(p for p in args.policies.split(",") if p)
+  from msmem_jax.planner.episode import POLICIES, EpisodeConfig
+
+  bad = [p for p in policies if p not in POLICIES]
+  if bad:
+    ap.error(f"unknown policies {bad}; choose from {sorted(POLICIES)}")
+  import jax
+
+  if args.cache:
+    jax.config.update("jax_compilation_cache_dir", args.cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  from msmem_jax.sim.scene import SceneConfig
+
+  if args.tiny:
+    config, scene_config = tiny_config()
+  else:
+    config, scene_config = EpisodeConfig.preset(args.preset), SceneConfig()
+  t0 = time.time()
+  results = run(policies, args.scenes, args.steps, args.seed, config, scene_config, args.out, args.resume, args.quiet)
+  command = "python experiments/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
+  md = table(results, args.steps, args.scenes, command)
+  print("\n" + md)
+  print(f"{len(policies) * args.scenes} episodes in {time.time() - t0:.1f} s on {jax.default_backend()}")
+  if args.out:
+    from msmem_jax.planner import figures
+
+    with open(os.path.join(args.out, "table1.md"), "w") as f:
+      f.write(md)
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+      json.dump(dict(scenes=args.scenes, steps=args.steps, seed=args.seed, tiny=args.tiny, preset=args.preset,
+                     backend=jax.default_backend(), seconds=time.time() - t0,
+                     final={p: {k: [e[k][-1] for e in eps] for k, _, _ in COLUMNS} for p, eps in results.items()}),
+                f, indent=2)
+    figures.curves_figure(os.path.join(args.out, "curves.png"), results,
+                          f"{args.scenes} scenes × {args.steps} steps (geometric predictors)")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,163 @@
+"""MMAS `decide`: hand-built beliefs with a known best skill, the exact CDC difference between DOIG and OIG,
+agreement with `info_gain.doig_batch` on explicitly predicted beliefs, MEM's screening, and bad input."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msmem_jax.belief import Belief
+from msmem_jax.geometry import GridSpec, ViewPool
+from msmem_jax.info_gain import DOIGParams, IGParams, doig_batch, vpp
+from msmem_jax.planner import (GRASP, PUSH, VIEW, Candidates, DecideParams, GeometricPredictor, GraspCandidates,
+                               decide, decide_jit, predict_grasps, predict_pushes)
+from msmem_jax.push import PushCandidates
+
+GRID = GridSpec.from_bounds((-0.4, 0.0, 0.0), (0.4, 0.4, 0.26), 0.02)
+K = 6
+POOL = ViewPool.default(stride=40)
+PRED = GeometricPredictor()
+CENTERS = np.asarray(GRID.voxel_centers())
+
+
+def _belief(wall: bool):
+  """Front 10 cm known free; with ``wall``, a certain full-width, full-height wall (class 1) at y ∈ [0.10, 0.14)
+  hides the unknown rest; without it, the rest is unknown and empty (nothing to manipulate)."""
+  y = CENTERS[..., 1]
+  occ = np.ones(GRID.shape + (2,), np.float32)
+  occ[y < 0.10] = [1.0, 40.0]
+  sem = np.ones(GRID.shape2d + (K,), np.float32)
+  y2 = y[:, :, 0]
+  sem[y2 < 0.10, 0] = 60.0
+  if wall:
+    w = (y >= 0.10) & (y < 0.14)
+    occ[w] = [40.0, 1.0]
+    sem[(y2 >= 0.10) & (y2 < 0.14), 1] = 60.0
+  return Belief(jnp.asarray(occ), jnp.asarray(sem))
+
+
+def _candidates(n_push=3, n_grasp=3):
+  starts = np.array([[-0.2, 0.04], [0.0, 0.04], [0.2, 0.04]])[:n_push]
+  ends = starts + [0.0, 0.16]
+  pc = PushCandidates.create(starts, ends, 0.06, capacity=n_push + 1)
+  swept = np.zeros((pc.capacity,) + GRID.shape, bool)
+  for i, (s, e) in enumerate(zip(starts, ends)):
+    swept[i] = ((np.abs(CENTERS[..., 0] - s[0]) < 0.03) & (CENTERS[..., 1] < e[1]) & (CENTERS[..., 2] > 0.03)
+                & (CENTERS[..., 2] < 0.09))
+  gc = GraspCandidates.empty(n_grasp + 1, GRID)
+  gsw = np.zeros((gc.capacity,) + GRID.shape, bool)
+  cxy = np.zeros((gc.capacity, 2), np.float32)
+  for i, x in enumerate(np.linspace(-0.25, 0.25, n_grasp)):
+    cxy[i] = (x, 0.12)
+    gsw[i] = (np.abs(CENTERS[..., 0] - x) < 0.05) & (CENTERS[..., 1] < 0.10) & (np.abs(CENTERS[..., 2] - 0.1) < 0.03)
+  valid = np.arange(gc.capacity) < n_grasp
+  gc = gc.replace(center_xy=jnp.asarray(cxy), valid=jnp.asarray(valid), swept=jnp.asarray(gsw))
+  return Candidates.create(pc, jnp.asarray(swept), gc)
+
+
+@pytest.fixture(scope="module")
+def wall_decisions():
+  b, c = _belief(True), _candidates()
+  base = DecideParams(doig=DOIGParams(certain_in="before"))
+  out = {}
+  for name, p in (("doig", base), ("oig", dataclasses.replace(base, use_cdc=False))):
+    out[name] = decide_jit(b, c, POOL, GRID, PRED, p)
+  return b, c, out
+
+
+def test_view_when_no_manipulation_can_reveal_anything():
+  b, c = _belief(False), _candidates()
+  d = decide_jit(b, c, POOL, GRID, PRED, DecideParams())
+  assert int(d.skill) == VIEW
+  # an empty, half-unknown shelf: the best view sees unknown space; pushes and grasps touch no object, so
+  # their predicted beliefs only free swept voxels and cannot beat the two-step view utility
+  assert float(d.view_utility) > 0
+  assert float(jnp.max(d.push_utility)) < float(d.view_utility)
+  assert float(jnp.max(d.grasp_utility)) < float(d.view_utility)
+  ref = vpp(b, POOL, GRID, IGParams())
+  np.testing.assert_allclose(float(d.view_utility), float(ref.value), rtol=1e-5)
+  assert int(d.index) == int(ref.best_view) == int(d.next_view)
+
+
+def test_wall_of_certain_objects_prefers_a_manipulation(wall_decisions):
+  b, c, out = wall_decisions
+  d = out["doig"]
+  assert float(d.view_utility) < 1e-3  # the opaque wall hides everything unknown
+  assert int(d.skill) in (PUSH, GRASP)
+  assert float(d.value) > 1.0
+  util = d.grasp_utility if int(d.skill) == GRASP else d.push_utility
+  assert int(d.index) == int(jnp.argmax(util))
+  scores = d.grasp if int(d.skill) == GRASP else d.push
+  assert int(d.next_view) == int(scores.best_view[int(d.index)])
+  # forbidding manipulation this step (a traced flag: no recompilation) falls back to the view
+  f = decide_jit(b, c, POOL, GRID, PRED, DecideParams(doig=DOIGParams(certain_in="before")), None, False)
+  assert int(f.skill) == VIEW
+
+
+def test_no_cdc_and_ms_mem_differ_exactly_by_the_cdc_term(wall_decisions):
+  _, c, out = wall_decisions
+  a, o = out["doig"], out["oig"]
+  for skill in ("push", "grasp"):
+    sa, so = getattr(a, skill), getattr(o, skill)
+    v = np.asarray(getattr(c, "pushes" if skill == "push" else "grasps").valid)
+    np.testing.assert_allclose(np.asarray(sa.oig)[v], np.asarray(so.oig)[v], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(sa.cdc)[v], np.asarray(so.cdc)[v])
+    np.testing.assert_allclose(np.asarray(getattr(a, skill + "_utility"))[v],
+                               np.asarray(sa.oig)[v] - np.asarray(sa.cdc)[v], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(getattr(o, skill + "_utility"))[v], np.asarray(so.oig)[v], rtol=1e-6)
+    assert np.all(np.isneginf(np.asarray(getattr(a, skill + "_utility"))[~v]))
+  # removing part of a certain wall changes certain cells: the term is not zero
+  assert float(np.max(np.asarray(a.grasp.cdc))) > 0
+
+
+def test_scores_equal_doig_batch_on_predicted_beliefs(wall_decisions):
+  b, c, out = wall_decisions
+  params = DOIGParams(certain_in="before")
+  pc, gc = c.pushes, c.grasps
+  after_p = predict_pushes(PRED, b, pc.start_xy, pc.end_xy, c.push_swept, GRID)
+  ref_p = doig_batch(b, after_p, POOL, GRID, IGParams(), params, valid=pc.valid)
+  after_g = predict_grasps(PRED, b, gc.center_xy, gc.swept, GRID)
+  ref_g = doig_batch(b, after_g, POOL, GRID, IGParams(), params, valid=gc.valid)
+  d = out["doig"]
+  for got, ref, v in ((d.push, ref_p, pc.valid), (d.grasp, ref_g, gc.valid)):
+    v = np.asarray(v)
+    np.testing.assert_allclose(np.asarray(got.doig)[v], np.asarray(ref.doig)[v], rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(got.best_view)[v], np.asarray(ref.best_view)[v])
+
+
+def test_screening_rescores_the_winner_on_every_view(wall_decisions):
+  b, c, out = wall_decisions
+  p = DecideParams(doig=DOIGParams(certain_in="before"), screen_every=5)
+  d = decide_jit(b, c, POOL, GRID, PRED, p)
+  full = out["doig"]
+  for skill in ("push", "grasp"):
+    u = np.asarray(getattr(d, skill + "_utility"))
+    i = int(np.argmax(u))
+    np.testing.assert_allclose(u[i], np.asarray(getattr(full, skill + "_utility"))[i], rtol=1e-5)
+    assert np.all(np.asarray(getattr(d, skill).best_view)[np.isfinite(u)] < POOL.num_views)
+
+
+def test_skills_switched_off_are_not_scored():
+  b, c = _belief(True), _candidates()
+  d = decide_jit(b, c, POOL, GRID, PRED, DecideParams(allow_push=False, allow_grasp=False))
+  assert int(d.skill) == VIEW
+  assert np.all(np.isneginf(np.asarray(d.push_utility))) and np.all(np.isneginf(np.asarray(d.grasp_utility)))
+
+
+def test_validation():
+  b, c = _belief(False), _candidates()
+  with pytest.raises(ValueError, match="screen_every"):
+    DecideParams(screen_every=0)
+  with pytest.raises(ValueError, match="vpp_mode"):
+    DecideParams(vpp_mode="greedy")
+  with pytest.raises(ValueError, match="visited"):
+    decide(b, c, POOL, GRID, visited=jnp.zeros(3, bool))
+  with pytest.raises(ValueError, match="candidates"):
+    decide(b, "pushes", POOL, GRID)
+  with pytest.raises(ValueError, match="push_swept"):
+    Candidates.create(c.pushes, c.push_swept[:1], c.grasps)
+  small = GridSpec.from_bounds((-0.4, 0.0, 0.0), (0.4, 0.4, 0.26), 0.04)
+  with pytest.raises(ValueError, match="grid shape"):
+    decide(b, c, POOL, small)
