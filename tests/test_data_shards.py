@@ -140,3 +140,70 @@ def test_partial_job_with_shard_subset(tmp_path):
   assert calls == [1, 3] and not man["complete"] and man["num_examples"] == 6
   man = S.write_shards(str(tmp_path), _job(), make, resume=True, progress=False)
   assert calls == [1, 3, 0, 2, 4] and man["complete"]
+
+
+def test_part_writers_write_disjoint_blocks_and_merge(tmp_path):
+  """Three part writers (multi-host mode) + merge == one writer: same bytes, every shard written once."""
+  clean, multi = tmp_path / "clean", tmp_path / "multi"
+  S.write_shards(str(clean), _job(), _make(0)[0], progress=False)
+  calls = {}
+  for p in (2, 0, 1):  # any order; each writer only touches its block and its own part manifest
+    make, calls[p] = _make(0)
+    man = S.write_shards(str(multi), _job(), make, progress=False, part=(p, 3))
+    assert calls[p] == list(S.part_shards(5, p, 3)) and man["part"]["index"] == p
+    assert os.path.exists(multi / S.part_manifest_name(p, 3)) and not os.path.exists(multi / S.MANIFEST_NAME)
+  assert sorted(i for c in calls.values() for i in c) == list(range(5))  # each shard made exactly once
+  with pytest.raises(ValueError, match="already holds"):  # the same part again, without resume
+    S.write_shards(str(multi), _job(), _make(0)[0], progress=False, part=(1, 3))
+  man = S.merge_parts(str(multi))
+  assert man["complete"] and man["num_examples"] == 14
+  assert man["parts"] == dict(count=3, shards={"0": [0], "1": [1, 2], "2": [3, 4]})
+  ref = S.read_manifest(str(clean))
+  for i in range(5):
+    assert man["shards"][str(i)]["sha256"] == ref["shards"][str(i)]["sha256"]
+  assert sorted(os.listdir(multi)) == [".lock", S.MANIFEST_NAME] + [S.shard_filename(i) for i in range(5)]
+  assert S.ShardedDataset(str(multi), verify=True).verify() == []
+  make, again = _make(0)
+  S.write_shards(str(multi), _job(), make, resume=True, progress=False)
+  assert again == []
+
+
+def test_single_writer_resume_merges_unfinished_parts(tmp_path):
+  make, _ = _make(0)
+  S.write_shards(str(tmp_path), _job(), make, progress=False, part=(0, 2))  # part 1 never ran
+  with pytest.raises(ValueError, match="resume"):
+    S.write_shards(str(tmp_path), _job(), make, progress=False)
+  make2, calls = _make(0)
+  man = S.write_shards(str(tmp_path), _job(), make2, resume=True, progress=False)
+  assert calls == [2, 3, 4] and man["complete"]
+  assert not any(n.startswith("manifest.part-") for n in os.listdir(tmp_path))
+
+
+def test_part_writers_refuse_conflicts(tmp_path):
+  make, _ = _make(0)
+  for bad in ((2, 2), (-1, 3), (0, 0), (1.5, 3), "ab"):
+    with pytest.raises(ValueError, match="part"):
+      S.write_shards(str(tmp_path / "x"), _job(), make, progress=False, part=bad)
+  with open(tmp_path / ".lock", "a+") as f:  # a single writer holds the folder: parts must not start
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with pytest.raises(RuntimeError, match="another process"):
+      S.write_shards(str(tmp_path), _job(), make, progress=False, part=(0, 2))
+  with open(tmp_path / ".lock", "a+") as f:  # a part writer is running: no merge yet
+    fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+    with pytest.raises(RuntimeError, match="still running"):
+      S.merge_parts(str(tmp_path))
+  S.write_shards(str(tmp_path), _job(), make, progress=False, part=(0, 2))
+  S.write_shards(str(tmp_path), _job(seed=9), _make(9)[0], progress=False, part=(1, 2))
+  with pytest.raises(ValueError, match="seed"):
+    S.merge_parts(str(tmp_path))
+  (tmp_path / "empty").mkdir()
+  with pytest.raises(ValueError, match="no manifest"):
+    S.merge_parts(str(tmp_path / "empty"))
+  with pytest.raises(ValueError, match="not a folder"):
+    S.merge_parts(str(tmp_path / "missing"))
+  # two parts that claim the same shard
+  dup = tmp_path / "dup"
+  S.write_shards(str(dup), _job(), make, progress=False, part=(0, 2), shards=[0, 1])
+  S.write_shards(str(dup), _job(), make, progress=False, part=(1, 2), shards=[1, 2])
+  with pytest.raises(ValueError, match="both"):
+    S.merge_parts(str(dup))

@@ -4,6 +4,16 @@
   msmem generate grasps --out data/grasps --resume        # continue after a crash
   msmem generate grasps --out /tmp/tiny --preset tiny     # 4 scenes, seconds
   msmem generate grasps --bench --scenes 6                # scenes/hour on this device
+  msmem generate grasps --out data/grasps --devices 4 --batch-scenes 16   # 4 local devices
+
+Scaling out (`msmem_jax.distributed`): the batched JAX stages (view rendering, exact grasp collision
+checks) shard their scene axis over a 1-D mesh of the local devices (``--devices``, default all);
+``--batch-scenes`` scenes go through them together. The data are the same for any device count and
+batch size. Several hosts: start one process per host with ``--distributed`` and
+``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID`` set (see the README); each
+process writes only its block of shards and process 0 merges the manifests at the end. Without
+`jax.distributed` (e.g. a scheduler's job array), ``--process-index i --process-count n`` runs part
+``i`` of ``n`` and ``--merge`` folds the finished parts into the manifest.
 
 The dataset layout and its guarantees are those of `msmem_jax.data.shards`; what an example holds is
 documented in `msmem_jax.data.grasp_data`. Shard ``i`` is a pure function of ``(--seed, i)`` and the
@@ -41,6 +51,15 @@ def _parser() -> argparse.ArgumentParser:
   p.add_argument("--jax-cache", default=None, help="persistent JAX compilation cache folder")
   p.add_argument("--bench", action="store_true", help="measure scenes/hour instead of writing --out")
   p.add_argument("--bench-out", default=None, help="append the benchmark's JSON lines to this file")
+  p.add_argument("--devices", type=int, default=None,
+                 help="shard the batched stages over the first N local devices (default: all)")
+  p.add_argument("--batch-scenes", type=int, default=None,
+                 help="scenes rendered and collision-checked together (default: a shard's scenes)")
+  p.add_argument("--distributed", action="store_true",
+                 help="start jax.distributed from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID")
+  p.add_argument("--process-index", type=int, default=None, help="write part I of --process-count (no jax.distributed)")
+  p.add_argument("--process-count", type=int, default=None, help="number of independent writer processes")
+  p.add_argument("--merge", action="store_true", help="merge the part manifests in --out and exit")
   return p
 
 
@@ -85,6 +104,9 @@ def bench(args, collision_fn: Callable | None = None) -> list[dict]:
   if args.source:
     over["source"] = args.source
   cfg = gd.GraspDataConfig.preset(args.preset, **over)
+  from msmem_jax import distributed  # pylint: disable=import-outside-toplevel
+
+  mesh = distributed.default_mesh(devices=args.devices)
   root = args.out or tempfile.mkdtemp(prefix="msmem-grasp-bench-")
   cache = os.path.join(root, "antipodal")
   t0 = time.perf_counter()
@@ -93,13 +115,13 @@ def bench(args, collision_fn: Callable | None = None) -> list[dict]:
   per_class = {int(k): len(v) for k, v in res.table.items()}
   timings: dict = {}
   t0 = time.perf_counter()
-  first = gd.make_shard(0, args.seed, cfg, res, {})
+  first = gd.make_shard(0, args.seed, cfg, res, {}, mesh=mesh, batch_scenes=args.batch_scenes)
   t_first = time.perf_counter() - t0
   n_first = len(first["scene_index"])
   t0 = time.perf_counter()
   done, shapes, stats = 0, {}, dict(points=[], positives=[], gt=[], free=[], checked=[], candidates=[])
   for i in range(1, cfg.num_shards):
-    sh = gd.make_shard(i, args.seed, cfg, res, timings)
+    sh = gd.make_shard(i, args.seed, cfg, res, timings, mesh=mesh, batch_scenes=args.batch_scenes)
     done += len(sh["scene_index"])
     shapes = {k: [list(v.shape[1:]), v.dtype.str] for k, v in sh.items()}
     stats["points"] += sh["point_mask"].sum(1).tolist()
@@ -115,7 +137,8 @@ def bench(args, collision_fn: Callable | None = None) -> list[dict]:
 
   common = dict(device=_device(), preset=args.preset, source=cfg.source, jax=jax.__version__,
                 date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                cpu_count=os.cpu_count())
+                cpu_count=os.cpu_count(), devices=distributed.mesh_size(mesh),
+                batch_scenes=args.batch_scenes or cfg.shard_size)
   rows = [dict(name="grasp_data_antipodal_tables", seconds=t_table, grasps_per_class=per_class,
                num_grasps_config=cfg.antipodal.num_grasps, **common),
           dict(name="grasp_data_first_shard", seconds=t_first, scenes=n_first,
@@ -143,26 +166,63 @@ def main(argv: Sequence[str] | None = None, collision_fn: Callable | None = None
 
     jax.config.update("jax_compilation_cache_dir", args.jax_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  for name in ("scenes", "shard_size"):
+  for name in ("scenes", "shard_size", "devices", "batch_scenes", "process_count"):
     v = getattr(args, name)
     if v is not None and v < 1:
       _parser().error(f"--{name.replace('_', '-')} must be a positive integer, got {v}")
+  if (args.process_index is None) != (args.process_count is None):
+    _parser().error("--process-index and --process-count go together")
+  if args.process_index is not None and not 0 <= args.process_index < args.process_count:
+    _parser().error(f"--process-index must lie in 0..{args.process_count - 1}, got {args.process_index}")
+  if args.distributed and args.process_index is not None:
+    _parser().error("--distributed takes the process index and count from jax.distributed; drop --process-*")
+  if args.distributed:
+    from msmem_jax.distributed import initialize_distributed  # pylint: disable=import-outside-toplevel
+
+    try:
+      initialize_distributed()
+    except ValueError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
+  if args.merge:
+    if not args.out:
+      _parser().error("--merge needs --out")
+    from msmem_jax.data.shards import merge_parts  # pylint: disable=import-outside-toplevel
+
+    try:
+      man = merge_parts(args.out)
+    except (ValueError, RuntimeError) as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
+    print(json.dumps(dict(out=args.out, complete=man["complete"], shards=len(man["shards"]),
+                          num_shards=man["num_shards"], scenes=man["num_examples"])))
+    return 0
+  if args.devices is not None:
+    import jax  # pylint: disable=import-outside-toplevel
+
+    if args.devices > len(jax.local_devices()):
+      _parser().error(f"--devices {args.devices}: only {len(jax.local_devices())} local devices "
+                      f"(on CPU, set XLA_FLAGS=--xla_force_host_platform_device_count=N)")
   if args.bench:
     bench(args, collision_fn)
     return 0
   if not args.out:
     _parser().error("--out is required (or use --bench)")
+  from msmem_jax import distributed  # pylint: disable=import-outside-toplevel
   from msmem_jax.data.grasp_data import generate_grasp_data  # pylint: disable=import-outside-toplevel
 
   cfg = config_from_args(args)
+  process = None if args.process_index is None else (args.process_index, args.process_count)
   try:
     man = generate_grasp_data(args.out, cfg, seed=args.seed, resume=args.resume, progress=not args.no_progress,
-                              collision_fn=collision_fn)
+                              collision_fn=collision_fn, mesh=distributed.default_mesh(devices=args.devices),
+                              batch_scenes=args.batch_scenes, process=process)
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print(json.dumps(dict(out=args.out, complete=man["complete"], shards=len(man["shards"]),
-                        num_shards=man["num_shards"], scenes=man["num_examples"], resumed=man.get("resumed", 0))))
+                        num_shards=man["num_shards"], scenes=man["num_examples"], resumed=man.get("resumed", 0),
+                        **({"part": man["part"]} if "part" in man else {}))))
   return 0
 
 

@@ -58,6 +58,13 @@ num_checked         ()          int32
 num_free            ()          int32
 ==================  ==========  ========  ====================================================
 
+Scale-out (`msmem_jax.distributed`): the JAX-heavy stages take a device ``mesh`` (default: all local
+devices) and shard their batch axis over it — the (scene, view) pairs of a batch of scenes for the
+renderer, the scenes of a batch for the exact collision checks (run in lockstep, one sharded call per
+round). Each device runs the same per-item program whatever the device count, so the data are the same
+(byte for byte) on 1 or N devices and for any ``batch_scenes``. Several processes (hosts) each write
+their own block of shards (`generate_grasp_data`, ``process``).
+
 A shard stacks ``shard_size`` examples along a leading axis. Everything in example ``j`` derives from
 ``(seed, j)`` — the scene key is ``fold_in(key(seed), j)``, host randomness ``SeedSequence([seed, j])``
 — and the antipodal tables from ``antipodal_seed`` (default: the job seed), so shards regenerate
@@ -78,10 +85,11 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
+from msmem_jax import distributed
 from msmem_jax.data import shards as shard_io
 from msmem_jax.data.pointcloud import contact_labels, merged_point_cloud, voxel_downsample
-from msmem_jax.data.scene_grasps import (SHELF_INWARD, CollisionFn, SceneGrasps, draw_candidates, prefilter_collisions,
-                                         scene_ground_truth)
+from msmem_jax.data.scene_grasps import (SHELF_INWARD, CollisionFn, SceneGrasps, batch_ground_truth, draw_candidates,
+                                         prefilter_collisions, scene_ground_truth)
 from msmem_jax.geometry.camera import MEM_FAR, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp import antipodal as ap
@@ -128,7 +136,7 @@ class GraspDataConfig:
       not fit the 0.255 m compartment (the hand alone is 0.24 m long), so 0 loses nothing in practice.
     collision_margin: safety margin (metres) by which the exact check inflates the obstacles
       (`CollisionConfig.margin`; the prefilter only flags certain collisions, so it needs none).
-    render_batch: views rendered per jitted call (fixed, padded).
+    render_batch: (scene, view) pairs rendered per device per jitted call (fixed, padded).
     fpp_threshold: E[occupancy] threshold of the FPP surface (``source="fpp"``).
     far: far clip of the cameras (metres).
   """
@@ -242,35 +250,38 @@ def scene_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
 
 # ------------------------------------------------------------------------------------- rendering
 @functools.lru_cache(maxsize=8)
-def _renderer(library: ObjectLibrary, shelf: ShelfSpec, far: float):
-  """jit(vmap) over (scene, one-view pool) pairs: ``(scenes (B, ...), pools (B, 1, ...)) -> (depth, cls)``."""
+def _renderer(library: ObjectLibrary, shelf: ShelfSpec, far: float, mesh):
+  """Sharded vmap over (scene, one-view pool) pairs: ``(scenes (P, ...), pools (P, 1, ...)) -> (depth, cls)``."""
   cast = CastConfig()
 
   def one(scene, pool):
     d, c = render_views(scene, pool, library, shelf, far, True, cast)
     return d[0], c[0]
 
-  return jax.jit(jax.vmap(one))
+  return distributed.sharded_vmap(one, mesh)
 
 
 def _render_pairs(scenes: Sequence[Scene], pairs: np.ndarray, pool: ViewPool, config: GraspDataConfig,
-                  library: ObjectLibrary, shelf: ShelfSpec):
-  """Depth/class images ``(P, rows·cols)`` of (scene, view) ``pairs`` ``(P, 2)``, ``render_batch`` per call."""
-  fn = _renderer(library, shelf, float(config.far))
+                  library: ObjectLibrary, shelf: ShelfSpec, mesh=None):
+  """Depth/class images ``(P, rows·cols)`` of (scene, view) ``pairs`` ``(P, 2)``.
+
+  The pairs axis is sharded over ``mesh`` (default `distributed.default_mesh()`): each call renders
+  ``render_batch`` pairs per device (padded), so every device runs the same program whatever their count.
+  """
+  mesh = distributed.default_mesh() if mesh is None else mesh
+  fn = _renderer(library, shelf, float(config.far), mesh)
   stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *scenes)
-  b = config.render_batch
+  arr = _pool_arrays(config.view_stride)
+  b = config.render_batch * distributed.mesh_size(mesh)
   depth, cls = [], []
   for s in range(0, len(pairs), b):
     chunk = pairs[s:s + b]
-    k = len(chunk)
-    chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - k, 0)])
-    sc = jax.tree.map(lambda x: jnp.asarray(x[chunk[:, 0]]), stacked)
-    v = chunk[:, 1]
-    arr = _pool_arrays(config.view_stride)
-    sub = pool.replace(**{name: jnp.asarray(a[v][:, None]) for name, a in arr.items()})
-    d, c = fn(sc, sub)
-    depth.append(np.asarray(d).reshape(b, -1)[:k])
-    cls.append(np.asarray(c).reshape(b, -1)[:k])
+    sc = jax.tree.map(lambda x: x[chunk[:, 0]], stacked)
+    sub = pool.replace(**{name: a[chunk[:, 1]][:, None] for name, a in arr.items()})
+    batch = distributed.shard_batch((sc, sub), mesh, multiple=config.render_batch)
+    d, c = distributed.unshard(fn(*batch.tree), batch.size)
+    depth.append(d.reshape(batch.size, -1))
+    cls.append(c.reshape(batch.size, -1))
   return np.concatenate(depth), np.concatenate(cls)
 
 
@@ -359,8 +370,15 @@ def _sample(seed: int, index: int, config: GraspDataConfig, library: ObjectLibra
 
 
 def make_shard(index: int, seed: int, config: GraspDataConfig, resources: "GraspResources | None" = None,
-               timings: dict | None = None, advance: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+               timings: dict | None = None, advance: Callable[[int], None] | None = None, mesh=None,
+               batch_scenes: int | None = None) -> dict[str, np.ndarray]:
   """The arrays of shard ``index`` of the job ``(seed, config)`` (a pure function of these).
+
+  The shard's scenes are processed ``batch_scenes`` at a time: the views of all scenes of a batch are
+  rendered in sharded calls over the (scene, view) pairs, and their exact grasp collision checks run in
+  lockstep, one sharded call per round (`scene_grasps.batch_ground_truth`). Scene sampling, point
+  clouds, the prefilter and the labels stay on the host (numpy / C MuJoCo). Every scene's randomness
+  comes from ``(seed, scene index)`` only, so the result is the same for any mesh and batch size.
 
   Args:
     index: shard index.
@@ -368,13 +386,35 @@ def make_shard(index: int, seed: int, config: GraspDataConfig, resources: "Grasp
     config: `GraspDataConfig`.
     resources: library, shelf, antipodal table and collision function (built from the config when None).
     timings: optional dict that accumulates seconds per stage (scene, render, cloud, grasps, labels).
-    advance: optional progress callback, called with 1 after every scene.
+    advance: optional progress callback, called with the number of scenes finished after every batch.
+    mesh: the device `jax.sharding.Mesh` the batched stages shard over (default
+      `msmem_jax.distributed.default_mesh()`: all local devices).
+    batch_scenes: scenes per batch (default: the whole shard). Larger batches keep more devices busy
+      and need more memory; the data does not change.
 
   Returns:
     ``{key: (S, ...)}`` stacked examples (see the module docstring).
   """
   res = resources or build_resources(seed, config)
   timings = timings if timings is not None else {}
+  mesh = distributed.default_mesh() if mesh is None else mesh
+  idx = list(config.shard_scenes(index))
+  if batch_scenes is None:
+    batch_scenes = config.shard_size
+  if isinstance(batch_scenes, bool) or not isinstance(batch_scenes, (int, np.integer)) or batch_scenes < 1:
+    raise ValueError(f"batch_scenes must be a positive integer or None, got {batch_scenes!r}")
+  width = min(int(batch_scenes), config.shard_size)  # fixed per job: the batched checks compile once
+  examples = []
+  for s in range(0, len(idx), width):
+    examples += _make_examples(idx[s:s + width], seed, config, res, timings, mesh, width)
+    if advance is not None:
+      advance(len(idx[s:s + width]))
+  return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
+
+
+def _make_examples(idx: Sequence[int], seed: int, config: GraspDataConfig, res: "GraspResources", timings: dict,
+                   mesh, width: int) -> list[dict[str, np.ndarray]]:
+  """The examples of the global scene indices ``idx`` (one batch; see `make_shard`)."""
   clock = time.perf_counter
 
   def tick(name, t0):
@@ -383,7 +423,6 @@ def make_shard(index: int, seed: int, config: GraspDataConfig, resources: "Grasp
   lib, shelf = res.library, res.shelf
   pool = _pool(config.view_stride)
   grid = config.grid_spec
-  idx = list(config.shard_scenes(index))
   t0 = clock()
   scenes = [_sample(seed, j, config, lib, shelf) for j in idx]
   rngs = [scene_rng(seed, j) for j in idx]
@@ -395,25 +434,28 @@ def make_shard(index: int, seed: int, config: GraspDataConfig, resources: "Grasp
   pairs = np.array([(s, v) for s, vs in enumerate(views) for v in vs], np.int64)
   tick("scene", t0)
   t0 = clock()
-  depth, cls = _render_pairs(scenes, pairs, pool, config, lib, shelf)
+  depth, cls = _render_pairs(scenes, pairs, pool, config, lib, shelf, mesh)
   tick("render", t0)
-  examples = []
-  for s, (j, scene, rng, vs) in enumerate(zip(idx, scenes, rngs, views)):
-    t0 = clock()
+  t0 = clock()
+  arr = _pool_arrays(config.view_stride)
+  clouds = []
+  for s, (j, rng, vs) in enumerate(zip(idx, rngs, views)):
     rows = np.flatnonzero(pairs[:, 0] == s)
-    arr = _pool_arrays(config.view_stride)
     pts, mask, pcls, raw, raw_cls = merged_point_cloud(
         depth[rows], cls[rows], arr["poses"][vs, :3, 3], arr["directions"][vs], arr["depth_factor"][vs], grid,
         config.num_points, rng)
     if config.source == "fpp":
       pts, mask, pcls = _fpp_cloud(depth[rows], cls[rows], vs, raw, raw_cls, config, lib,
                                    jax.random.fold_in(scene_key(seed, j), 1))
-    tick("cloud", t0)
-    t0 = clock()
-    gt, stats = scene_ground_truth(scene, res.table, rng, config, lib, shelf, res.collision_fn)
-    tick("grasps", t0)
-    t0 = clock()
-    m = config.num_gt[1]
+    clouds.append((pts, mask, pcls))
+  tick("cloud", t0)
+  t0 = clock()
+  truth = batch_ground_truth(scenes, res.table, rngs, config, lib, shelf, res.collision_fn, mesh, width)
+  tick("grasps", t0)
+  t0 = clock()
+  examples = []
+  m = config.num_gt[1]
+  for j, scene, vs, (pts, mask, pcls), (gt, stats) in zip(idx, scenes, views, clouds, truth):
     n_gt = len(gt)
     pad3 = lambda x: np.concatenate([np.asarray(x, np.float32), np.zeros((m - n_gt, 3), np.float32)])  # noqa: E731
     gt_mask = np.arange(m) < n_gt
@@ -431,11 +473,9 @@ def make_shard(index: int, seed: int, config: GraspDataConfig, resources: "Grasp
         num_free=np.int32(stats["free"]))
     ex.update(contact_labels(pts, mask, ex["gt_contact1"], ex["gt_contact2"], ex["gt_baseline"], ex["gt_approach"],
                              ex["gt_width"], gt_mask, config.label_radius))
-    tick("labels", t0)
     examples.append(ex)
-    if advance is not None:
-      advance(1)
-  return {k: np.stack([e[k] for e in examples]) for k in examples[0]}
+  tick("labels", t0)
+  return examples
 
 
 def build_resources(seed: int, config: GraspDataConfig, library: ObjectLibrary | None = None,
@@ -452,7 +492,8 @@ def build_resources(seed: int, config: GraspDataConfig, library: ObjectLibrary |
 def generate_grasp_data(out: str, config: GraspDataConfig | None = None, seed: int = 0, resume: bool = False,
                         progress: bool = True, collision_fn: CollisionFn | None = None,
                         library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
-                        shards: Sequence[int] | None = None, timings: dict | None = None) -> dict:
+                        shards: Sequence[int] | None = None, timings: dict | None = None, mesh=None,
+                        batch_scenes: int | None = None, process: tuple[int, int] | None = None) -> dict:
   """Run (or resume) the FE-vMF data job into the folder ``out``.
 
   Args:
@@ -466,9 +507,18 @@ def generate_grasp_data(out: str, config: GraspDataConfig | None = None, seed: i
     library, shelf: object library and shelf (defaults).
     shards: only these shard indices.
     timings: optional dict accumulating seconds per stage.
+    mesh: the device `jax.sharding.Mesh` of the batched stages (default: all local devices).
+    batch_scenes: scenes per batch (default: a shard's); see `make_shard`.
+    process: ``(index, count)`` of this writer among several (default ``(jax.process_index(),
+      jax.process_count())``). With ``count > 1`` the process writes only the shards it owns
+      (`msmem_jax.distributed.process_slice` over the shards) into its own part manifest; under
+      `jax.distributed` every process then waits at a barrier and process 0 merges the parts into
+      ``manifest.json`` (`shards.merge_parts`). An explicit ``process`` in a single JAX process (e.g.
+      independent jobs started by a scheduler) returns the part manifest; merge with
+      `shards.merge_parts` or a later ``resume=True`` run.
 
   Returns:
-    The manifest dict.
+    The manifest dict (the merged one under `jax.distributed`, else this writer's).
   """
   config = config or GraspDataConfig()
   library = library or default_library()
@@ -476,13 +526,29 @@ def generate_grasp_data(out: str, config: GraspDataConfig | None = None, seed: i
   cfg_record = dict(data=config, library=[c.name for c in library.classes], shelf=shelf,
                     collision=("default" if collision_fn is None else getattr(collision_fn, "__name__", "custom")))
   job = shard_io.ShardJob(DATASET_NAME, config.num_shards, int(seed), cfg_record, config.num_scenes)
+  index, count = process if process is not None else (jax.process_index(), jax.process_count())
+  owned = list(distributed.process_slice(config.num_shards, index, count))
+  if shards is not None:
+    keep = {int(i) for i in shards}
+    owned = [i for i in owned if i in keep]
+  mesh = distributed.default_mesh() if mesh is None else mesh
   os.makedirs(out, exist_ok=True)
   holder: dict = {}
 
   def make(i, advance):
     if "res" not in holder:  # built lazily: nothing to do when every shard is already complete
       holder["res"] = build_resources(seed, config, library, shelf, collision_fn, os.path.join(out, "antipodal"))
-    return make_shard(i, seed, config, holder["res"], timings, advance)
+    return make_shard(i, seed, config, holder["res"], timings, advance, mesh, batch_scenes)
 
-  return shard_io.write_shards(out, job, make, resume=resume, progress=progress, desc="grasp data", shards=shards,
-                               report_examples=True)
+  if count == 1:
+    return shard_io.write_shards(out, job, make, resume=resume, progress=progress, desc="grasp data", shards=shards,
+                                 report_examples=True)
+  man = shard_io.write_shards(out, job, make, resume=resume, progress=progress, desc="grasp data", shards=owned,
+                              report_examples=True, part=(index, count))
+  if jax.process_count() > 1 and count == jax.process_count():
+    distributed.barrier("msmem_grasp_data_written")
+    if index == 0:
+      shard_io.merge_parts(out)
+    distributed.barrier("msmem_grasp_data_merged")
+    man = shard_io.read_manifest(out)
+  return man

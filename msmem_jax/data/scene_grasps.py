@@ -13,6 +13,7 @@ import functools
 import math
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -25,7 +26,8 @@ from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 if TYPE_CHECKING:  # pragma: no cover
   from msmem_jax.data.grasp_data import GraspDataConfig
 
-__all__ = ["SHELF_INWARD", "SceneGrasps", "draw_candidates", "prefilter_collisions", "scene_ground_truth"]
+__all__ = ["SHELF_INWARD", "SceneGrasps", "batch_ground_truth", "draw_candidates", "prefilter_collisions",
+           "scene_ground_truth"]
 
 #: The direction into the shelf through its open front (`ShelfSpec`: the front is the y = interior_lower.y
 #: face, the boards close the other sides).
@@ -212,26 +214,16 @@ def _free_mask(result) -> np.ndarray:
   return np.asarray(free, bool)
 
 
-def scene_ground_truth(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: np.random.Generator,
-                       config: "GraspDataConfig", library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
-                       collision_fn: CollisionFn | None = None) -> tuple[SceneGrasps, dict]:
-  """Collision-free GT grasps of one scene (App. C step ii), at most ``config.num_gt[1]``.
+def _ground_truth_steps(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: np.random.Generator,
+                        config: "GraspDataConfig", library: ObjectLibrary, shelf: ShelfSpec):
+  """`scene_ground_truth` as a generator: yields the exact checks it needs, receives their free masks.
 
-  Candidates come from ``table`` (object-frame antipodal grasps per class id), are screened by
-  `prefilter_collisions` and checked exactly by ``collision_fn`` (default
-  `msmem_jax.grasp.collision.scene_grasp_collisions`; called as ``fn(scene, pos, rot, width,
-  library=, shelf=, spec=[, config=])`` and returning an object with a ``free`` mask, or the mask) in
-  batches of ``config.check_batch`` (padded, so it compiles once).
-
-  Returns:
-    ``(grasps, stats)``: the kept GT grasps (random order) and counts (candidates, prefiltered
-    survivors, checked, free).
+  Yields ``(pos (C, 3), rot (C, 3, 3), width (C,))`` float32 batches of ``C = config.check_batch``
+  grasps (padded with copies of the first); the caller sends back the ``(C,)`` free mask of each
+  (padding rows are ignored). Returns ``(grasps, stats)``. All randomness is drawn from ``rng`` in the
+  same order whoever runs the checks, so a scene's result does not depend on how checks are batched.
   """
-  library = library or default_library()
-  shelf = shelf or ShelfSpec()
   spec = config.antipodal.gripper
-  fn = collision_fn or _default_collision_fn()
-  ccfg = _collision_config(config) if collision_fn is None else None
   target = int(rng.integers(config.num_gt[0], config.num_gt[1] + 1))
   used: dict[int, np.ndarray] = {}
   stats = dict(candidates=0, prefiltered=0, checked=0, free=0)
@@ -262,11 +254,8 @@ def scene_ground_truth(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: 
     pad = np.r_[np.arange(k), np.zeros(config.check_batch - k, np.int64)]  # fixed size: one compile
     padded = batch.take(pad)
     t, r = ap.grasp_poses(padded.contact1, padded.baseline, padded.approach, padded.width)
-    kwargs = dict(library=library, shelf=shelf, spec=spec)
-    if ccfg is not None:
-      kwargs["config"] = ccfg
-    free = _free_mask(fn(scene, np.asarray(t, np.float32), np.asarray(r, np.float32),
-                         np.asarray(padded.width, np.float32), **kwargs))[:k]
+    free = _free_mask((yield (np.asarray(t, np.float32), np.asarray(r, np.float32),
+                              np.asarray(padded.width, np.float32))))[:k]
     checks += 1
     stats["checked"] += k
     free_parts.append(batch.take(np.flatnonzero(free)))
@@ -276,3 +265,125 @@ def scene_ground_truth(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: 
   if len(gt) > target:
     gt = gt.take(np.sort(rng.choice(len(gt), target, replace=False)))
   return gt.take(rng.permutation(len(gt))), stats
+
+
+def scene_ground_truth(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: np.random.Generator,
+                       config: "GraspDataConfig", library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
+                       collision_fn: CollisionFn | None = None) -> tuple[SceneGrasps, dict]:
+  """Collision-free GT grasps of one scene (App. C step ii), at most ``config.num_gt[1]``.
+
+  Candidates come from ``table`` (object-frame antipodal grasps per class id), are screened by
+  `prefilter_collisions` and checked exactly by ``collision_fn`` (default
+  `msmem_jax.grasp.collision.scene_grasp_collisions`; called as ``fn(scene, pos, rot, width,
+  library=, shelf=, spec=[, config=])`` and returning an object with a ``free`` mask, or the mask) in
+  batches of ``config.check_batch`` (padded, so it compiles once). `batch_ground_truth` does the same
+  for many scenes at once, their checks sharded over devices.
+
+  Returns:
+    ``(grasps, stats)``: the kept GT grasps (random order) and counts (candidates, prefiltered
+    survivors, checked, free).
+  """
+  library = library or default_library()
+  shelf = shelf or ShelfSpec()
+  fn = collision_fn or _default_collision_fn()
+  kwargs = dict(library=library, shelf=shelf, spec=config.antipodal.gripper)
+  ccfg = _collision_config(config) if collision_fn is None else None
+  if ccfg is not None:
+    kwargs["config"] = ccfg
+  steps = _ground_truth_steps(scene, table, rng, config, library, shelf)
+  try:
+    request = next(steps)
+    while True:
+      request = steps.send(fn(scene, *request, **kwargs))
+  except StopIteration as stop:
+    return stop.value
+
+
+@functools.lru_cache(maxsize=16)
+def _sharded_checker(library: ObjectLibrary, shelf: ShelfSpec, spec: GripperSpec, ccfg, mesh):
+  """``(active (W,), scenes (W, ...), pos (W, C, 3), rot (W, C, 3, 3), width (W, C)) -> free (W, C)``.
+
+  Sharded over the scene axis of ``mesh``; each device runs its scenes one at a time (`jax.lax.map`),
+  so the culling branch of the exact check stays a real branch, and inactive rows are skipped.
+  """
+  from msmem_jax import distributed  # pylint: disable=import-outside-toplevel
+  from msmem_jax.grasp.collision import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
+
+  def one(active, scene, pos, rot, width):
+    def check():
+      return scene_grasp_collisions(scene, pos, rot, width, library=library, shelf=shelf, spec=spec, config=ccfg).free
+
+    return jax.lax.cond(active, check, lambda: jnp.zeros(width.shape, bool))
+
+  return distributed.sharded_vmap(one, mesh, sequential=True)
+
+
+def batch_ground_truth(scenes: Sequence[Scene], table: Mapping[int, ap.ObjectGrasps],
+                       rngs: Sequence[np.random.Generator], config: "GraspDataConfig",
+                       library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
+                       collision_fn: CollisionFn | None = None, mesh=None,
+                       width: int | None = None) -> list[tuple[SceneGrasps, dict]]:
+  """`scene_ground_truth` of several scenes, their exact checks batched and sharded over ``mesh``.
+
+  The scenes advance in lockstep: every round, each scene still searching contributes its next check
+  batch, and one sharded call (`msmem_jax.distributed.sharded_vmap` over the scene axis, scenes dealt
+  round-robin to the devices) checks them all. Each scene draws from its own ``rng`` exactly as
+  `scene_ground_truth` does, so results do not depend on the device count, the batch or its order.
+  A custom ``collision_fn`` has no batched form: it is called scene by scene on the host.
+
+  Args:
+    scenes: unbatched `Scene` values. rngs: one generator per scene.
+    table, config, library, shelf, collision_fn: as in `scene_ground_truth`.
+    mesh: the device `Mesh` (default `msmem_jax.distributed.default_mesh()`).
+    width: scene rows per sharded call (rounded up to a multiple of the mesh size; default
+      ``len(scenes)``); keep it fixed across calls so the check compiles once.
+
+  Returns:
+    ``[(grasps, stats), ...]`` per scene.
+  """
+  from msmem_jax import distributed  # pylint: disable=import-outside-toplevel
+
+  if len(scenes) != len(rngs):
+    raise ValueError(f"rngs must hold one generator per scene: {len(rngs)} for {len(scenes)} scenes")
+  library = library or default_library()
+  shelf = shelf or ShelfSpec()
+  if collision_fn is not None:
+    return [scene_ground_truth(s, table, g, config, library, shelf, collision_fn) for s, g in zip(scenes, rngs)]
+  if not scenes:
+    return []
+  mesh = distributed.default_mesh() if mesh is None else mesh
+  ndev = distributed.mesh_size(mesh)
+  per_dev = -(-max(int(width or len(scenes)), 1) // ndev)
+  w = per_dev * ndev
+  checker = _sharded_checker(library, shelf, config.antipodal.gripper, _collision_config(config), mesh)
+  results: list = [None] * len(scenes)
+  pending: dict[int, tuple] = {}
+  gens = [_ground_truth_steps(s, table, g, config, library, shelf) for s, g in zip(scenes, rngs)]
+
+  def advance(b, value=None, first=False):
+    try:
+      pending[b] = next(gens[b]) if first else gens[b].send(value)
+    except StopIteration as stop:
+      pending.pop(b, None)
+      results[b] = stop.value
+
+  for b in range(len(scenes)):
+    advance(b, first=True)
+  host = [jax.tree.map(np.asarray, s) for s in scenes]
+  while pending:
+    todo = sorted(pending)
+    for start in range(0, len(todo), w):
+      group = todo[start:start + w]
+      j = np.arange(len(group))
+      rows = (j % ndev) * per_dev + j // ndev  # deal the scenes round-robin over the devices
+      src = np.full(w, group[0])
+      src[rows] = group
+      active = np.zeros(w, bool)
+      active[rows] = True
+      sc = jax.tree.map(lambda *x: np.stack(x), *[host[b] for b in src])
+      req = [np.stack([pending[b][k] for b in src]) for k in range(3)]
+      placed = distributed.shard_batch((active, sc) + tuple(req), mesh)
+      free = distributed.unshard(checker(*placed.tree))
+      for b, row in zip(group, rows):
+        advance(b, free[row])
+  return results

@@ -5,7 +5,8 @@ Layout of a dataset folder::
   <root>/manifest.json        the manifest (JSON, rewritten atomically after every completed shard)
   <root>/shard-00000.npz      shard 0: arrays that share a leading example axis
   <root>/shard-00001.npz      ...
-  <root>/.lock                held (``flock``) while a writer runs
+  <root>/.lock                held (``flock``) while a writer runs (shared by part writers)
+  <root>/manifest.part-00001-of-00004.json   a part writer's manifest (until `merge_parts`)
 
 Guarantees (DESIGN.md §4, anchors.md §D):
 
@@ -23,6 +24,12 @@ Guarantees (DESIGN.md §4, anchors.md §D):
   recorded size and sha256; anything else (missing, partial, corrupted, or written but not yet in the
   manifest) is regenerated. Leftover temporary files are removed. Resuming with a different job
   (seed, shard count or config) is refused.
+* **several writer processes** (multi-host) — ``write_shards(..., part=(p, c))``: process ``p`` of ``c``
+  writes only its shards (default: the contiguous block ``p·n//c .. (p+1)·n//c - 1``) and records them
+  in its own ``manifest.part-<p>-of-<c>.json`` (no shared file is rewritten, so no cross-host locking
+  is needed); `merge_parts` (run once, by process 0, after every process is done) folds the parts into
+  ``manifest.json``. With disjoint parts every shard is written exactly once. A single-writer resume
+  merges leftover parts first.
 
 Reading: `ShardedDataset` (``len``, ``shard(i)``, iteration over shards or examples, `load` to
 concatenate, `verify`).
@@ -45,13 +52,15 @@ from typing import Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 __all__ = ["MANIFEST_NAME", "ShardJob", "ShardedDataset", "config_hash", "file_sha256", "library_versions",
-           "npz_bytes", "read_manifest", "shard_filename", "write_atomic", "write_shards"]
+           "merge_parts", "npz_bytes", "part_manifest_name", "part_shards", "read_manifest", "shard_filename",
+           "write_atomic", "write_shards"]
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "msmem_jax.shards"
 FORMAT_VERSION = 1
 _TMP_PREFIX = ".tmp-"
 _LOCK_NAME = ".lock"
+_PART_PREFIX = "manifest.part-"
 #: Zip member timestamp of every shard (the zip format's epoch): fixed, so bytes are reproducible.
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 
@@ -61,6 +70,34 @@ def shard_filename(index: int, num_shards: int | None = None) -> str:
   """``shard-00042.npz`` (at least 5 digits, more when ``num_shards`` needs them)."""
   digits = max(5, len(str(max(int(num_shards or 0) - 1, 0))))
   return f"shard-{int(index):0{digits}d}.npz"
+
+
+def part_manifest_name(index: int, count: int) -> str:
+  """``manifest.part-00001-of-00004.json``: the manifest of writer process ``index`` of ``count``."""
+  return f"{_PART_PREFIX}{int(index):05d}-of-{int(count):05d}.json"
+
+
+def part_shards(num_shards: int, index: int, count: int) -> range:
+  """The shards owned by part ``index`` of ``count``: the contiguous block ``index·n//count ..``.
+
+  The blocks of ``0..count-1`` partition ``range(num_shards)`` and differ in size by at most one (the
+  same rule as `msmem_jax.distributed.process_slice`).
+  """
+  n, c, p = int(num_shards), int(count), int(index)
+  return range(p * n // c, (p + 1) * n // c)
+
+
+def _check_part(part) -> tuple[int, int] | None:
+  if part is None:
+    return None
+  try:
+    index, count = (int(v) for v in part)
+    ok = all(not isinstance(v, bool) and float(v).is_integer() for v in part)
+  except (TypeError, ValueError):
+    ok = False
+  if not ok or count < 1 or not 0 <= index < count:
+    raise ValueError(f"part must be (index, count) integers with 0 <= index < count, got {part!r}")
+  return None if count == 1 else (index, count)
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray], compresslevel: int = 6) -> bytes:
@@ -182,11 +219,11 @@ def read_manifest(root: str) -> dict:
   return man
 
 
-def _write_manifest(root: str, man: dict) -> None:
+def _write_manifest(root: str, man: dict, path: str | None = None) -> None:
   man["updated"] = _now()
   man["complete"] = len(man["shards"]) == man["num_shards"]
   man["num_examples"] = int(sum(s["num_examples"] for s in man["shards"].values()))
-  write_atomic(os.path.join(root, MANIFEST_NAME), (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
+  write_atomic(path or os.path.join(root, MANIFEST_NAME), (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
 
 
 # ------------------------------------------------------------------------------------- writing
@@ -227,9 +264,12 @@ def _shard_ok(root: str, entry: Mapping) -> bool:
     return False
 
 
-def _cleanup_tmp(root: str) -> None:
+def _cleanup_tmp(root: str, names: set[str] | None = None) -> None:
+  """Remove leftover temporary files (only those of the final names in ``names`` when given)."""
   for name in os.listdir(root):
     if name.startswith(_TMP_PREFIX):
+      if names is not None and name[len(_TMP_PREFIX):].split("-", 1)[-1] not in names:
+        continue  # another writer's file
       try:
         os.unlink(os.path.join(root, name))
       except OSError:  # pragma: no cover - raced by another cleaner
@@ -250,7 +290,8 @@ def _check_arrays(arrays: Mapping[str, np.ndarray], index: int) -> tuple[dict[st
 
 def write_shards(root: str, job: ShardJob, make_shard: Callable[..., Mapping[str, np.ndarray]],
                  resume: bool = False, progress: bool = True, desc: str | None = None,
-                 shards: Sequence[int] | None = None, compresslevel: int = 6, report_examples: bool = False) -> dict:
+                 shards: Sequence[int] | None = None, compresslevel: int = 6, report_examples: bool = False,
+                 part: tuple[int, int] | None = None) -> dict:
   """Generate the shards of ``job`` into ``root`` (atomically, with a manifest), or resume doing so.
 
   Args:
@@ -263,81 +304,141 @@ def write_shards(root: str, job: ShardJob, make_shard: Callable[..., Mapping[str
       refused.
     progress: show a tqdm bar (examples when ``job.num_examples`` is set, else shards).
     desc: the bar's label (default ``job.name``).
-    shards: only generate these shard indices (default all); the manifest still expects all.
+    shards: only generate these shard indices (default all, or the part's block); the manifest still
+      expects all.
     compresslevel: zlib level of the shard files.
     report_examples: call ``make_shard(index, advance)`` with a callable ``advance(n)`` that moves the
       progress bar by ``n`` examples as they are made (finer than once per shard); the bar is squared
       with the shard's true example count when it is written.
+    part: ``(index, count)``: write as writer process ``index`` of ``count`` (multi-host): only its
+      shards (``shards``, default `part_shards`), recorded in its own `part_manifest_name` file, under a
+      shared folder lock (so part writers run side by side, never beside a single writer). Merge the
+      parts with `merge_parts` once every writer is done. ``count == 1`` is the single-writer mode.
 
   Returns:
-    The final manifest (a dict; ``manifest["complete"]`` tells whether all shards exist).
+    The final manifest (a dict; ``manifest["complete"]`` tells whether all shards exist). In part mode,
+    the part's manifest.
 
   Raises:
-    ValueError: ``root`` already holds a dataset and ``resume`` is False; the manifest in ``root``
-      belongs to a different job (name, seed, shard count or config); a shard index is out of range;
-      ``make_shard`` returned inconsistent arrays.
-    RuntimeError: another process holds the folder's writer lock.
+    ValueError: ``root`` already holds a dataset (or, in part mode, this part) and ``resume`` is False;
+      the manifest in ``root`` belongs to a different job (name, seed, shard count or config); a shard
+      index is out of range; a bad ``part``; ``make_shard`` returned inconsistent arrays.
+    RuntimeError: another process holds the folder's writer lock (or this part's lock).
   """
   if not isinstance(job, ShardJob):
     raise ValueError(f"job must be a ShardJob, got {type(job).__name__}")
+  part = _check_part(part)
   os.makedirs(root, exist_ok=True)
   lock = open(os.path.join(root, _LOCK_NAME), "a+")  # noqa: SIM115 - held for the whole job
   try:
     try:
-      fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+      fcntl.flock(lock.fileno(), (fcntl.LOCK_SH if part else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except OSError:
       raise RuntimeError(f"root: another process is writing {root!r} (lock {_LOCK_NAME} held)") from None
-    return _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples)
+    if part is None:
+      return _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples,
+                           None)
+    plock = open(os.path.join(root, f"{_LOCK_NAME}.part-{part[0]:05d}"), "a+")  # noqa: SIM115
+    try:
+      try:
+        fcntl.flock(plock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+      except OSError:
+        raise RuntimeError(f"root: another process is writing part {part[0]} of {root!r}") from None
+      return _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples,
+                           part)
+    finally:
+      plock.close()
   finally:
     lock.close()
 
 
-def _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples):
+def _check_job(root: str, man: Mapping, job: ShardJob, chash: str, what: str) -> None:
+  for key, want in (("name", job.name), ("seed", int(job.seed)), ("num_shards", int(job.num_shards)),
+                    ("config_hash", chash)):
+    if man.get(key) != want:
+      raise ValueError(f"root: the {what} in {root!r} has {key}={man.get(key)!r}, this job has {want!r}; "
+                       f"resume needs the same job")
+
+
+def _part_paths(root: str) -> list[str]:
+  return sorted(os.path.join(root, n) for n in os.listdir(root) if n.startswith(_PART_PREFIX) and n.endswith(".json"))
+
+
+def _read_json_manifest(path: str) -> dict:
+  with open(path) as f:
+    man = json.load(f)
+  if man.get("format") != FORMAT:
+    raise ValueError(f"root: {path!r} is not a {FORMAT} manifest (format={man.get('format')!r})")
+  return man
+
+
+def _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples, part):
   chash = config_hash(job.config)
   path = os.path.join(root, MANIFEST_NAME)
+  own = None if part is None else os.path.join(root, part_manifest_name(*part))
+  parts = _part_paths(root) if part is None else []
+  found = [p for p in ([path] + parts if part is None else [path, own]) if os.path.exists(p)]
+  if found and not resume:
+    raise ValueError(f"root: {root!r} already holds a dataset ({os.path.basename(found[0])}); pass resume=True to "
+                     f"continue it or choose another folder")
+  if part is None and parts:
+    _merge_locked(root)  # a multi-host job left its parts: fold them in first
+  known, man = {}, None
   if os.path.exists(path):
-    if not resume:
-      raise ValueError(f"root: {root!r} already holds a dataset ({MANIFEST_NAME}); pass resume=True to "
-                       f"continue it or choose another folder")
-    man = read_manifest(root)
-    for key, want in (("name", job.name), ("seed", int(job.seed)), ("num_shards", int(job.num_shards)),
-                      ("config_hash", chash)):
-      if man.get(key) != want:
-        raise ValueError(f"root: the dataset in {root!r} has {key}={man.get(key)!r}, this job has {want!r}; "
-                         f"resume needs the same job")
-  else:
+    main = read_manifest(root)
+    _check_job(root, main, job, chash, "dataset")
+    known.update(main["shards"])
+    man = main if part is None else None
+  if own is not None and os.path.exists(own):
+    man = _read_json_manifest(own)
+    _check_job(root, man, job, chash, f"part manifest {os.path.basename(own)}")
+    known.update(man["shards"])
+  if man is None:
     man = dict(format=FORMAT, format_version=FORMAT_VERSION, name=job.name, seed=int(job.seed),
                num_shards=int(job.num_shards), config=_jsonable(job.config), config_hash=chash,
                versions=library_versions(), created=_now(), shards={}, resumed=0)
-  _cleanup_tmp(root)
-  done = {}
-  for key, entry in man["shards"].items():
-    if _shard_ok(root, entry):
-      done[key] = entry
-  if resume and os.path.exists(path):
-    man["resumed"] = int(man.get("resumed", 0)) + 1
-    man["versions_resumed"] = library_versions()
-  man["shards"] = done
-  _write_manifest(root, man)
 
-  wanted = range(job.num_shards) if shards is None else [int(i) for i in shards]
+  if shards is None:
+    wanted = range(job.num_shards) if part is None else part_shards(job.num_shards, *part)
+  else:
+    wanted = [int(i) for i in shards]
   for i in wanted:
     if not 0 <= i < job.num_shards:
       raise ValueError(f"shards: index {i} outside 0..{job.num_shards - 1}")
+  if part is None:
+    _cleanup_tmp(root)
+  else:
+    _cleanup_tmp(root, {shard_filename(i, job.num_shards) for i in wanted} | {os.path.basename(own)})
+  owned = None if part is None else {str(i) for i in wanted}
+  done = {key: entry for key, entry in known.items() if (owned is None or key in owned) and _shard_ok(root, entry)}
+  if resume and found:
+    man["resumed"] = int(man.get("resumed", 0)) + 1
+    man["versions_resumed"] = library_versions()
+  man["shards"] = done
+  if part is not None:
+    man["part"] = dict(index=part[0], count=part[1], shards=sorted(int(i) for i in wanted))
+  target = path if part is None else own
+  _write_manifest(root, man, target)
+
   todo = [i for i in wanted if str(i) not in done]
+  by_examples = bool(job.num_examples) and part is None
   bar = None
   if progress:
     from tqdm import tqdm  # pylint: disable=import-outside-toplevel
 
-    if job.num_examples:
+    if by_examples:
       bar = tqdm(total=int(job.num_examples), initial=sum(e["num_examples"] for e in done.values()),
                  desc=desc or job.name, unit="ex", dynamic_ncols=True)
     else:
-      bar = tqdm(total=job.num_shards, initial=len(done), desc=desc or job.name, unit="shard", dynamic_ncols=True)
+      total = job.num_shards if part is None else len(wanted)
+      label = desc or job.name
+      if part is not None:
+        label = f"{label} [part {part[0]}/{part[1]}]"
+      bar = tqdm(total=total, initial=len(done), desc=label, unit="shard", dynamic_ncols=True)
   moved = [0]
 
   def advance(n: int = 1) -> None:
-    if bar is not None and job.num_examples:
+    if bar is not None and by_examples:
       bar.update(n)
       moved[0] += n
 
@@ -351,13 +452,84 @@ def _write_locked(root, job, make_shard, resume, progress, desc, shards, compres
       man["shards"][str(i)] = dict(file=name, bytes=len(data), sha256=hashlib.sha256(data).hexdigest(),
                                    num_examples=n,
                                    arrays={k: dict(shape=list(v.shape), dtype=v.dtype.str) for k, v in arrays.items()})
-      _write_manifest(root, man)
+      _write_manifest(root, man, target)
       if bar is not None:
-        bar.update(n - moved[0] if job.num_examples else 1)
+        bar.update(n - moved[0] if by_examples else 1)
   finally:
     if bar is not None:
       bar.close()
   return man
+
+
+def merge_parts(root: str) -> dict:
+  """Fold the part manifests of a multi-writer job into ``manifest.json`` (and remove them).
+
+  Run it once after every part writer has finished (e.g. process 0 after a barrier); a later
+  single-writer ``write_shards(..., resume=True)`` also merges leftover parts. Shards whose file does
+  not match its recorded size and sha256 are left out (a resume regenerates them). The merged
+  manifest records which part listed which shards under ``"parts"``.
+
+  Returns:
+    The merged manifest.
+
+  Raises:
+    ValueError: ``root`` holds neither a manifest nor parts; parts of different jobs (name, seed,
+      shard count or config), or two parts that list the same shard.
+    RuntimeError: a writer (single or part) is still running in ``root``.
+  """
+  if not os.path.isdir(root):
+    raise ValueError(f"root: {root!r} is not a folder")
+  lock = open(os.path.join(root, _LOCK_NAME), "a+")  # noqa: SIM115
+  try:
+    try:
+      fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+      raise RuntimeError(f"root: a writer is still running in {root!r} (lock {_LOCK_NAME} held)") from None
+    return _merge_locked(root)
+  finally:
+    lock.close()
+
+
+def _merge_locked(root: str) -> dict:
+  path = os.path.join(root, MANIFEST_NAME)
+  paths = _part_paths(root)
+  main = read_manifest(root) if os.path.exists(path) else None
+  if not paths:
+    if main is None:
+      raise ValueError(f"root: no {MANIFEST_NAME} and no part manifests in {root!r}")
+    return main
+  parts = [_read_json_manifest(p) for p in paths]
+  base = dict(main) if main is not None else {k: v for k, v in parts[0].items() if k not in ("part", "shards")}
+  owner: dict[str, str] = {}
+  merged = {k: e for k, e in (main["shards"].items() if main else ()) if _shard_ok(root, e)}
+  listed: dict[str, list[int]] = dict(base.get("parts", {}).get("shards", {})) if main else {}
+  for p, man in zip(paths, parts):
+    for key in ("name", "seed", "num_shards", "config_hash"):
+      if man.get(key) != base.get(key):
+        raise ValueError(f"root: part {os.path.basename(p)} has {key}={man.get(key)!r}, the dataset has "
+                         f"{base.get(key)!r}; parts of different jobs cannot be merged")
+    info = man.get("part", {})
+    for k, entry in man["shards"].items():
+      if k in owner:
+        raise ValueError(f"root: shard {k} is listed by both {owner[k]} and {os.path.basename(p)}")
+      owner[k] = os.path.basename(p)
+      if _shard_ok(root, entry):
+        merged[k] = entry
+    listed[str(info.get("index", len(listed)))] = sorted(int(k) for k in man["shards"])
+    base["resumed"] = max(int(base.get("resumed", 0)), int(man.get("resumed", 0)))
+  base["shards"] = merged
+  base["parts"] = dict(count=int(parts[0].get("part", {}).get("count", len(parts))), shards=listed)
+  _write_manifest(root, base, path)
+  for p in paths:
+    os.unlink(p)
+  for name in os.listdir(root):
+    if name.startswith(f"{_LOCK_NAME}.part-"):
+      try:
+        os.unlink(os.path.join(root, name))
+      except OSError:  # pragma: no cover
+        pass
+  _fsync_dir(root)
+  return base
 
 
 # ------------------------------------------------------------------------------------- reading
