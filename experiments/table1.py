@@ -27,14 +27,7 @@ if ROOT not in sys.path:
 POLICY_ORDER = ("grasp-only", "push-only", "no-cdc", "ms-mem")
 COLUMNS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupied", "Occ. IoU (occupied) ↑", 1.0),
            ("semantic_miou", "Semantic mIoU ↑", 1.0), ("displacement", "Σ displacement (cm) ↓", 100.0),
-           ("drops", "Drops ↓", 1.0), ("removed", "Grasped", 1.0))
-
-
-def tiny_config():
-  """The ``tiny`` episode preset and its sparse scene (seconds-scale; CI and tests)."""
-  from msmem_jax.planner.episode import TINY_SCENE, EpisodeConfig
-
-  return EpisodeConfig.preset("tiny"), TINY_SCENE
+           ("drops", "Drops ↓", 1.0), ("removed", "Grasped", 1.0), ("moved", "Objects moved (Σ) ↓", 1.0))
 
 
 def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out: str | None, resume: bool = False,
@@ -86,7 +79,8 @@ def table(results: dict, steps: int, scenes: int, command: str) -> str:
   for policy, eps in results.items():
     cells = []
     for key, _, scale in COLUMNS:
-      v = np.asarray([e[key][-1] for e in eps], float) * scale
+      last = (lambda e: float(np.sum(e[key]))) if key == "moved" else (lambda e: e[key][-1])
+      v = np.asarray([last(e) for e in eps], float) * scale
       cells.append(f"{v.mean():.3f} ± {v.std():.3f}")
     acts = [a for e in eps for a in e["actions"][1:]]
     cells.append(f"{acts.count('view')}/{acts.count('push')}/{acts.count('grasp')}")
@@ -105,6 +99,10 @@ def main(argv=None) -> int:
   ap.add_argument("--preset", default="small", choices=("small", "paper"))
   ap.add_argument("--policies", default=",".join(POLICY_ORDER))
   ap.add_argument("--tiny", action="store_true", help="2 cm grid, few rays/candidates (CI smoke run)")
+  ap.add_argument("--scene", choices=("default", "sparse"), default=None,
+                  help="default: SceneConfig() (30–45 %% fill); sparse: ≤ 8 objects (default with --tiny)")
+  ap.add_argument("--first-manipulation", type=int, default=None,
+                  help="first step at which manipulations are allowed (MEM: 3; the tiny preset: 1)")
   ap.add_argument("--out", default="runs/table1")
   ap.add_argument("--resume", action="store_true", help="skip episodes already in out/episodes.jsonl")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
@@ -125,10 +123,13 @@ def main(argv=None) -> int:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
   from msmem_jax.sim.scene import SceneConfig
 
-  if args.tiny:
-    config, scene_config = tiny_config()
-  else:
-    config, scene_config = EpisodeConfig.preset(args.preset), SceneConfig()
+  from msmem_jax.planner.episode import TINY_SCENE
+
+  config = EpisodeConfig.preset("tiny" if args.tiny else args.preset)
+  scene_kind = args.scene or ("sparse" if args.tiny else "default")
+  scene_config = TINY_SCENE if scene_kind == "sparse" else SceneConfig()
+  if args.first_manipulation is not None:
+    config = dataclasses.replace(config, manipulation_steps=(args.first_manipulation, config.manipulation_steps[1]))
   t0 = time.time()
   results = run(policies, args.scenes, args.steps, args.seed, config, scene_config, args.out, args.resume, args.quiet)
   command = "python experiments/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -145,8 +146,11 @@ def main(argv=None) -> int:
                      backend=jax.default_backend(), seconds=time.time() - t0,
                      final={p: {k: [e[k][-1] for e in eps] for k, _, _ in COLUMNS} for p, eps in results.items()}),
                 f, indent=2)
-    figures.curves_figure(os.path.join(args.out, "curves.png"), results,
-                          f"{args.scenes} scenes × {args.steps} steps (geometric predictors)")
+    try:
+      figures.curves_figure(os.path.join(args.out, "curves.png"), results,
+                            f"{args.scenes} scenes × {args.steps} steps (geometric predictors)")
+    except ImportError as e:  # a headless machine without matplotlib: the table and JSON are still written
+      print(f"curves.png skipped: {e}")
   return 0
 
 

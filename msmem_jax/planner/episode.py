@@ -15,7 +15,7 @@ r"""Closed-loop MS-MEM episodes: sample a shelf, observe, decide, act in C MuJoC
 
 Logged per step (`StepLog`): the action, its scores, occupancy IoU (2-class mIoU and occupied-only; voxels
 the belief has not resolved, E[occupancy] = 0.5, count as occupied, so only space seen free is free),
-semantic mIoU, Σ planar displacement of the objects that are still in the shelf and were not grasped
+semantic mIoU, objects moved by the action, Σ planar displacement of the objects that are still in the shelf and were not grasped
 (MEM's "position difference", metres), drops, and timings.
 
 Policies (`POLICIES`): ``ms-mem`` (views + pushes + grasps, DOIG), ``no-cdc`` (the same with OIG),
@@ -188,6 +188,7 @@ class StepLog(NamedTuple):
   best_grasp: float
   cdc: float
   success: bool
+  moved: int
   occupancy_miou: float
   occupancy_iou_occupied: float
   semantic_miou: float
@@ -334,7 +335,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
   compiles0 = _trace_count()
 
   def log_step(step, action, index, next_view, value, view_u, best_p, best_g, cdc, success, allowed, tc, td, te,
-               to, scene_now):
+               to, scene_now, moved=0):
     nonlocal dropped
     occ_miou, occ_occ, sem_miou = _metrics(belief, gt, n_classes)
     drops = np.asarray(dropped_objects(scene_now, shelf, start_scene)) & ~grasped
@@ -342,7 +343,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
     still = np.asarray(scene_now.valid) & ~grasped
     disp = float(object_displacement(start_scene, scene_now, still))
     rec = StepLog(step, action, int(index), int(next_view), float(value), float(view_u), float(best_p),
-                  float(best_g), float(cdc), bool(success), occ_miou, occ_occ, sem_miou, disp, int(drops.sum()),
+                  float(best_g), float(cdc), bool(success), int(moved), occ_miou, occ_occ, sem_miou, disp, int(drops.sum()),
                   int(grasped.sum()), bool(allowed), tc, td, te, to)
     log.append(rec)
     if callback is not None:
@@ -392,7 +393,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
                              jnp.asarray(allowed))
     skill = int(d.skill)
     t2 = time.perf_counter()
-    success = True
+    success, moved = True, 0
     if skill == VIEW:
       view = int(d.index)
       belief = observe(belief, scene_now, pool.poses[view])
@@ -416,6 +417,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
           belief = cfg.predictor.grasp(belief, grasps.center_xy[i], grasps.swept[i], grid)
         cdc = float(d.grasp.cdc[i])
       state = res.state
+      moved = int(np.asarray(res.moved[0]).sum())
       scene_now = state.scene(0)
       t3 = time.perf_counter()
       gt = ground_truth(scene_now, grid, library, shelf)
@@ -425,7 +427,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
     log_step(step, SKILLS[skill], int(d.index), int(d.next_view), float(d.value), float(d.view_utility),
              float(jnp.max(d.push_utility)) if pushes.capacity else -np.inf,
              float(jnp.max(d.grasp_utility)) if grasps.capacity else -np.inf, cdc, success, allowed, t1 - t0,
-             t2 - t1, t_exec, t_obs, scene_now)
+             t2 - t1, t_exec, t_obs, scene_now, moved)
     if bar is not None:
       bar.update(1)
       bar.set_postfix(occ=f"{log[-1].occupancy_miou:.3f}", sem=f"{log[-1].semantic_miou:.3f}", act=SKILLS[skill])

@@ -1,0 +1,143 @@
+"""Benchmark: one MMAS `decide` (VPP over the view pool + DOIG of every push and grasp candidate).
+
+The belief is realistic: a sampled shelf scene (C MuJoCo settled), observed from a few views with the
+geometric σ_o; push candidates from UPS, grasp candidates from UGS, both padded to the preset's
+capacities. `decide` evaluates every slot (padding included: the compiled program does not depend on how
+many are valid), so the timing is that of the full candidate set. In the same run, the reference is the
+same scores computed candidate by candidate (a jitted single-candidate σ + DOIG called in a Python loop,
+plus the jitted VPP) — what a straightforward port of MEM's planner does.
+
+  python experiments/bench_decide.py --preset small            # CPU: 1 cm grid, 300 × 1200 rays, screening
+  python experiments/bench_decide.py --preset paper            # GPU: 5 mm grid, 300 × 4800 rays, 80 + 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments.bench_info_gain import device_name  # noqa: E402
+from msmem_jax.belief import uniform_prior  # noqa: E402
+from msmem_jax.geometry import ViewPool  # noqa: E402
+from msmem_jax.grasp.fusion import GraspBuffer  # noqa: E402
+from msmem_jax.info_gain import doig, vpp  # noqa: E402
+from msmem_jax.planner.episode import EpisodeConfig, _Observer  # noqa: E402
+from msmem_jax.planner.mmas import Candidates, decide_jit  # noqa: E402
+from msmem_jax.planner.ugs import ugs_step_jit  # noqa: E402
+from msmem_jax.push.swept import push_swept_volumes_for_jit  # noqa: E402
+from msmem_jax.push.ups import ups_pushes_jit  # noqa: E402
+from msmem_jax.sim import physics as phys  # noqa: E402
+from msmem_jax.sim.library import default_library  # noqa: E402
+from msmem_jax.sim.scene import SceneConfig, sample_scene  # noqa: E402
+from msmem_jax.sim.types import ShelfSpec  # noqa: E402
+
+
+def setup(preset: str, seed: int, views=(245, 240, 250)):
+  cfg = EpisodeConfig.preset(preset)
+  lib, shelf = default_library(), ShelfSpec()
+  scene = sample_scene(jax.random.key(seed), SceneConfig(), lib, shelf)
+  state, _ = phys.settle(phys.init_state(scene, lib, shelf), cfg.settle_time)
+  sc = state.scene(0)
+  pool = ViewPool.default(stride=cfg.ig_stride, intrinsics=cfg.intrinsics)
+  obs = _Observer(cfg, lib, shelf)
+  belief = uniform_prior(cfg.grid, lib.n_classes)
+  for v in views:
+    belief = obs(belief, sc, pool.poses[v])
+  pushes = ups_pushes_jit(belief, cfg.grid, jax.random.key(1), cfg.ups, shelf)
+  swept = push_swept_volumes_for_jit(pushes, cfg.grid, shelf, None, cfg.skill)
+  fpp_pool = ViewPool.create(pool.poses, cfg.intrinsics, cfg.fpp_stride)
+  _, grasps = ugs_step_jit(GraspBuffer.empty(cfg.grasp_capacity), belief, fpp_pool, cfg.grid, jax.random.key(2),
+                           cfg.ugs, shelf)
+  return cfg, belief, Candidates(pushes, swept, grasps), pool
+
+
+def timed(fn, repeats: int):
+  t = time.perf_counter()
+  jax.block_until_ready(fn())
+  first = time.perf_counter() - t
+  times = []
+  for _ in range(repeats):
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    times.append(time.perf_counter() - t)
+  return statistics.median(times), first
+
+
+def reference_loop(cfg, belief, cands, pool, params):
+  """Candidate-by-candidate scores (jitted single σ + DOIG, Python loop) and the jitted VPP."""
+  pred, grid = cfg.predictor, cfg.grid
+
+  @jax.jit
+  def one_push(s, e, sw):
+    return doig(belief, pred.push(belief, s, e, sw, grid), pool, grid, params.ig, params.doig).doig
+
+  @jax.jit
+  def one_grasp(c, sw):
+    return doig(belief, pred.grasp(belief, c, sw, grid), pool, grid, params.ig, params.doig).doig
+
+  view = jax.jit(lambda b: vpp(b, pool, grid, params.ig).value)
+  pc, gc = cands.pushes, cands.grasps
+
+  def run():
+    out = [view(belief)]
+    out += [one_push(pc.start_xy[i], pc.end_xy[i], cands.push_swept[i]) for i in range(pc.capacity)]
+    out += [one_grasp(gc.center_xy[i], gc.swept[i]) for i in range(gc.capacity)]
+    return out
+
+  return run
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  ap.add_argument("--preset", default="small", choices=("tiny", "small", "paper"))
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--repeats", type=int, default=5)
+  ap.add_argument("--no-reference", action="store_true", help="skip the per-candidate loop")
+  ap.add_argument("--json", default=None, help="append JSON lines here")
+  args = ap.parse_args(argv)
+  cfg, belief, cands, pool = setup(args.preset, args.seed)
+  dev = device_name()
+  rows = []
+  variants = [("decide", cfg.decide)]
+  if cfg.decide.screen_every > 1:
+    variants.append(("decide, no screening", dataclasses.replace(cfg.decide, screen_every=1)))
+  else:
+    variants.append(("decide, MEM screening /5", dataclasses.replace(cfg.decide, screen_every=5)))
+  base = dict(preset=args.preset, device=dev, grid=list(cfg.grid.shape), views=pool.num_views,
+              rays_per_view=pool.rays_per_view, pushes=cands.pushes.capacity, grasps=cands.grasps.capacity,
+              valid_pushes=int(cands.pushes.valid.sum()), valid_grasps=int(cands.grasps.valid.sum()))
+  ref_t = None
+  if not args.no_reference:
+    ref_t, ref_first = timed(reference_loop(cfg, belief, cands, pool, cfg.decide), max(1, args.repeats // 2))
+    rows.append(dict(base, name="reference: per-candidate loop", seconds=ref_t, first_call=ref_first, ratio=1.0))
+  for name, params in variants:
+    fn = lambda p=params: decide_jit(belief, cands, pool, cfg.grid, cfg.predictor, p)  # noqa: E731
+    t, first = timed(fn, args.repeats)
+    rows.append(dict(base, name=name, screen_every=params.screen_every, seconds=t, first_call=first,
+                     ratio=(ref_t / t) if ref_t else None))
+  print(f"\n{dev} — preset {args.preset}: grid {base['grid']}, {base['views']} views × {base['rays_per_view']} rays, "
+        f"{base['pushes']} pushes ({base['valid_pushes']} valid) + {base['grasps']} grasps ({base['valid_grasps']} valid)")
+  print(f"{'what':<32} {'median':>10} {'first call':>11} {'speed-up':>9}")
+  for r in rows:
+    sp = f"{r['ratio']:.1f}×" if r.get("ratio") else "-"
+    print(f"{r['name']:<32} {r['seconds'] * 1e3:>8.1f}ms {r['first_call']:>10.1f}s {sp:>9}")
+  if args.json:
+    with open(args.json, "a") as f:
+      for r in rows:
+        f.write(json.dumps(dict(bench="decide", **r)) + "\n")
+  return rows
+
+
+if __name__ == "__main__":
+  main()
