@@ -111,3 +111,37 @@ def test_batched_predictions_equal_single_ones():
     np.testing.assert_array_equal(np.asarray(batch.occupancy[k]), np.asarray(single.occupancy))
   g = predict_grasps(pred, b, jnp.array([[0.12, 0.08], [0.255, 0.05]]), jnp.asarray(sw), GRID)
   assert g.occupancy.shape == (2,) + GRID.shape + (2,)
+
+
+def test_objects_the_tool_sweeps_through_lose_their_certainty():
+  b = _belief()
+  swept = np.zeros(GRID.shape, bool)
+  swept[11:13, 0:22, 2:4] = True  # a corridor through the object and on into the back wall
+  post = GeometricPredictor().grasp(b, (0.12, 0.08), jnp.asarray(swept), GRID)
+  occ = np.asarray(post.occupancy)
+  # the wall's voxels off the corridor return to the prior, those on it become free; its cells are unknown
+  wall = np.zeros(GRID.shape, bool)
+  wall[BACK] = True
+  np.testing.assert_allclose(occ[wall & ~swept], 1.0)
+  assert np.all(np.asarray(expected_occupancy(post))[wall & swept] < 0.1)
+  np.testing.assert_allclose(np.asarray(post.semantic)[BACK[:2]], 1.0)
+  # the CDC term of Eq. 7 (certainty of the belief before) counts the wall's and the object's cells
+  from msmem_jax.belief import certain_changed_cells
+
+  changed = np.asarray(certain_changed_cells(b, post, 0.5, "before"))
+  assert changed[BACK[:2]].all() and changed[OBJ[:2]].all()
+  assert changed.sum() == 26 * 2 + 4 * 4
+  # without `disturb` the wall keeps its evidence
+  keep = GeometricPredictor(GeometricPredictorConfig(disturb=False)).grasp(b, (0.12, 0.08), jnp.asarray(swept), GRID)
+  np.testing.assert_array_equal(np.asarray(keep.semantic)[BACK[:2]], np.asarray(b.semantic)[BACK[:2]])
+
+
+def test_a_push_onto_another_object_disturbs_it():
+  b = _belief()
+  swept = np.zeros(GRID.shape, bool)
+  swept[11:13, 0:12, 2:4] = True
+  # pushed 12 rows deep: the object's new footprint (rows 18..21) overlaps the back wall (rows 20, 21)
+  post = GeometricPredictor().push(b, (0.12, 0.02), (0.12, 0.18), jnp.asarray(swept), GRID)
+  sem = np.asarray(post.semantic)
+  np.testing.assert_allclose(sem[2:10, 20:22], 1.0)  # the wall left of the object is unknown now
+  assert np.all(np.asarray(estimated_class(post))[10:14, 18:22] == 2)  # the object's new cells

@@ -24,3 +24,4 @@ from msmem_jax.planner.episode import POLICIES
 from msmem_jax.planner.episode import EpisodeConfig
 from msmem_jax.planner.episode import EpisodeResult
 from msmem_jax.planner.episode import run_episode
+from msmem_jax.planner.batched import run_episodes

@@ -43,6 +43,7 @@ from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.representation import GraspPose, pose_to_sim_grasp
 from msmem_jax.planner.mmas import GRASP, PUSH, SKILLS, VIEW, Candidates, DecideParams, Decision, decide_jit
 from msmem_jax.grasp.proposer import ProposerConfig
+from msmem_jax.info_gain import DOIGParams
 from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig
 from msmem_jax.planner.ugs import GraspCandidates, UGSConfig, ugs_step_jit
 from msmem_jax.push.candidates import PushCandidates
@@ -90,6 +91,10 @@ EPISODE_UPS = UPSConfig(uncertainty_floor=0.3, occluded_corridors_only=True)
 #: UGS for the episode: pads on faces no camera has seen yet are the rule in a packed shelf, so the
 #: uncertainty evidence of the geometric proposer is lowered (s_u = 1).
 EPISODE_UGS = UGSConfig(proposer=ProposerConfig(uncertainty_scale=1.0))
+#: MMAS for the episode: the geometric σ_p/σ_g make a disturbed object *uncertain* (nobody knows where it goes),
+#: so Eq. 5's certainty is read in the belief before the action (``certain_in="before"``); as printed
+#: ("after") the term would never see them.
+EPISODE_DECIDE = DecideParams(doig=DOIGParams(certain_in="before"))
 
 
 #: A sparse scene for the ``tiny`` preset (≤ 8 objects, 10–20 % fill).
@@ -132,7 +137,7 @@ class EpisodeConfig:
   frontier: FrontierConfig = FrontierConfig()
   grasp_capacity: int = 16
   ugs: UGSConfig = EPISODE_UGS
-  decide: DecideParams = DecideParams()
+  decide: DecideParams = EPISODE_DECIDE
   predictor: GeometricPredictor = EPISODE_PREDICTOR
   skill: sk.SkillConfig = sk.SkillConfig()
   settle_time: float = 0.6
@@ -161,14 +166,14 @@ class EpisodeConfig:
                   ups=dataclasses.replace(EPISODE_UPS, n_poi=2, samples_per_poi=2),
                   ugs=dataclasses.replace(EPISODE_UGS, fpp_points=256, proposer=dataclasses.replace(
                       EPISODE_UGS.proposer, capacity=8, num_contacts=32, num_partners=128)),
-                  decide=DecideParams(batch_size=4), settle_time=0.2)
+                  decide=dataclasses.replace(EPISODE_DECIDE, batch_size=4), settle_time=0.2)
     elif name == "small":
       base = dict(grid=GridSpec.preset("small"), ig_stride=16, obs_stride=4, fpp_stride=32, grasp_capacity=16,
-                  decide=DecideParams(screen_every=5))
+                  decide=dataclasses.replace(EPISODE_DECIDE, screen_every=5, batch_size=1))
     elif name == "paper":
       base = dict(grid=GridSpec.preset("paper"), ig_stride=8, obs_stride=2, fpp_stride=16, grasp_capacity=100,
                   ups=dataclasses.replace(EPISODE_UPS, n_poi=16, samples_per_poi=5),
-                  decide=DecideParams(batch_size=16), ugs=dataclasses.replace(EPISODE_UGS, fpp_points=10_000))
+                  decide=dataclasses.replace(EPISODE_DECIDE, batch_size=16), ugs=dataclasses.replace(EPISODE_UGS, fpp_points=10_000))
     else:
       raise ValueError(f"unknown episode preset {name!r}; expected 'tiny', 'small' or 'paper'")
     base.update(kw)
@@ -269,6 +274,16 @@ def _push_capacity(cfg: EpisodeConfig) -> int:
   return cfg.ups.capacity if cfg.push_sampler == "ups" else cfg.frontier.n_points
 
 
+def _pools_and_window(cfg: EpisodeConfig, steps: int):
+  """The IG and FPP view pools of ``cfg`` and its manipulation window ``(first, last)`` for ``steps``."""
+  pool = ViewPool.default(stride=cfg.ig_stride, intrinsics=cfg.intrinsics)
+  fpp_pool = ViewPool.create(pool.poses, cfg.intrinsics, cfg.fpp_stride)
+  if not 0 <= cfg.initial_view < pool.num_views:
+    raise ValueError(f"initial_view must be in [0, {pool.num_views}), got {cfg.initial_view}")
+  first, last = cfg.manipulation_steps
+  return pool, fpp_pool, (first, steps - 1 if last is None else last)
+
+
 def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-mem", steps: int = 40,
                 config: EpisodeConfig | None = None, progress: bool = False, scene: Scene | None = None,
                 callback: Callable[[StepLog], None] | None = None) -> EpisodeResult:
@@ -304,12 +319,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
   shelf = ShelfSpec()
   grid = cfg.grid
   params = dataclasses.replace(cfg.decide, allow_push=pol.push, allow_grasp=pol.grasp, use_cdc=pol.cdc)
-  pool = ViewPool.default(stride=cfg.ig_stride, intrinsics=cfg.intrinsics)
-  fpp_pool = ViewPool.create(pool.poses, cfg.intrinsics, cfg.fpp_stride)
-  if not 0 <= cfg.initial_view < pool.num_views:
-    raise ValueError(f"initial_view must be in [0, {pool.num_views}), got {cfg.initial_view}")
-  first_manip, last_manip = cfg.manipulation_steps
-  last_manip = steps - 1 if last_manip is None else last_manip
+  pool, fpp_pool, (first_manip, last_manip) = _pools_and_window(cfg, steps)
 
   k_scene, k_run = jax.random.split(jax.random.key(key) if isinstance(key, int) else key)
   if scene is None:

@@ -13,7 +13,10 @@ For both, the voxels the tool sweeps become free; the object's old voxels become
 them); the voxels it occluded — those behind it along +y (away from the cameras), up to the next occupied
 voxel — return to the prior; its old top-down cells become background (its voxels are now known free, so
 the floor is what a camera would see there; ``vacated="background"``, the cell's total evidence moves to
-class 0) or return to the prior Dirichlet (``vacated="prior"``), and (push) its new cells take its Dirichlet. Only the contacted object is moved: chain pushes of neighbours are not modelled.
+class 0) or return to the prior Dirichlet (``vacated="prior"``), and (push) its new cells take its Dirichlet. Only the contacted object is moved: chain pushes of neighbours are not modelled. Instead (``disturb``), every
+other object the tool sweeps through — or, for a push, the moved object lands on — loses its certainty: its
+columns' voxels and cells return to the prior (it will be somewhere else, nobody knows where). With
+``DOIGParams(certain_in="before")`` those cells count in the collateral-disturbance term of Eq. 7.
 All functions are pure and single-candidate; batch with `jax.vmap` (see `predict_pushes`, `predict_grasps`).
 """
 
@@ -53,6 +56,8 @@ class GeometricPredictorConfig:
     prior_evidence: the Beta/Dirichlet prior that reset voxels and cells return to.
     max_object_size: metres; bounds the footprint flood fill (its iterations = size / voxel).
     segment_samples: points sampled along a push segment to find the first contact.
+    disturb: other objects hit by the swept volume (or under a pushed object's new footprint) return to
+      the prior (module docstring).
     vacated: what the object's old top-down cells become: ``"background"`` (class 0 with the cell's total
       evidence) or ``"prior"`` (the prior Dirichlet).
     observation: parameters of σ_o.
@@ -63,6 +68,7 @@ class GeometricPredictorConfig:
   prior_evidence: float = 1.0
   max_object_size: float = 0.25
   segment_samples: int = 64
+  disturb: bool = True
   vacated: str = "background"
   observation: ObservationParams = ObservationParams()
 
@@ -116,6 +122,18 @@ def _shift2d(x, di, dj, fill):
   return jnp.where(inside, rolled, fill)
 
 
+def _disturb(belief: Belief, comp, seeds, foot, iterations: int, cfg: GeometricPredictorConfig):
+  """Objects (footprint components other than ``comp``) containing a cell of ``seeds`` return to the prior."""
+  if not cfg.disturb:
+    return belief
+  others = foot & ~comp
+  hit = flood_fill(seeds & others, others, iterations)
+  occ3 = expected_occupancy(belief) > cfg.occupied
+  occupancy = jnp.where((hit[..., None] & occ3)[..., None], cfg.prior_evidence, belief.occupancy)
+  semantic = jnp.where(hit[..., None], cfg.prior_evidence, belief.semantic)
+  return Belief(occupancy, semantic)
+
+
 def _remove(belief: Belief, comp, swept, cfg: GeometricPredictorConfig):
   """Free the object's voxels and the swept voxels; its shadow and cells return to the prior."""
   prob = expected_occupancy(belief)
@@ -166,10 +184,13 @@ class GeometricPredictor:
     comp = flood_fill(_one_cell(i[first], j[first], hit, grid), foot, self._iterations(grid))
     contact = pts[first]
     shift = jnp.where(hit, jnp.round((end - contact) / grid.voxel_size), 0.0).astype(jnp.int32)
-    removed, obj = _remove(belief, comp, jnp.asarray(swept, bool), cfg)
+    swept = jnp.asarray(swept, bool)
+    moved_comp = _shift2d(comp, shift[0], shift[1], False)
+    hit_cells = jnp.any(swept & (expected_occupancy(belief) > cfg.occupied), -1) | moved_comp
+    belief = _disturb(belief, comp, hit_cells, foot, self._iterations(grid), cfg)
+    removed, obj = _remove(belief, comp, swept, cfg)
     moved_obj = _shift2d(obj, shift[0], shift[1], False)
     moved_occ = _shift2d(belief.occupancy, shift[0], shift[1], cfg.prior_evidence)
-    moved_comp = _shift2d(comp, shift[0], shift[1], False)
     moved_sem = _shift2d(belief.semantic, shift[0], shift[1], cfg.prior_evidence)
     occupancy = jnp.where(moved_obj[..., None], moved_occ, removed.occupancy)
     semantic = jnp.where(moved_comp[..., None], moved_sem, removed.semantic)
@@ -183,7 +204,10 @@ class GeometricPredictor:
     # the grasp centre lies between the fingers, usually on the object; else take what the fingers touch
     seed = jnp.where(jnp.any(seed & foot), seed, jnp.any(jnp.asarray(swept, bool), -1) & foot)
     comp = flood_fill(seed, foot, self._iterations(grid))
-    removed, _ = _remove(belief, comp, jnp.asarray(swept, bool), cfg)
+    swept = jnp.asarray(swept, bool)
+    hit_cells = jnp.any(swept & (expected_occupancy(belief) > cfg.occupied), -1)
+    belief = _disturb(belief, comp, hit_cells, foot, self._iterations(grid), cfg)
+    removed, _ = _remove(belief, comp, swept, cfg)
     return removed
 
 
