@@ -25,7 +25,7 @@ def _plt():
 
 def belief_figure(path: str, result, grid, height: float = 0.05) -> str:
   """E[occupancy] at ``height`` and the estimated top-down classes, start vs end, beside the ground truth."""
-  from msmem_jax.belief import estimated_class, expected_occupancy
+  from msmem_jax.belief import estimated_class, expected_occupancy, semantic_uncertainty
 
   plt = _plt()
   k = min(grid.shape[2] - 1, max(0, int(height / grid.voxel_size)))
@@ -37,9 +37,11 @@ def belief_figure(path: str, result, grid, height: float = 0.05) -> str:
     prob = np.asarray(expected_occupancy(belief))[:, :, k]
     ax[r, 0].imshow(prob.T, origin="lower", extent=ext, vmin=0, vmax=1, cmap="viridis")
     ax[r, 0].set_title(f"{name}: E[occupancy] at z = {(k + 0.5) * grid.voxel_size:.3f} m")
-    ax[r, 1].imshow(np.asarray(estimated_class(belief)).T, origin="lower", extent=ext, cmap="tab20", vmin=0,
-                    vmax=max(n - 1, 1), interpolation="nearest")
-    ax[r, 1].set_title(f"{name}: estimated class (top-down)")
+    unseen = np.asarray(semantic_uncertainty(belief)) >= 1.0 - 1e-6  # still at the prior: shown blank
+    cls = np.ma.masked_array(np.asarray(estimated_class(belief)), unseen)
+    ax[r, 1].imshow(cls.T, origin="lower", extent=ext, cmap="tab20", vmin=0, vmax=max(n - 1, 1),
+                    interpolation="nearest")
+    ax[r, 1].set_title(f"{name}: estimated class (top-down; blank = unobserved)")
     ax[r, 2].imshow(np.asarray(gt.class_map).T, origin="lower", extent=ext, cmap="tab20", vmin=0, vmax=max(n - 1, 1),
                     interpolation="nearest")
     ax[r, 2].set_title(f"{name}: ground-truth classes")
