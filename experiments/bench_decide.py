@@ -24,8 +24,6 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 from experiments.bench_info_gain import device_name  # noqa: E402
 from msmem_jax.belief import uniform_prior  # noqa: E402

@@ -46,17 +46,12 @@ from msmem_jax.belief import Belief, uniform_prior
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.representation import GraspPose, pose_to_sim_grasp
 from msmem_jax.planner import episode as E
-from msmem_jax.planner.episode import (POLICIES, EpisodeConfig, EpisodeResult, StepLog, _metrics, _Observer,
-                                       _push_candidates, _push_capacity, _trace_count)
-from msmem_jax.planner.mmas import GRASP, PUSH, SKILLS, VIEW, Candidates, decide_jit
-from msmem_jax.planner.ugs import GraspCandidates, ugs_step_jit
-from msmem_jax.push.candidates import PushCandidates
-from msmem_jax.push.swept import push_swept_volumes_for_jit
+from msmem_jax.planner.episode import POLICIES, EpisodeConfig, EpisodeResult, StepLog, _Observer
+from msmem_jax.planner.mmas import GRASP, PUSH, SKILLS, VIEW, decide_jit, trace_count
 from msmem_jax.sim import physics as phys
 from msmem_jax.sim import skills as sk
 from msmem_jax.sim.groundtruth import ground_truth
 from msmem_jax.sim.library import default_library
-from msmem_jax.sim.metrics import dropped_objects, object_displacement
 from msmem_jax.sim.scene import SceneConfig, sample_scene
 from msmem_jax.sim.types import Scene, ShelfSpec
 
@@ -123,18 +118,8 @@ def _stages(cfg: EpisodeConfig, policy: str, mesh: Mesh, impl: str):
     return _select(do, observer(belief, scene, pose), belief)
 
   def candidates(belief, buffer, k_push, k_grasp, do, fpp_pool):
-    if pol.push:
-      pushes = _push_candidates(belief, wrap(k_push), cfg, shelf)
-      push_swept = push_swept_volumes_for_jit(pushes, grid, shelf, None, cfg.skill)
-    else:
-      pushes = PushCandidates.empty(_push_capacity(cfg))
-      push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
-    if pol.grasp:
-      fused, grasps = ugs_step_jit(buffer, belief, fpp_pool, grid, wrap(k_grasp), cfg.ugs, shelf)
-      buffer = _select(do, fused, buffer)  # a forced-view step leaves the buffer as it was
-    else:
-      grasps = GraspCandidates.empty(cfg.grasp_capacity, grid)
-    return buffer, Candidates(pushes, push_swept, grasps)
+    fused, cands = E._step_candidates(belief, buffer, wrap(k_push), wrap(k_grasp), cfg, pol, shelf, fpp_pool)
+    return _select(do, fused, buffer), cands  # a forced-view step leaves the buffer as it was
 
   def decide(belief, cands, visited, allowed, pool):
     return decide_jit(belief, cands, pool, grid, cfg.predictor, params, visited, allowed)
@@ -177,18 +162,10 @@ class _Lane:
   log: list = dataclasses.field(default_factory=list)
 
 
-def _log_step(lane: _Lane, belief: Belief, n_classes: int, shelf: ShelfSpec, step, action, index, next_view,
-              value=0.0, view_u=0.0, best_p=-np.inf, best_g=-np.inf, cdc=0.0, success=True, allowed=False,
-              tc=0.0, td=0.0, te=0.0, to=0.0, moved=0) -> StepLog:
-  """`run_episode`'s step record (metrics of ``belief``, drops, displacement) appended to the lane's log."""
-  occ_miou, occ_occ, sem_miou = _metrics(belief, lane.gt, n_classes)
-  drops = np.asarray(dropped_objects(lane.scene, shelf, lane.start)) & ~lane.grasped
-  lane.dropped = lane.dropped or bool(drops.any())
-  still = np.asarray(lane.scene.valid) & ~lane.grasped
-  disp = float(object_displacement(lane.start, lane.scene, still))
-  rec = StepLog(step, action, int(index), int(next_view), float(value), float(view_u), float(best_p), float(best_g),
-                float(cdc), bool(success), int(moved), occ_miou, occ_occ, sem_miou, disp, int(drops.sum()),
-                int(lane.grasped.sum()), bool(allowed), tc, td, te, to)
+def _log_step(lane: _Lane, belief: Belief, n_classes: int, shelf: ShelfSpec, *fields, **kw) -> StepLog:
+  """`episode._step_record` of the lane, appended to its log (and its drop flag updated)."""
+  rec = E._step_record(belief, lane.gt, n_classes, shelf, lane.start, lane.scene, lane.grasped, *fields, **kw)
+  lane.dropped = lane.dropped or rec.drops > 0
   lane.log.append(rec)
   return rec
 
@@ -225,15 +202,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   Raises:
     ValueError: empty or malformed keys, unknown policy, ``steps < 1``, a bad config or mesh.
   """
-  if policy not in POLICIES:
-    raise ValueError(f"unknown policy {policy!r}; expected one of {sorted(POLICIES)}")
-  if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-    raise ValueError(f"steps must be a positive integer, got {steps!r}")
-  cfg = EpisodeConfig() if config is None else config
-  if not isinstance(cfg, EpisodeConfig):
-    raise ValueError(f"config must be an EpisodeConfig, got {type(cfg).__name__}")
-  if scene_config is not None and not isinstance(scene_config, SceneConfig):
-    raise ValueError(f"scene_config must be a SceneConfig or None, got {type(scene_config).__name__}")
+  _, steps, cfg = E._check_run(policy, steps, config, scene_config)
   mesh = D.default_mesh() if mesh is None else mesh
   D.mesh_size(mesh)  # a Mesh with one axis, else ValueError
   key_list = _episode_keys(keys)
@@ -263,7 +232,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   capacities = {ln.start.capacity for ln in lanes}
   if len(capacities) != 1:  # pragma: no cover - one scene_config gives one capacity
     raise ValueError(f"all scenes must have the same slot capacity, got {sorted(capacities)}")
-  compiles0 = _trace_count()
+  compiles0 = trace_count()
 
   def host_beliefs(tree) -> list[Belief]:
     h = D.unshard(tree, n)
@@ -379,7 +348,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
                       sem=f"{np.mean([ln.log[-1].semantic_miou for ln in lanes]):.3f}")
   if bar is not None:
     bar.close()
-  compiles = _trace_count() - compiles0
+  compiles = trace_count() - compiles0
   final = host_beliefs(beliefs)
   as_jax = functools.partial(jax.tree.map, jnp.asarray)
   return [EpisodeResult(policy, ln.log, ln.start, ln.scene, as_jax(ln.belief_start), as_jax(final[b]), ln.gt_start,

@@ -41,7 +41,8 @@ from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.representation import GraspPose, pose_to_sim_grasp
-from msmem_jax.planner.mmas import GRASP, PUSH, SKILLS, VIEW, Candidates, DecideParams, Decision, decide_jit
+from msmem_jax.planner.mmas import (PUSH, SKILLS, VIEW, Candidates, DecideParams, Decision, decide_jit,
+                                    trace_count)
 from msmem_jax.grasp.proposer import ProposerConfig
 from msmem_jax.info_gain import DOIGParams
 from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig
@@ -274,6 +275,52 @@ def _push_capacity(cfg: EpisodeConfig) -> int:
   return cfg.ups.capacity if cfg.push_sampler == "ups" else cfg.frontier.n_points
 
 
+def _check_run(policy, steps, config, scene_config) -> tuple[Policy, int, EpisodeConfig]:
+  """Validated ``(policy, steps, config)`` of an episode run (``config`` None → ``EpisodeConfig()``)."""
+  if policy not in POLICIES:
+    raise ValueError(f"unknown policy {policy!r}; expected one of {sorted(POLICIES)}")
+  if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+    raise ValueError(f"steps must be a positive integer, got {steps!r}")
+  cfg = EpisodeConfig() if config is None else config
+  if not isinstance(cfg, EpisodeConfig):
+    raise ValueError(f"config must be an EpisodeConfig, got {type(cfg).__name__}")
+  if scene_config is not None and not isinstance(scene_config, SceneConfig):
+    raise ValueError(f"scene_config must be a SceneConfig or None, got {type(scene_config).__name__}")
+  return POLICIES[policy], int(steps), cfg
+
+
+def _step_candidates(belief: Belief, buffer: GraspBuffer, k_push, k_grasp, cfg: EpisodeConfig, pol: Policy,
+                     shelf: ShelfSpec, fpp_pool: ViewPool) -> tuple[GraspBuffer, Candidates]:
+  """One step's candidates: UPS/random pushes with swept volumes and UGS grasps (empty sets for the skills
+  the policy lacks), and the fused grasp buffer."""
+  grid = cfg.grid
+  if pol.push:
+    pushes = _push_candidates(belief, k_push, cfg, shelf)
+    push_swept = push_swept_volumes_for_jit(pushes, grid, shelf, None, cfg.skill)
+  else:
+    pushes = PushCandidates.empty(_push_capacity(cfg))
+    push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
+  if pol.grasp:
+    buffer, grasps = ugs_step_jit(buffer, belief, fpp_pool, grid, k_grasp, cfg.ugs, shelf)
+  else:
+    grasps = GraspCandidates.empty(cfg.grasp_capacity, grid)
+  return buffer, Candidates(pushes, push_swept, grasps)
+
+
+def _step_record(belief: Belief, gt, n_classes: int, shelf: ShelfSpec, start: Scene, scene_now: Scene, grasped,
+                 step, action, index, next_view, value=0.0, view_u=0.0, best_p=-np.inf, best_g=-np.inf, cdc=0.0,
+                 success=True, allowed=False, tc=0.0, td=0.0, te=0.0, to=0.0, moved=0) -> StepLog:
+  """A step's `StepLog`: the action's fields plus the metrics of ``belief`` against ``gt`` and the drops and
+  displacement of ``scene_now`` since ``start`` (``grasped``: objects removed by grasps, excluded from both)."""
+  occ_miou, occ_occ, sem_miou = _metrics(belief, gt, n_classes)
+  drops = np.asarray(dropped_objects(scene_now, shelf, start)) & ~grasped
+  still = np.asarray(scene_now.valid) & ~grasped
+  disp = float(object_displacement(start, scene_now, still))
+  return StepLog(step, action, int(index), int(next_view), float(value), float(view_u), float(best_p),
+                 float(best_g), float(cdc), bool(success), int(moved), occ_miou, occ_occ, sem_miou, disp,
+                 int(drops.sum()), int(grasped.sum()), bool(allowed), tc, td, te, to)
+
+
 def _pools_and_window(cfg: EpisodeConfig, steps: int):
   """The IG and FPP view pools of ``cfg`` and its manipulation window ``(first, last)`` for ``steps``."""
   pool = ViewPool.default(stride=cfg.ig_stride, intrinsics=cfg.intrinsics)
@@ -306,15 +353,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
   Raises:
     ValueError: unknown policy, ``steps < 1``, bad configs.
   """
-  if policy not in POLICIES:
-    raise ValueError(f"unknown policy {policy!r}; expected one of {sorted(POLICIES)}")
-  if isinstance(steps, bool) or int(steps) != steps or steps < 1:
-    raise ValueError(f"steps must be a positive integer, got {steps!r}")
-  cfg = EpisodeConfig() if config is None else config
-  if not isinstance(cfg, EpisodeConfig):
-    raise ValueError(f"config must be an EpisodeConfig, got {type(cfg).__name__}")
-  pol = POLICIES[policy]
-  steps = int(steps)
+  pol, steps, cfg = _check_run(policy, steps, config, scene_config)
   library = default_library()
   shelf = ShelfSpec()
   grid = cfg.grid
@@ -342,27 +381,19 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
   grasped = np.zeros(start_scene.valid.shape, bool)
   forced_view: int | None = None
   dropped = False
-  compiles0 = _trace_count()
+  compiles0 = trace_count()
 
-  def log_step(step, action, index, next_view, value, view_u, best_p, best_g, cdc, success, allowed, tc, td, te,
-               to, scene_now, moved=0):
+  def log_step(scene_now, *fields, **kw):
     nonlocal dropped
-    occ_miou, occ_occ, sem_miou = _metrics(belief, gt, n_classes)
-    drops = np.asarray(dropped_objects(scene_now, shelf, start_scene)) & ~grasped
-    dropped = dropped or bool(drops.any())
-    still = np.asarray(scene_now.valid) & ~grasped
-    disp = float(object_displacement(start_scene, scene_now, still))
-    rec = StepLog(step, action, int(index), int(next_view), float(value), float(view_u), float(best_p),
-                  float(best_g), float(cdc), bool(success), int(moved), occ_miou, occ_occ, sem_miou, disp, int(drops.sum()),
-                  int(grasped.sum()), bool(allowed), tc, td, te, to)
+    rec = _step_record(belief, gt, n_classes, shelf, start_scene, scene_now, grasped, *fields, **kw)
+    dropped = dropped or rec.drops > 0
     log.append(rec)
     if callback is not None:
       callback(rec)
     return rec
 
   log: list[StepLog] = []
-  log_step(0, "view", cfg.initial_view, cfg.initial_view, 0.0, 0.0, -np.inf, -np.inf, 0.0, True, False, 0.0, 0.0,
-           0.0, t_obs, start_scene)
+  log_step(start_scene, 0, "view", cfg.initial_view, cfg.initial_view, to=t_obs)
   scene_now = start_scene
   keys = jax.random.split(k_run, steps)
   bar = None
@@ -379,24 +410,14 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
       belief = observe(belief, scene_now, pose)
       visited[forced_view] = True
       t1 = time.perf_counter()
-      log_step(step, "view", forced_view, forced_view, 0.0, 0.0, -np.inf, -np.inf, 0.0, True, False, 0.0, 0.0, 0.0,
-               t1 - t0, scene_now)
+      log_step(scene_now, step, "view", forced_view, forced_view, to=t1 - t0)
       forced_view = None
       if bar is not None:
         bar.update(1)
         bar.set_postfix(occ=f"{log[-1].occupancy_miou:.3f}", sem=f"{log[-1].semantic_miou:.3f}", act="view")
       continue
-    if pol.push:
-      pushes = _push_candidates(belief, k_push, cfg, shelf)
-      push_swept = push_swept_volumes_for_jit(pushes, grid, shelf, None, cfg.skill)
-    else:
-      pushes = PushCandidates.empty(_push_capacity(cfg))
-      push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
-    if pol.grasp:
-      buffer, grasps = ugs_step_jit(buffer, belief, fpp_pool, grid, k_grasp, cfg.ugs, shelf)
-    else:
-      grasps = GraspCandidates.empty(cfg.grasp_capacity, grid)
-    cands = Candidates(pushes, push_swept, grasps)
+    buffer, cands = _step_candidates(belief, buffer, k_push, k_grasp, cfg, pol, shelf, fpp_pool)
+    pushes, push_swept, grasps = cands.pushes, cands.push_swept, cands.grasps
     jax.block_until_ready(cands)
     t1 = time.perf_counter()
     d: Decision = decide_jit(belief, cands, pool, grid, cfg.predictor, params, jnp.asarray(visited),
@@ -434,20 +455,15 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
       visited[:] = False
       forced_view = int(d.next_view)
       t_exec, t_obs = t3 - t2, 0.0
-    log_step(step, SKILLS[skill], int(d.index), int(d.next_view), float(d.value), float(d.view_utility),
+    log_step(scene_now, step, SKILLS[skill], int(d.index), int(d.next_view), float(d.value), float(d.view_utility),
              float(jnp.max(d.push_utility)) if pushes.capacity else -np.inf,
              float(jnp.max(d.grasp_utility)) if grasps.capacity else -np.inf, cdc, success, allowed, t1 - t0,
-             t2 - t1, t_exec, t_obs, scene_now, moved)
+             t2 - t1, t_exec, t_obs, moved)
     if bar is not None:
       bar.update(1)
       bar.set_postfix(occ=f"{log[-1].occupancy_miou:.3f}", sem=f"{log[-1].semantic_miou:.3f}", act=SKILLS[skill])
   if bar is not None:
     bar.close()
   return EpisodeResult(policy, log, start_scene, scene_now, belief_start, belief, gt_start, gt,
-                       _trace_count() - compiles0)
+                       trace_count() - compiles0)
 
-
-def _trace_count() -> int:
-  from msmem_jax.planner.mmas import trace_count
-
-  return trace_count()

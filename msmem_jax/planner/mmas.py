@@ -208,8 +208,7 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
     raise ValueError(f"grid must be a GridSpec, got {type(grid).__name__}")
   if not isinstance(params, DecideParams):
     raise ValueError(f"params must be DecideParams, got {type(params).__name__}")
-  if tuple(np.shape(belief.occupancy)[:3]) != grid.shape:
-    raise ValueError(f"belief.occupancy has grid shape {np.shape(belief.occupancy)[:3]}, expected {grid.shape}")
+  belief.validate(grid)
   if tuple(np.shape(candidates.push_swept)[1:]) != grid.shape:
     raise ValueError(f"candidates' swept volumes have grid shape {np.shape(candidates.push_swept)[1:]}, "
                      f"expected {grid.shape}")
@@ -220,24 +219,22 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
   view_gains = v.first if visited is None else jnp.where(visited, -jnp.inf, v.first)
 
   pc, gc = candidates.pushes, candidates.grasps
-  zero = jnp.asarray(0, jnp.int32)
-  ninf = jnp.asarray(-jnp.inf, jnp.float32)
-  if params.allow_push and pc.capacity > 0:
-    push_args = (pc.start_xy, pc.end_xy, candidates.push_swept)
-    push, push_u, ip = _score(belief, lambda a: predictor.push(belief, a[0], a[1], a[2], grid), push_args,
-                              pc.valid, pool, grid, params, roi)
-    up, vp = push_u[ip], push.best_view[ip]
-  else:
-    push, ip, up, vp = _empty_scores(pc.capacity), zero, ninf, zero
-    push_u = push.doig
-  if params.allow_grasp and gc.capacity > 0:
-    grasp_args = (gc.center_xy, gc.swept)
-    grasp, grasp_u, ig_ = _score(belief, lambda a: predictor.grasp(belief, a[0], a[1], grid), grasp_args,
-                                 gc.valid, pool, grid, params, roi)
-    ug, vg = grasp_u[ig_], grasp.best_view[ig_]
-  else:
-    grasp, ig_, ug, vg = _empty_scores(gc.capacity), zero, ninf, zero
-    grasp_u = grasp.doig
+
+  def branch(enabled: bool, predict, args, valid):
+    """(scores, utility, best row, its utility, its best view) of one manipulation skill."""
+    n = int(valid.shape[0])
+    if not (enabled and n > 0):
+      empty = _empty_scores(n)
+      zero = jnp.asarray(0, jnp.int32)
+      return empty, empty.doig, zero, jnp.asarray(-jnp.inf, jnp.float32), zero
+    scores, util, best = _score(belief, predict, args, valid, pool, grid, params, roi)
+    return scores, util, best, util[best], scores.best_view[best]
+
+  push, push_u, ip, up, vp = branch(params.allow_push,
+                                    lambda a: predictor.push(belief, a[0], a[1], a[2], grid),
+                                    (pc.start_xy, pc.end_xy, candidates.push_swept), pc.valid)
+  grasp, grasp_u, ig_, ug, vg = branch(params.allow_grasp, lambda a: predictor.grasp(belief, a[0], a[1], grid),
+                                       (gc.center_xy, gc.swept), gc.valid)
 
   grasp_better = ug > up
   um = jnp.where(grasp_better, ug, up)
