@@ -83,3 +83,13 @@ def check_range(name: str, value, lo: float, hi: float) -> float:
   if not (lo <= v <= hi):
     raise ValueError(f"{name} must lie in [{lo}, {hi}], got {value!r}")
   return v
+
+
+def instance_or_default(name: str, value, cls):
+  """``cls()`` when ``value`` is None, else ``value`` if it is a ``cls``; a ValueError naming ``name`` otherwise."""
+  if value is None:
+    return cls()
+  if not isinstance(value, cls):
+    article = "an" if cls.__name__[:1].upper() in "AEIOU" else "a"
+    raise ValueError(f"{name} must be {article} {cls.__name__} or None, got {type(value).__name__}")
+  return value

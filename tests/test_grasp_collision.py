@@ -17,7 +17,8 @@ from msmem_jax.sim.groundtruth import ground_truth
 from msmem_jax.sim.library import ClassSpec, default_library, library_from_table
 from msmem_jax.sim.render import quat_to_mat
 from msmem_jax.sim.scene import SceneConfig, sample_scene
-from msmem_jax.sim.types import Scene, ShelfSpec
+from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
 SPEC = mjcf.GripperSpec()
@@ -28,15 +29,7 @@ CFG = C.CollisionConfig()
 
 def make_scene(items, library=LIB, capacity=4):
   """``items``: ``(class name, x, y[, z])``; upright, yaw 0, resting on the floor unless z is given."""
-  cls = np.zeros(capacity, np.int32)
-  pos = np.zeros((capacity, 3))
-  valid = np.zeros(capacity, bool)
-  for i, item in enumerate(items):
-    c = library.by_name(item[0])
-    z = item[3] if len(item) > 3 else c.half_extents[2]
-    cls[i], pos[i], valid[i] = c.class_id, (item[1], item[2], z), True
-  quat = np.tile([1.0, 0, 0, 0], (capacity, 1))
-  return Scene(jnp.asarray(cls), jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(valid))
+  return upright_scene(items, capacity, lift=0.0, library=library)
 
 
 def gt_belief(scene, library=LIB, grid=GRID):

@@ -20,7 +20,7 @@ from msmem_jax.sim import physics as P
 from msmem_jax.sim import skills as S
 from msmem_jax.sim.groundtruth import ground_truth
 from msmem_jax.sim.library import default_library
-from msmem_jax.sim.types import Scene
+from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
 GRID = GridSpec.preset("small")
@@ -29,15 +29,7 @@ CFG = PR.ProposerConfig(capacity=32, num_contacts=128, num_partners=512)
 N_POINTS = 1024
 
 
-def make_scene(items, capacity=4):
-  cls = np.zeros(capacity, np.int32)
-  pos = np.zeros((capacity, 3))
-  valid = np.zeros(capacity, bool)
-  for i, (name, x, y) in enumerate(items):
-    c = LIB.by_name(name)
-    cls[i], pos[i], valid[i] = c.class_id, (x, y, c.half_extents[2] + 5e-4), True
-  quat = np.tile([1.0, 0, 0, 0], (capacity, 1))
-  return Scene(jnp.asarray(cls), jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(valid))
+make_scene = upright_scene
 
 
 def gt_belief(scene, observed=None):

@@ -13,7 +13,8 @@ from msmem_jax.sim import mjcf
 from msmem_jax.sim import physics as P
 from msmem_jax.sim import skills as S
 from msmem_jax.sim.library import default_library
-from msmem_jax.sim.types import Scene, ShelfSpec
+from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
 GRID = GridSpec.preset("small")
@@ -119,15 +120,7 @@ def test_volume_matches_rasterised_dense_path(conservative):
     assert vol[i].sum() <= 1.01 * ref.sum()  # … and the samples miss little
 
 
-def place(items, capacity=4):
-  cls = np.zeros(capacity, np.int32)
-  pos = np.zeros((capacity, 3))
-  valid = np.zeros(capacity, bool)
-  for i, (name, x, y) in enumerate(items):
-    c = LIB.by_name(name)
-    cls[i], pos[i], valid[i] = c.class_id, (x, y, c.half_extents[2] + 5e-4), True
-  return Scene(jnp.asarray(cls), jnp.asarray(pos, jnp.float32), jnp.asarray(np.tile([1.0, 0, 0, 0], (capacity, 1)),
-                                                                             jnp.float32), jnp.asarray(valid))
+place = upright_scene
 
 
 def test_volume_matches_executed_grasps():

@@ -4,7 +4,6 @@ References: C MuJoCo's compiled gripper geometry at the recorded trajectory stat
 volume), object poses before/after (for the effect of a skill), and brute-force point sampling.
 """
 
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -14,21 +13,14 @@ from msmem_jax.sim import mjcf
 from msmem_jax.sim import physics as P
 from msmem_jax.sim import skills as S
 from msmem_jax.sim.library import default_library
-from msmem_jax.sim.types import Scene, ShelfSpec
+from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
 GRID = GridSpec.preset("small")
 
 
-def make_scene(items, capacity=4):
-  cls = np.zeros(capacity, np.int32)
-  pos = np.zeros((capacity, 3))
-  quat = np.tile([1.0, 0, 0, 0], (capacity, 1))
-  valid = np.zeros(capacity, bool)
-  for i, (name, x, y) in enumerate(items):
-    c = LIB.by_name(name)
-    cls[i], pos[i], valid[i] = c.class_id, (x, y, c.half_extents[2] + 5e-4), True
-  return Scene(jnp.asarray(cls), jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32), jnp.asarray(valid))
+make_scene = upright_scene
 
 
 def settled(items, capacity=4):

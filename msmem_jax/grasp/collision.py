@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from msmem_jax._validate import check_shape, is_concrete
+from msmem_jax._validate import check_shape, instance_or_default, is_concrete
 from msmem_jax.belief import Belief, expected_occupancy, occupancy_uncertainty
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.sim.mjcf import GripperSpec
@@ -277,9 +277,7 @@ def gripper_points(spec: GripperSpec | None = None, point_spacing: float = 0.01,
     include_forearm: sample the forearm proxy (else ``forearm`` is empty).
     cluster_size: points per culling cluster.
   """
-  spec = GripperSpec() if spec is None else spec
-  if not isinstance(spec, GripperSpec):
-    raise ValueError(f"spec must be a GripperSpec or None, got {type(spec).__name__}")
+  spec = instance_or_default("spec", spec, GripperSpec)
   if not (point_spacing > 0 and finger_point_spacing > 0):
     raise ValueError(f"point spacings must be positive, got {point_spacing!r}, {finger_point_spacing!r}")
   hand, finger, part = [], [], []
@@ -446,16 +444,8 @@ def _check_grasp_args(pos, rot, width) -> int:
 
 
 def _resolve(spec, shelf, config):
-  spec = GripperSpec() if spec is None else spec
-  if not isinstance(spec, GripperSpec):
-    raise ValueError(f"spec must be a GripperSpec or None, got {type(spec).__name__}")
-  shelf = ShelfSpec() if shelf is None else shelf
-  if not isinstance(shelf, ShelfSpec):
-    raise ValueError(f"shelf must be a ShelfSpec or None, got {type(shelf).__name__}")
-  config = CollisionConfig() if config is None else config
-  if not isinstance(config, CollisionConfig):
-    raise ValueError(f"config must be a CollisionConfig or None, got {type(config).__name__}")
-  return spec, shelf, config
+  return (instance_or_default("spec", spec, GripperSpec), instance_or_default("shelf", shelf, ShelfSpec),
+          instance_or_default("config", config, CollisionConfig))
 
 
 def _chunked(fn, xs, chunk: int):
@@ -653,8 +643,7 @@ def belief_grasp_collisions(belief: Belief, grid: GridSpec, pos, rot, width, she
     raise ValueError(f"belief must be a Belief, got {type(belief).__name__}")
   if not isinstance(grid, GridSpec):
     raise ValueError(f"grid must be a GridSpec, got {type(grid).__name__}")
-  if tuple(np.shape(belief.occupancy)[:3]) != grid.shape:
-    raise ValueError(f"belief.occupancy has grid shape {np.shape(belief.occupancy)[:3]}, expected {grid.shape}")
+  belief.validate(grid)
   _check_grasp_args(pos, rot, width)
   spec, shelf, config = _resolve(spec, shelf, config)
   if np.shape(pos)[0] == 0:

@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from msmem_jax._validate import instance_or_default
 from msmem_jax.belief import Belief, expected_occupancy, occupancy_uncertainty
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.collision import CollisionConfig, _belief_impl
@@ -266,22 +267,15 @@ def geometric_grasp_proposals(belief: Belief, grid: GridSpec, surface: SurfacePo
     raise ValueError(f"belief must be a Belief, got {type(belief).__name__}")
   if not isinstance(grid, GridSpec):
     raise ValueError(f"grid must be a GridSpec, got {type(grid).__name__}")
-  if tuple(np.shape(belief.occupancy)[:3]) != grid.shape:
-    raise ValueError(f"belief.occupancy has grid shape {np.shape(belief.occupancy)[:3]}, expected {grid.shape}")
+  belief.validate(grid)
   if not isinstance(surface, SurfacePoints):
     raise ValueError(f"surface must be SurfacePoints, got {type(surface).__name__}")
   n = np.shape(surface.points)[0]
   if np.shape(surface.points) != (n, 3) or np.shape(surface.normals) != (n, 3) or np.shape(surface.valid) != (n,):
     raise ValueError(f"surface must hold points (N, 3), normals (N, 3), valid (N,), got "
                      f"{np.shape(surface.points)}, {np.shape(surface.normals)}, {np.shape(surface.valid)}")
-  shelf = ShelfSpec() if shelf is None else shelf
-  if not isinstance(shelf, ShelfSpec):
-    raise ValueError(f"shelf must be a ShelfSpec or None, got {type(shelf).__name__}")
-  spec = GripperSpec() if spec is None else spec
-  if not isinstance(spec, GripperSpec):
-    raise ValueError(f"spec must be a GripperSpec or None, got {type(spec).__name__}")
-  config = ProposerConfig() if config is None else config
-  if not isinstance(config, ProposerConfig):
-    raise ValueError(f"config must be a ProposerConfig or None, got {type(config).__name__}")
+  shelf = instance_or_default("shelf", shelf, ShelfSpec)
+  spec = instance_or_default("spec", spec, GripperSpec)
+  config = instance_or_default("config", config, ProposerConfig)
   return _propose(belief, jnp.asarray(surface.points, jnp.float32), jnp.asarray(surface.normals, jnp.float32),
                   jnp.asarray(surface.valid, bool), key, grid, shelf, spec, config)

@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from msmem_jax import evidential
-from msmem_jax._validate import is_concrete
+from msmem_jax._validate import instance_or_default, is_concrete
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.sim.mjcf import GripperSpec
 from msmem_jax.sim.skills import Grasp
@@ -135,10 +135,7 @@ def _check_rot(name: str, r) -> None:
 
 
 def _resolve_spec(spec) -> GripperSpec:
-  spec = GripperSpec() if spec is None else spec
-  if not isinstance(spec, GripperSpec):
-    raise ValueError(f"spec must be a GripperSpec or None, got {type(spec).__name__}")
-  return spec
+  return instance_or_default("spec", spec, GripperSpec)
 
 
 def _unit(v, eps=1e-12):

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from msmem_jax._validate import check_shape, is_concrete
+from msmem_jax._validate import check_shape, instance_or_default, is_concrete
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.collision import _max_y_extent, gripper_points
 from msmem_jax.sim.mjcf import GripperSpec
@@ -69,16 +69,8 @@ class GraspKeyframes:
 
 
 def _resolve(shelf, spec, skill):
-  shelf = ShelfSpec() if shelf is None else shelf
-  if not isinstance(shelf, ShelfSpec):
-    raise ValueError(f"shelf must be a ShelfSpec or None, got {type(shelf).__name__}")
-  spec = GripperSpec() if spec is None else spec
-  if not isinstance(spec, GripperSpec):
-    raise ValueError(f"spec must be a GripperSpec or None, got {type(spec).__name__}")
-  skill = SkillConfig() if skill is None else skill
-  if not isinstance(skill, SkillConfig):
-    raise ValueError(f"skill must be a SkillConfig or None, got {type(skill).__name__}")
-  return shelf, spec, skill
+  return (instance_or_default("shelf", shelf, ShelfSpec), instance_or_default("spec", spec, GripperSpec),
+          instance_or_default("skill", skill, SkillConfig))
 
 
 def _keyframes(pos, rot, width, final_width, shelf: ShelfSpec, spec: GripperSpec, skill: SkillConfig):
