@@ -10,7 +10,8 @@ subset of the images and scaled to all of them (``ref_s``; ``ref_images`` says h
 Prints a table and appends one JSON line per case and method to ``--out``. Runs unchanged on GPU.
 
   python experiments/bench_camera.py --quick              # ~1 min on a 2-core CPU
-  python experiments/bench_camera.py --out bench.jsonl    # full sizes, both casting methods
+  python experiments/bench_camera.py --out bench.jsonl    # full sizes, all casting methods of the device
+  python experiments/bench_camera.py --methods pallas --tiles 8x8,8x16,16x16   # kernel tile sizes (GPU)
 """
 
 from __future__ import annotations
@@ -116,7 +117,10 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--quick", action="store_true", help="small sizes (about a minute on a 2-core CPU)")
   ap.add_argument("--out", default=None, help="append JSON lines here")
-  ap.add_argument("--methods", default=None, help="comma list of casting methods (default: dense[,culled])")
+  ap.add_argument("--methods", default=None,
+                  help="comma list of casting methods (default: dense[,culled] on CPU, dense,culled,pallas on GPU)")
+  ap.add_argument("--tiles", default=None,
+                  help="comma list of tile shapes ROWSxCOLS to time each method with (default: CastConfig's)")
   ap.add_argument("--reps", type=int, default=None, help="timed repeats per case")
   ap.add_argument("--ref-images", type=int, default=None, help="images timed with mj_multiRay per case")
   ap.add_argument("--chunk-size", type=int, default=None, help="CastConfig.chunk_size (rays per lax.map step)")
@@ -124,7 +128,17 @@ def main(argv=None):
   args = ap.parse_args(argv)
   reps = args.reps or (3 if args.quick else 5)
   ref_images = args.ref_images or (30 if args.quick else 300)
-  methods = args.methods.split(",") if args.methods else (["dense"] if args.quick else ["dense", "culled"])
+  gpu = jax.default_backend() == "gpu"
+  methods = args.methods.split(",") if args.methods else (
+      ["dense"] if args.quick else ["dense", "culled"] + (["pallas"] if gpu else []))
+  tiles = [tuple(int(v) for v in t.split("x")) for t in args.tiles.split(",")] if args.tiles else [None]
+  configs = []
+  for method in methods:
+    for tile in tiles:
+      cfg = R.CastConfig(method=method)
+      cfg = cfg if tile is None else dataclasses.replace(cfg, tile_shape=tile)
+      cfg = cfg if args.chunk_size is None else dataclasses.replace(cfg, chunk_size=args.chunk_size)
+      configs.append(cfg)
   device = f"{jax.default_backend()}:{jax.devices()[0].device_kind}"
   library, shelf = default_library(), ShelfSpec()
   cases = _cases(args.quick)
@@ -142,8 +156,9 @@ def main(argv=None):
     rows_, cols_ = pool.image_shape
     n_img = max(1, case.worlds) * case.views
     n_rays = n_img * rows_ * cols_
-    for method in methods:
-      cfg = R.CastConfig(method=method) if args.chunk_size is None else R.CastConfig(method, chunk_size=args.chunk_size)
+    ref = None
+    for cfg in configs:
+      method = cfg.method if args.tiles is None else f"{cfg.method}{cfg.tile_shape[0]}x{cfg.tile_shape[1]}"
       if case.worlds == 0 and case.views == 1:
         fn = jax.jit(lambda s, p, c=cfg, st=case.stride: R.render(s, intr, p, library, shelf, st, MEM_FAR, config=c))
         out, med, mn, comp = _timed(fn, single, pool.poses[0], reps=reps)
@@ -164,7 +179,8 @@ def main(argv=None):
       step = max(1, len(pairs) // ref_images)
       sub = pairs[::step][:ref_images]
       world_of = {w: w % len(models) for w in range(max(1, case.worlds))}
-      ref, spent = _mj_reference(models, world_of, pool, sub, MEM_FAR)
+      if ref is None:  # the same images for every method: time C once per case
+        ref, spent = _mj_reference(models, world_of, pool, sub, MEM_FAR)
       if imgs is None:
         dj, cj = np.asarray(out[0]), np.asarray(out[1])
         jax_sub = [(dj[w, v], cj[w, v]) for w, v in sub]
@@ -174,7 +190,7 @@ def main(argv=None):
       else:
         agree = _agreement([imgs[pairs.index(p)] for p in sub], ref)
       ref_s = spent / len(sub) * n_img
-      row = dict(name=f"render_{case.name}", method=method, device=device,
+      row = dict(name=f"render_{case.name}", method=method, tile_shape=list(cfg.tile_shape), device=device,
                  sizes=dict(worlds=max(1, case.worlds), views=case.views, width=cols_, height=rows_, rays=n_rays,
                             polytopes=scenes.capacity + 5),
                  median_s=med, min_s=mn, compile_s=comp, images_per_s=n_img / med, rays_per_s=n_rays / med,
@@ -183,7 +199,7 @@ def main(argv=None):
                  jax=jax.__version__, mujoco=mujoco.__version__,
                  date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
       rows.append(row)
-      print(f"{row['name']:34s} {method:6s} {med * 1e3:10.2f} ms  {row['images_per_s']:9.1f} img/s "
+      print(f"{row['name']:34s} {method:10s} {med * 1e3:10.2f} ms  {row['images_per_s']:9.1f} img/s "
             f"{row['rays_per_s'] / 1e6:8.2f} Mrays/s | C {ref_s * 1e3:10.2f} ms  ratio {row['ratio']:6.2f} | "
             f"agree {agree[0]:.5f}, class mism {agree[1]}/{agree[2]} | compile {comp:.1f} s", flush=True)
   if args.out:

@@ -268,6 +268,84 @@ def test_dense_and_culled_give_identical_hits():
     np.testing.assert_array_equal(np.asarray(h.label), np.asarray(ref.label), err_msg=str(cfg))
 
 
+def _assert_same_hits(h, ref, polys, origins, dirs, what):
+  """Hits of two methods agree: same misses, distances to float rounding, and the same polytope except
+  at genuine ties (both polytopes at the same distance)."""
+  t, rt = np.asarray(h.t).ravel(), np.asarray(ref.t).ravel()
+  assert np.array_equal(np.isfinite(t), np.isfinite(rt)), what
+  fin = np.isfinite(rt)
+  np.testing.assert_allclose(t[fin], rt[fin], rtol=1e-5, atol=1e-6, err_msg=what)
+  mism = np.flatnonzero(np.asarray(h.index).ravel() != np.asarray(ref.index).ravel())
+  assert len(mism) <= max(2, 1e-3 * t.size), (what, len(mism))
+  o = np.broadcast_to(np.asarray(origins), np.asarray(dirs).shape)
+  assert_ties(polys, o[mism], np.asarray(dirs)[mism], rt[mism], np.asarray(h.index).ravel()[mism])
+
+
+def test_pallas_kernel_matches_dense():
+  """The fused kernel (run in the Pallas interpreter here) against the dense XLA method: per-ray origins
+  with odd tiles (padded to a power of two), axis-aligned rays and far limits; a view pool (one origin
+  per tile); and `render_worlds` (the kernel under vmap)."""
+  rng = np.random.default_rng(12)
+  scene = random_scene(22, n_objects=18)
+  polys = R.scene_polytopes(scene, LIB, SHELF)
+  n = 300
+  org = rng.uniform([-0.4, -0.4, 0.0], [0.4, 0.3, 0.3], (n, 3))
+  centres = np.asarray(scene.pos)[np.asarray(scene.valid)]
+  org[:40] = centres[np.arange(40) % len(centres)]  # rays starting inside objects
+  d = rng.normal(size=(n, 3))
+  d[40:90] = np.eye(3)[rng.integers(0, 3, 50)] * rng.choice([-1.0, 1.0], (50, 1))  # axis-aligned
+  dirs = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), jnp.float32)
+  org = jnp.asarray(org, jnp.float32)
+  t_max = jnp.asarray(rng.uniform(0.05, 1.0, n), jnp.float32)
+  ref = R.cast_rays(polys, org, dirs, t_max, R.CastConfig("dense"))
+  assert np.isfinite(np.asarray(ref.t)).mean() > 0.3
+  hits = R.cast_rays(polys, org, dirs, t_max, R.CastConfig("pallas", tile_shape=(1, 5)))
+  _assert_same_hits(hits, ref, polys, org, dirs, "per-ray origins")
+  assert (np.asarray(hits.label)[:40] > 0).mean() > 0.9  # starts inside objects exit through them
+
+  views = ViewPool.default(stride=16).subset(range(0, 300, 50))
+  scenes = jax.tree.map(lambda *x: jnp.stack(x), scene, random_scene(23))
+  dw, cw = R.render_worlds(scenes, views, LIB, SHELF, config=R.CastConfig("pallas"))
+  dr, cr = R.render_worlds(scenes, views, LIB, SHELF, config=R.CastConfig("dense"))
+  assert np.array_equal(np.isnan(np.asarray(dw)), np.isnan(np.asarray(dr)))
+  np.testing.assert_allclose(np.asarray(dw), np.asarray(dr), rtol=1e-5, atol=1e-6)
+  assert (np.asarray(cw) != np.asarray(cr)).mean() <= 1e-3
+  assert (np.asarray(cr) > 0).mean() > 0.1  # the views see objects
+
+
+def test_pallas_culling_bounds_are_lower_bounds():
+  """`tile_order`'s per-tile bound never exceeds any ray's entry into the box (so skipping is exact),
+  invalid polytopes sort last, and `plane_counts` keeps every distinct plane."""
+  from msmem_jax.sim import render_pallas as RP  # pylint: disable=import-outside-toplevel
+
+  rng = np.random.default_rng(5)
+  scene = random_scene(24)
+  polys = R.scene_polytopes(scene, LIB, SHELF)
+  n_tiles, t_rays = 20, 16
+  org = rng.uniform([-0.5, -0.5, -0.1], [0.5, 0.5, 0.4], (n_tiles, t_rays, 3))
+  order, bound = RP.tile_order(polys.lower, polys.upper, polys.valid, jnp.asarray(org, jnp.float32))
+  order, bound = np.asarray(order), np.asarray(bound)
+  n_valid = int(np.asarray(polys.valid).sum())
+  assert (np.diff(bound[:, :n_valid], axis=1) >= 0).all()
+  assert np.isinf(bound[:, n_valid:]).all() and np.isfinite(bound[:, :n_valid]).all()
+  assert not np.asarray(polys.valid)[order[:, n_valid:]].any()
+  lo, hi = np.asarray(polys.lower, np.float64), np.asarray(polys.upper, np.float64)
+  for i in range(n_tiles):  # brute force: closest point of every box to every ray origin of the tile
+    for k in range(n_valid):
+      j = order[i, k]
+      near = np.clip(org[i], lo[j], hi[j])
+      assert bound[i, k] <= np.linalg.norm(org[i] - near, axis=1).min() + 1e-7
+  counts = np.asarray(RP.plane_counts(polys.planes))
+  planes = np.asarray(polys.planes)
+  for j in range(polys.count):
+    distinct = {tuple(r) for r in planes[j]}
+    assert {tuple(r) for r in planes[j, :counts[j]]} == distinct
+  kinds = [c.kind for c in LIB.classes]
+  box_slot = next(i for i in range(scene.capacity) if np.asarray(scene.valid)[i]
+                  and kinds[int(scene.class_id[i]) - 1] == "box")
+  assert counts[box_slot] <= 7  # a box tests its 6 planes (+ at most one repeat), not the library maximum
+
+
 def test_unit_box_hand_computed_cases():
   """A single unit box [0,1]³: entry, exit from inside, parallel rays inside/outside a slab, behind."""
   lo, hi = jnp.zeros((1, 3)), jnp.ones((1, 3))
@@ -378,6 +456,8 @@ def test_bad_inputs_raise_value_errors_naming_the_argument():
     R.cast_rays(polys, jnp.zeros(3), jnp.ones((4, 3)), t_max=jnp.ones(5))
   with pytest.raises(ValueError, match="method"):
     R.CastConfig(method="bvh")
+  assert R.resolve_method("auto") == ("pallas" if jax.default_backend() == "gpu" else "dense")
+  assert R.resolve_method("culled") == "culled"
   with pytest.raises(ValueError, match="tile_shape"):
     R.CastConfig(tile_shape=(0, 4))
   with pytest.raises(ValueError, match="far"):

@@ -96,7 +96,7 @@ class Hits(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class CastConfig:
-  """How rays are cast (hashable, so it can be a static argument). Both methods give the same hits.
+  """How rays are cast (hashable, so it can be a static argument). All methods give the same hits.
 
   Attributes:
     method: ``"dense"`` (default) — every (ray, polytope) pair gets the full half-space test: M·P plane
@@ -106,9 +106,14 @@ class CastConfig:
       `jax.lax.while_loop` that stops once every ray's best hit lies before all untested boxes (1–3
       rounds for most tiles of a shelf view). Under ``vmap`` the loop runs as many rounds as the worst
       tile of a chunk needs, and on XLA:CPU it measured 4–9× slower than ``"dense"``;
-      `experiments/bench_camera.py --methods dense,culled` times both on the device at hand.
+      `experiments/bench_camera.py --methods dense,culled,pallas` times them on the device at hand.
+      ``"pallas"`` — one fused GPU kernel program per tile (`msmem_jax.sim.render_pallas`): the tile's
+      polytopes nearest-first, each skipped unless some ray enters its box before its best hit, stopping
+      once the rest lie beyond every ray's hit; off the GPU it runs in the (slow) Pallas interpreter.
+      ``"auto"`` — ``"pallas"`` on a GPU, ``"dense"`` elsewhere.
     tile_shape: ``(rows, cols)`` image patch per tile: `render`/`render_views` cast each patch as one
-      tile, `cast_rays` uses runs of ``rows·cols`` consecutive rays (only the culled method cares).
+      tile, `cast_rays` uses runs of ``rows·cols`` consecutive rays (the culled and pallas methods care;
+      for ``"pallas"`` a tile of ``rows·cols`` rays is one kernel program, padded to a power of two).
     group_size: polytopes tested together per culled round.
     chunk_size: rays per `jax.lax.map` step (``None``: all rays at once). Bounds memory to
       O(chunk_size × M). On XLA:CPU small chunks are markedly slower (a loop body compiles worse), so
@@ -121,8 +126,8 @@ class CastConfig:
   chunk_size: int | None = 1 << 20
 
   def __post_init__(self):
-    if self.method not in ("dense", "culled"):
-      raise ValueError(f"method must be 'dense' or 'culled', got {self.method!r}")
+    if self.method not in METHODS:
+      raise ValueError(f"method must be one of {', '.join(repr(m) for m in METHODS)}, got {self.method!r}")
     ts = tuple(self.tile_shape) if isinstance(self.tile_shape, (tuple, list)) else None
     if ts is None or len(ts) != 2 or not all(_is_pos_int(v) for v in ts):
       raise ValueError(f"tile_shape must be two positive integers (rows, cols), got {self.tile_shape!r}")
@@ -260,6 +265,9 @@ def scene_polytopes(scene: Scene, library: ObjectLibrary | None = None, shelf: S
 
 
 # --------------------------------------------------------------------------------------- casting
+#: Casting methods of `CastConfig` (all give the same hits).
+METHODS = ("dense", "culled", "pallas", "auto")
+
 #: Bounding boxes are grown by this much (metres) before culling, so that rounding in the exact plane
 #: test can never put a hit in front of its box's entry distance.
 _AABB_PAD = 1e-5
@@ -395,11 +403,27 @@ def _check_polytopes(polytopes):
     check_shape(f"polytopes.{name}", getattr(polytopes, name), (m, 3))
 
 
+def resolve_method(method: str) -> str:
+  """The casting method ``"auto"`` stands for on the default backend: ``"pallas"`` on a GPU, else
+  ``"dense"``; other methods are returned unchanged."""
+  if method != "auto":
+    return method
+  return "pallas" if jax.default_backend() == "gpu" else "dense"
+
+
 def _cast_tiles(polytopes, origins, dirs, t_max, config: CastConfig) -> Hits:
   """Hits ``(n, T)`` of ``n`` tiles of ``T`` rays: ``origins (n, 3)`` (one per tile) or ``(n, T, 3)``,
-  ``dirs (n, T, 3)``, ``t_max (n, T)``. Tiles are vmapped, ``chunk_size // T`` at a time (`jax.lax.map`)."""
+  ``dirs (n, T, 3)``, ``t_max (n, T)``. XLA methods vmap the tiles, ``chunk_size // T`` at a time
+  (`jax.lax.map`); ``"pallas"`` runs one kernel program per tile (interpreted off the GPU)."""
   n, tile = dirs.shape[:2]
-  fn = _tile_culled if config.method == "culled" else _tile_dense
+  method = resolve_method(config.method)
+  if method == "pallas":
+    from msmem_jax.sim import render_pallas  # pylint: disable=import-outside-toplevel
+
+    t, idx = render_pallas.nearest_hits(polytopes.planes, polytopes.lower, polytopes.upper, polytopes.valid,
+                                        origins, dirs, t_max, interpret=jax.default_backend() != "gpu")
+    return _finish(polytopes, t.astype(dirs.dtype), idx, t_max)
+  fn = _tile_culled if method == "culled" else _tile_dense
   one = lambda x: fn(polytopes, x[0], x[1], x[2], config)  # noqa: E731
   per_chunk = None if config.chunk_size is None else max(1, config.chunk_size // tile)
   if per_chunk is None or n <= per_chunk:
