@@ -15,11 +15,19 @@ counts, contact capacities and solver iterations are printed so the bottleneck c
   python experiments/bench_sim.py --quick                       # CPU smoke run (~2 min cold)
   python experiments/bench_sim.py --out bench.jsonl             # full CPU run
   python experiments/bench_sim.py --mjx-batches 1,64,1024 --mjx-steps 100   # GPU
+
+The model is the default `ModelConfig` (NoSlip only inside grasps, so none on the idle scene; MuJoCo
+constraint islands off); ``--noslip-always`` / ``--islands`` restore the earlier options; ``--sleep``
+turns on MuJoCo sleeping (C only; the settled scene then sleeps, so its steps/s are not comparable). For
+sweeping MJX's pair and contact work on a GPU: ``--hull-segments`` (polygon vertices of the cans' and the
+mustard bottle's cross-sections; default 20 / 12), ``--pairs-per-object`` and ``--contacts-per-object``
+(MJX-JAX ``max_geom_pairs`` / ``max_contact_points`` and ``nconmax``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -34,6 +42,7 @@ import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from msmem_jax.sim import library as L  # noqa: E402
 from msmem_jax.sim import mjcf  # noqa: E402
 from msmem_jax.sim import physics as P  # noqa: E402
 from msmem_jax.sim.scene import SceneConfig, sample_scene  # noqa: E402
@@ -50,14 +59,36 @@ def _ints(text: str) -> list[int]:
   return [int(v) for v in text.split(",") if v.strip()]
 
 
+def hull_library(segments: int | None):
+  """The default library with ``segments`` cross-section vertices for the round (elliptic) classes."""
+  if segments is None:
+    return L.default_library()
+  rows = [dataclasses.replace(s, segments=segments) if s.shape in ("cylinder", "bottle") and s.corner == 0.0
+          else s for s in L.OBJECT_TABLE]
+  return L.library_from_table(rows)
+
+
+def islands_on(m: mujoco.MjModel) -> bool:
+  return not m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
+
+
 def make_state(args) -> P.SimState:
   lo, hi = (float(v) for v in args.fill.split(","))
   cfg = SceneConfig(capacity=args.capacity, fill_range=(lo, hi))
   scene = sample_scene(jax.random.key(args.seed), cfg)
+  defaults = mjcf.ModelConfig()
   mcfg = mjcf.ModelConfig(gripper=None if args.no_gripper else mjcf.GripperSpec(),
-                          noslip_iterations=args.noslip, cone=args.cone, iterations=args.iterations,
-                          ls_iterations=args.ls_iterations)
-  state = P.init_state(scene, config=mcfg)
+                          noslip_iterations=args.noslip, noslip_always=args.noslip_always, islands=args.islands,
+                          sleep=args.sleep, cone=args.cone, iterations=args.iterations,
+                          ls_iterations=args.ls_iterations,
+                          pairs_per_object=args.pairs_per_object or defaults.pairs_per_object,
+                          contacts_per_object=args.contacts_per_object or defaults.contacts_per_object)
+  library = hull_library(args.hull_segments)
+  state = P.init_state(scene, library=library, config=mcfg)
+  m = state.world.model
+  print(f"model: NoSlip {m.opt.noslip_iterations} per step ({mcfg.noslip_iterations} inside grasps), islands "
+        f"{'on' if islands_on(m) else 'off'}, sleep {'on' if mcfg.sleep else 'off'}, mesh vertices "
+        f"{[int(v) for v in m.mesh_vertnum]}")
   state, report = P.settle(state, 0.5)
   print(f"scene: {int(np.sum(state.valid))} objects, nq={state.world.model.nq}, nv={state.world.model.nv}, "
         f"settle penetration {1e3 * report.max_penetration.max():.3f} mm, ncon={int(report.ncon.max())}, "
@@ -139,7 +170,17 @@ def main(argv=None) -> None:
   parser.add_argument("--fill", default="0.30,0.45", help="scene fill range low,high")
   parser.add_argument("--capacity", type=int, default=32)
   parser.add_argument("--no-gripper", action="store_true", help="model without the gripper")
-  parser.add_argument("--noslip", type=int, default=3, help="C MuJoCo NoSlip iterations (MJX has none)")
+  parser.add_argument("--noslip", type=int, default=3,
+                      help="C MuJoCo NoSlip iterations inside grasps (MJX has none)")
+  parser.add_argument("--noslip-always", action="store_true",
+                      help="run NoSlip on every step (the model option before NoSlip was limited to grasps)")
+  parser.add_argument("--islands", action="store_true", help="MuJoCo constraint islands on (default off)")
+  parser.add_argument("--sleep", action="store_true",
+                      help="MuJoCo sleeping on (C only; a settled scene sleeps: steps/s not comparable)")
+  parser.add_argument("--hull-segments", type=int, default=None,
+                      help="cross-section vertices of the round classes (default: the library's 20 / 12)")
+  parser.add_argument("--pairs-per-object", type=int, default=None, help="ModelConfig.pairs_per_object")
+  parser.add_argument("--contacts-per-object", type=int, default=None, help="ModelConfig.contacts_per_object")
   parser.add_argument("--cone", default="pyramidal", choices=("pyramidal", "elliptic"))
   parser.add_argument("--iterations", type=int, default=10, help="solver iterations")
   parser.add_argument("--ls-iterations", type=int, default=8, help="line-search iterations")
@@ -209,7 +250,12 @@ def main(argv=None) -> None:
   if args.out:
     with open(args.out, "a") as f:
       for r in rows:
+        m = state.world.model
         f.write(json.dumps(dict(r, device=device, objects=nobj, gripper=not args.no_gripper,
+                                noslip_per_step=int(m.opt.noslip_iterations), islands=islands_on(m),
+                                sleep=args.sleep, hull_vertices=[int(v) for v in m.mesh_vertnum],
+                                max_geom_pairs=state.world.caps.max_geom_pairs,
+                                max_contact_points=state.world.caps.max_contact_points,
                                 date=time.strftime("%Y-%m-%d"), bench="bench_sim")) + "\n")
     print(f"\nappended {len(rows)} JSON lines to {args.out}")
 

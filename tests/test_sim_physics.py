@@ -152,6 +152,38 @@ def test_scene_from_data_and_batched_rollout(settled):
   np.testing.assert_allclose(d.qpos, one.qpos[0], atol=1e-9)
 
 
+def test_noslip_only_where_asked_and_solver_flags():
+  """NoSlip runs on exactly the masked steps (as a model that always runs it); islands off unless sleep."""
+  scene = make_scene([("sugar_box", -0.1, 0.2, 0.01), ("tomato_soup_can", 0.1, 0.2, 0.005)])
+  island = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
+  state = P.init_state(scene)
+  m = state.world.model
+  assert m.opt.noslip_iterations == 0 and m.opt.disableflags & island
+  ns = state.world.noslip_model
+  assert ns.opt.noslip_iterations == mjcf.ModelConfig().noslip_iterations > 0
+  always = P.init_state(scene, config=mjcf.ModelConfig(noslip_always=True))
+  assert always.world.model.opt.noslip_iterations == ns.opt.noslip_iterations
+  assert always.world.noslip_model is always.world.model
+  # a batch of 2: world 0 never, world 1 from step 7 on; MuJoCo restarts from the state vector there
+  batch = P.SimState(state.world, np.repeat(state.physics, 2, 0), np.repeat(state.valid, 2, 0))
+  mask = np.zeros((2, 20), bool)
+  mask[1, 7:] = True
+  out, _ = P.rollout(batch, 20, noslip=mask, warn=False)
+  head, _ = P.rollout(batch, 7, warn=False)
+  plain, _ = P.rollout(head.select(0), 13, warn=False)
+  held, _ = P.rollout(P.SimState(always.world, head.physics[1:], head.valid[1:]), 13, warn=False)
+  np.testing.assert_array_equal(out.physics[0], plain.physics[0])
+  np.testing.assert_array_equal(out.physics[1], held.physics[0])
+  assert not np.array_equal(out.physics[0], out.physics[1])  # NoSlip changed something
+  _, _, rec = P.rollout(batch, 20, noslip=mask, record_every=5, warn=False)
+  assert rec.shape[1] == 4  # a NoSlip switch inside a record chunk adds no record
+  with pytest.raises(ValueError, match="noslip"):
+    P.rollout(batch, 20, noslip=np.zeros((3, 20), bool))
+  assert mjcf.build_model(scene, config=mjcf.ModelConfig(islands=True))[0].opt.disableflags & island == 0
+  sleepy = mjcf.build_model(scene, config=mjcf.ModelConfig(sleep=True))[0].opt
+  assert sleepy.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP) and not sleepy.disableflags & island
+
+
 @pytest.mark.parametrize("name", ["sugar_box", "tomato_soup_can"])
 def test_sliding_friction_matches_coulomb(name):
   """A resting object launched at v slides v² / (2 μ g) (μ = max of the two geoms' frictions)."""

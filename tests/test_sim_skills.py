@@ -134,6 +134,20 @@ def test_grasp_lifts_and_removes_isolated_box():
   assert_swept_covers(r.swept[0], gripper_points_from_mujoco(r, w))
 
 
+def test_grasp_path_runs_noslip_from_the_closing_on():
+  """NoSlip (off in the compiled model) covers the grasp from the first closing command to the end."""
+  state = settled([("sugar_box", 0.0, 0.2)])
+  w = state.world
+  assert w.model.opt.noslip_iterations == 0 and w.noslip_model.opt.noslip_iterations > 0
+  rot = mjcf.grasp_rotation((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
+  path, t_lift = S._grasp_path(w, S.SkillConfig(), np.array([0.0, 0.19, 0.1]), rot, 0.06)
+  t, width = np.asarray(path.t), np.asarray(path.width)
+  closing = np.flatnonzero(np.diff(width) < 0)[0]  # first segment that closes the fingers
+  assert path.noslip_from == pytest.approx(t[closing]) and path.noslip_from < t_lift
+  s_path = S._push_path(w, S.SkillConfig(), (0.0, 0.1), (0.0, 0.3), 0.05)
+  assert s_path.noslip_from is None
+
+
 def test_grasp_batch_hit_and_miss():
   state = settled([("tomato_soup_can", 0.0, 0.2)])
   can = LIB.by_name("tomato_soup_can")

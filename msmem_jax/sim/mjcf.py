@@ -195,8 +195,28 @@ class ModelConfig:
       diverged from MJX), so the default is pyramidal, which converges with few iterations and agrees
       between C and MJX.
     impratio: frictional-to-normal impedance ratio (elliptic cones).
-    noslip_iterations: C MuJoCo NoSlip post-solver iterations: without them a grasped object slowly slips
-      out of the soft-contact grip. MJX has no NoSlip solver; `physics.mjx_model` steps without it.
+    noslip_iterations: C MuJoCo NoSlip post-solver iterations while the gripper holds an object: without
+      them a grasped object slowly slips out of the soft-contact grip. NoSlip costs about as much as the
+      rest of the constraint solve (≈ 75 µs of 225 µs per step on the dense 27-object scene), so by default
+      (``noslip_always=False``) the compiled model runs without it and `physics.rollout` switches to
+      `physics.SimWorld.noslip_model` only for the steps it is asked to (`skills.execute_grasp`: from the
+      start of the finger closing to the end of the retraction). MJX has no NoSlip solver;
+      `physics.mjx_model` always steps without it.
+    noslip_always: compile ``noslip_iterations`` into the model, so every step (settling, pushes, the idle
+      scene) runs NoSlip — the behaviour before NoSlip was limited to grasps.
+    islands: MuJoCo's constraint islands (MuJoCo's default: on). Off, the Newton solver handles
+      all constraints as one sparse problem, which on the dense shelf scene (27 one-body islands) costs
+      ≈ 33 µs per step instead of ≈ 51 µs for the same equations (results differ by round-off only); MJX
+      has no islands either.
+    sleep: MuJoCo's sleeping (``mjENBL_SLEEP``, C only; MJX has none): bodies at rest for a few steps are
+      frozen and skipped by collision, solver and integration until something awake touches them. Off by
+      default: it changes what a step of an idle scene costs (a settled scene "steps" ≈ 9× faster, which
+      says nothing about stepping physics), the physics (sleeping bodies do not creep) and C and MJX
+      no longer step the same model. On a dense-scene push it cuts the wall time ≈ 2.5× with final
+      object positions as close to the non-sleeping run as a 1 µm perturbation of the start. MuJoCo
+      puts whole constraint islands to sleep, so ``sleep=True`` keeps islands on whatever ``islands``
+      says. Every `mujoco.rollout` call (and so every chunk of `physics.rollout`, see
+      `physics.ROLLOUT_CHUNK_BYTES`, and every NoSlip switch) starts each world with all bodies awake.
     gripper: the gripper, or None for a model without one.
     contacts_per_object: contact slots per object body: sets ``nconmax`` (C and MJX-Warp) and MJX-JAX's
       ``max_contact_points`` (per condim group).
@@ -215,6 +235,9 @@ class ModelConfig:
   cone: str = "pyramidal"
   impratio: float = 1.0
   noslip_iterations: int = 3
+  noslip_always: bool = False
+  islands: bool = False
+  sleep: bool = False
   gripper: GripperSpec | None = GripperSpec()
   contacts_per_object: int = 12
   pairs_per_object: int = 10
@@ -287,8 +310,14 @@ def _root(model_name: str, config: ModelConfig, caps: ContactCaps | None) -> ET.
   opt = ET.SubElement(root, "option", timestep=f"{config.timestep:.9g}", integrator=config.integrator,
                       solver=config.solver, iterations=str(config.iterations),
                       ls_iterations=str(config.ls_iterations), cone=config.cone,
-                      impratio=f"{config.impratio:.9g}", noslip_iterations=str(config.noslip_iterations))
-  ET.SubElement(opt, "flag", eulerdamp="disable")
+                      impratio=f"{config.impratio:.9g}",
+                      noslip_iterations=str(config.noslip_iterations if config.noslip_always else 0))
+  flags = dict(eulerdamp="disable")
+  if not (config.islands or config.sleep):  # MuJoCo puts whole islands to sleep: sleep needs them
+    flags["island"] = "disable"
+  if config.sleep:
+    flags["sleep"] = "enable"
+  ET.SubElement(opt, "flag", **flags)
   if caps is not None:
     ET.SubElement(root, "size", nconmax=str(caps.nconmax), njmax=str(caps.njmax))
     if caps.max_contact_points > 0:

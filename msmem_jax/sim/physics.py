@@ -107,6 +107,20 @@ class SimWorld:
   def object_geoms(self) -> np.ndarray:
     return self.layout.geom[self.layout.geom >= 0]
 
+  @functools.cached_property
+  def noslip_model(self) -> mujoco.MjModel:
+    """The model with ``config.noslip_iterations`` NoSlip iterations, for the steps of a grasp.
+
+    The compiled `model` runs NoSlip only with ``config.noslip_always``; otherwise this is a copy of it
+    that differs only in ``opt.noslip_iterations`` (the same model when that is already the value).
+    """
+    n = int(self.config.noslip_iterations)
+    if self.model.opt.noslip_iterations == n:
+      return self.model
+    m = copy.copy(self.model)
+    m.opt.noslip_iterations = n
+    return m
+
 
 def make_world(class_id, library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
                config: mjcf.ModelConfig | None = None) -> SimWorld:
@@ -431,15 +445,32 @@ def controls(world: SimWorld, batch: int, nstep: int, mocap_pos=None, mocap_quat
   return np.concatenate([u, mp.reshape(batch, nstep, -1), mq.reshape(batch, nstep, -1)], -1)
 
 
+#: Bytes of states one `mujoco.rollout` call may return (it returns every step's state); longer rollouts
+#: run as several calls, each restarting MuJoCo from the state vector (without the solver warm start).
+ROLLOUT_CHUNK_BYTES = 128 << 20
+
+
+def _segments(nstep: int, k: int, noslip: np.ndarray | None) -> list[tuple[int, int]]:
+  """``(start, stop)`` step ranges of at most ``k`` steps, cut wherever a world's NoSlip flag changes."""
+  cuts = set(range(0, nstep, k)) | {nstep}
+  if noslip is not None and nstep > 1:
+    cuts |= set((np.flatnonzero(np.any(noslip[:, 1:] != noslip[:, :-1], axis=0)) + 1).tolist())
+  cuts = sorted(cuts)
+  return list(zip(cuts[:-1], cuts[1:]))
+
+
 def rollout(state: SimState, nstep: int, mocap_pos=None, mocap_quat=None, ctrl=None,
             nthread: int | None = None, record_every: int = 0, check: bool = True, warn: bool = True,
-            drop_tolerance: float = 0.05):
+            drop_tolerance: float = 0.05, noslip=None):
   """Step every world ``nstep`` times with C MuJoCo (``mujoco.rollout`` on ``nthread`` threads).
 
   Args:
     state: B worlds.
     nstep: steps.
     mocap_pos, mocap_quat, ctrl: optional per-step inputs (see `controls`); default: gripper parked.
+    noslip: optional ``(B|1, T|1)`` bool: the steps that run with the NoSlip solver
+      (`SimWorld.noslip_model`, ``ModelConfig.noslip_iterations``), e.g. while the gripper holds an
+      object. Default: none beyond what the compiled model does (``ModelConfig.noslip_always``).
     nthread: worker threads (default: min(B, CPU count)).
     record_every: if > 0, also return the states every ``record_every`` steps, ``(B, T // k, nstate)``.
     check: compute a `PhysicsReport` at the end.
@@ -461,18 +492,32 @@ def rollout(state: SimState, nstep: int, mocap_pos=None, mocap_quat=None, ctrl=N
   ctrl_all = controls(w, b, int(nstep), mocap_pos, mocap_quat, ctrl)
   datas = [mujoco.MjData(w.model) for _ in range(nthread)]
   pool = _pool(nthread if nthread > 1 else 0)
-  k = int(record_every) if record_every and record_every > 0 else int(nstep)
+  every = int(record_every) if record_every and record_every > 0 else 0
+  # One rollout call per chunk of whole record intervals: every call restarts MuJoCo from the state
+  # vector (which drops the solver warm start) and costs a call overhead.
+  per_step = b * w.nstate * 8
+  k = max(1, min(int(nstep), ROLLOUT_CHUNK_BYTES // per_step))
+  if every:
+    k = max(every, k // every * every)
+  mask = None
+  if noslip is not None and nstep > 0:
+    try:
+      mask = np.broadcast_to(np.asarray(noslip, bool), (b, int(nstep)))
+    except ValueError:
+      raise ValueError(f"noslip must broadcast to (B, T) = ({b}, {nstep}), got shape {np.shape(noslip)}") from None
+    if w.noslip_model is w.model or not mask.any():
+      mask = None
   phys = start.physics
   recorded = []
-  done = 0
-  while done < nstep:
-    n = min(k, nstep - done)
-    out, _ = pool.rollout([w.model], datas, initial_state=phys, control=ctrl_all[:, done:done + n],
-                          control_spec=CONTROL_SPEC, nstep=n)
+  for a, e in _segments(int(nstep), k, mask):
+    models = [w.model] if mask is None else [w.noslip_model if mask[i, a] else w.model for i in range(b)]
+    out, _ = pool.rollout(models, datas, initial_state=phys, control=ctrl_all[:, a:e],
+                          control_spec=CONTROL_SPEC, nstep=e - a)
     phys = np.ascontiguousarray(out[:, -1])
-    if record_every:
-      recorded.append(phys)
-    done += n
+    if every:  # the states after steps every, 2 every, ... and after the last step
+      done = np.arange(a + 1, e + 1)
+      keep = (done % every == 0) | (done == nstep)
+      recorded.extend(np.ascontiguousarray(out[:, j]) for j in np.flatnonzero(keep))
   full = np.zeros(b, bool)
   full |= any(dd.warning[mujoco.mjtWarning.mjWARN_CONTACTFULL].number > 0 for dd in datas)
   new = start.replace(physics=phys)
@@ -540,7 +585,10 @@ _MJX_STEPS: dict[tuple[int, str, int], tuple[SimWorld, object]] = {}
 
 
 def mjx_host_model(world: SimWorld) -> mujoco.MjModel:
-  """The C model MJX steps: the world's model without the NoSlip post-solver (MJX has none)."""
+  """The C model MJX steps: the world's model without the NoSlip post-solver (MJX has none).
+
+  With the default ``ModelConfig.noslip_always=False`` this is the world's model itself.
+  """
   if world.model.opt.noslip_iterations == 0:
     return world.model
   m = copy.copy(world.model)

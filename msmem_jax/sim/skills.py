@@ -21,7 +21,9 @@ proxy is a pure mocap capsule. Each skill:
 * `execute_grasp` — approach along ``a`` to the grasp centre with the fingers open, close along ``b``,
   lift, retract out of the shelf towards −y. A grasp succeeds when an object is held between both
   fingers, lifted above its start height and entirely out of the shelf; it is then removed from the
-  scene (``valid = False``).
+  scene (``valid = False``). From the start of the finger closing to the end of the path the physics
+  runs C MuJoCo's NoSlip solver (``ModelConfig.noslip_iterations``), which keeps the object from slowly
+  slipping out of the soft-contact grip; every other step (approach, pushes, settling) runs without it.
 
 The gripper never collides with the shelf boards (it is kinematic); paths that cut through a board are
 flagged in `SkillResult.shelf_hit` (the planner should reject them from the swept volume).
@@ -193,12 +195,17 @@ class SkillResult:
 # ------------------------------------------------------------------------------ trajectories
 @dataclasses.dataclass
 class _Path:
-  """A piecewise-linear path of keyframes: times, grasp-frame positions, rotations, width commands."""
+  """A piecewise-linear path of keyframes: times, grasp-frame positions, rotations, width commands.
+
+  ``noslip_from``: path time from which the gripper may hold an object (the fingers start closing), so
+  the physics runs NoSlip (`physics.SimWorld.noslip_model`) to the end of the path; None: never.
+  """
 
   t: list
   pos: list
   rot: list
   width: list
+  noslip_from: float | None = None
 
   @classmethod
   def start(cls, pos, rot, width) -> "_Path":
@@ -318,6 +325,7 @@ def _grasp_path(world: phys.SimWorld, cfg: SkillConfig, center, rot, width) -> t
   p.wait(cfg.open_time, width=w_open)
   p.move(pre, cfg.transit_speed)
   p.move(center, cfg.approach_speed)
+  p.noslip_from = p.duration
   p.wait(cfg.close_time, width=0.0)
   p.wait(cfg.hold_time)
   lifted = center + np.array([0.0, 0.0, cfg.lift_height])
@@ -341,6 +349,9 @@ def _run_paths(state: SimState, paths: list[_Path], cfg: SkillConfig, nthread: i
   pp, pq = w.park_pose
   mp[:], mq[:] = pp, pq
   ctrl = np.zeros((b, nstep, w.model.nu))
+  # NoSlip from the start of the finger closing on (step j runs from time j dt to (j + 1) dt)
+  noslip = np.stack([(times >= p.noslip_from - 1e-9) if p.noslip_from is not None
+                     else np.zeros(nstep, bool) for p in paths])
   lay = w.layout
   for i, p in enumerate(paths):
     pos, rot, width = p.sample(times)
@@ -353,7 +364,7 @@ def _run_paths(state: SimState, paths: list[_Path], cfg: SkillConfig, nthread: i
   start = phys.place_gripper(state, np.stack([p.pos[0] for p in paths]), np.stack([p.rot[0] for p in paths]),
                              np.array([p.width[0] for p in paths]))
   end, report, rec = phys.rollout(start, nstep, mp, mq, ctrl, nthread=nthread, record_every=cfg.record_every,
-                                  warn=False)
+                                  warn=False, noslip=noslip)
   rec_t = (np.arange(rec.shape[1]) + 1) * cfg.record_every * dt
   rec_t = np.minimum(rec_t, nstep * dt)
   return end, rec, rec_t, report.contact_overflow
