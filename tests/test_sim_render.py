@@ -313,6 +313,27 @@ def test_pallas_kernel_matches_dense():
   assert (np.asarray(cr) > 0).mean() > 0.1  # the views see objects
 
 
+@pytest.mark.parametrize("per_ray_origin", [False, True])
+def test_pallas_kernel_lowers_to_triton_for_cuda(per_ray_origin):
+  """The kernel compiles to Triton IR for a CUDA target (cross-platform `jax.export`, no GPU needed):
+  the interpreter tests above cannot catch constructs that Triton's lowering rejects. Vmapped too."""
+  from jax import export  # pylint: disable=import-outside-toplevel
+
+  from msmem_jax.sim import render_pallas as RP  # pylint: disable=import-outside-toplevel
+
+  polys = R.scene_polytopes(random_scene(25), LIB, SHELF)
+  n, t = 6, 20
+  origins = jnp.zeros((n, t, 3) if per_ray_origin else (n, 3))
+  args = (polys.planes, polys.lower, polys.upper, polys.valid, origins, jnp.ones((n, t, 3)), jnp.ones((n, t)))
+  skip = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+  one = jax.jit(lambda *a: RP.nearest_hits(*a, interpret=False))
+  text = export.export(one, platforms=["cuda"], disabled_checks=skip)(*args).mlir_module()
+  assert "__gpu$xla.gpu.triton" in text
+  worlds = jax.jit(jax.vmap(lambda *a: RP.nearest_hits(*a, interpret=False), in_axes=(0, 0, 0, 0, None, None, None)))
+  stacked = [jnp.stack([x, x]) for x in args[:4]] + list(args[4:])
+  assert "__gpu$xla.gpu.triton" in export.export(worlds, platforms=["cuda"], disabled_checks=skip)(*stacked).mlir_module()
+
+
 def test_pallas_culling_bounds_are_lower_bounds():
   """`tile_order`'s per-tile bound never exceeds any ray's entry into the box (so skipping is exact),
   invalid polytopes sort last, and `plane_counts` keeps every distinct plane."""

@@ -132,12 +132,13 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
       return s[0] > 0
 
     def test_body(s):  # runs once when some ray of the tile needs this polytope (lax.cond-free)
-      _, bt, bi = s
+      go_, bt, bi = s
       t_in, t_out = jax.lax.fori_loop(0, count, plane_body, (-inf, inf))
       t_hit = jnp.where(t_in >= 0, t_in, t_out)
       t = jnp.where((t_in <= t_out) & (t_out >= 0), t_hit, inf)
       better = (t < bt) | ((t == bt) & (idx < bi))
-      return jnp.int32(0), jnp.where(better, t, bt), jnp.where(better, idx, bi)
+      # a computed 0, not a literal: Triton's while lowering cannot yield constants
+      return jnp.minimum(go_, 0), jnp.where(better, t, bt), jnp.where(better, idx, bi)
 
     _, best_t, best_i = jax.lax.while_loop(test_cond, test_body, (go, best_t, best_i))
     return k + 1, best_t, best_i
