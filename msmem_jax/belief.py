@@ -18,7 +18,7 @@ import numpy as np
 from flax import struct
 
 from msmem_jax import evidential
-from msmem_jax._validate import check_pose, check_shape, is_concrete
+from msmem_jax._validate import check_pose, is_concrete
 from msmem_jax.geometry.camera import Intrinsics, camera_rays
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.geometry.raycast import Segment, march

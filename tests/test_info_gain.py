@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msmem_jax import evidential
 from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, expected_occupancy,
                               integrate_observation, uniform_prior)
 from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool, ViewPoolLayout, viewpoint_pool

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from msmem_jax.planner import POLICIES, DecideParams, EpisodeConfig, run_episode
+from msmem_jax.planner import POLICIES, EpisodeConfig, run_episode
 from msmem_jax.planner.episode import TINY_SCENE
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

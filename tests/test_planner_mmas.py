@@ -3,7 +3,6 @@ agreement with `info_gain.doig_batch` on explicitly predicted beliefs, MEM's scr
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
