@@ -367,6 +367,37 @@ def test_pallas_culling_bounds_are_lower_bounds():
   assert counts[box_slot] <= 7  # a box tests its 6 planes (+ at most one repeat), not the library maximum
 
 
+def _dot_precisions(fn, *args):
+  """The ``precision`` of every dot_general in ``fn``'s jaxpr (sub-jaxprs included)."""
+  import jax.extend  # pylint: disable=import-outside-toplevel
+
+  out = []
+
+  def walk(jaxpr):
+    for eqn in jaxpr.eqns:
+      if eqn.primitive.name == "dot_general":
+        out.append(eqn.params["precision"])
+      for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+        walk(sub)
+
+  walk(jax.make_jaxpr(fn)(*args).jaxpr)
+  return out
+
+
+def test_geometric_products_ask_for_full_float32():
+  """Scene transforms and camera rays request Precision.HIGHEST: at JAX's default a GPU runs float32 dots
+  as TF32 (≈ 5e-4 relative error, ≈ 0.1 mm on a shelf), which CPU tests would never notice."""
+  scene = random_scene(26)
+  intr = Intrinsics(fx=60.0, fy=60.0, cx=32.0, cy=24.0, width=64, height=48)
+  pose = look_at(np.array([0.0, -0.5, 0.2]), np.array([0.0, 0.2, 0.1]))
+  for fn, args in [(lambda s: R.scene_polytopes(s, LIB, SHELF), (scene,)),
+                   (lambda p: camera_rays(intr, p), (jnp.asarray(pose, jnp.float32),))]:
+    precisions = _dot_precisions(fn, *args)
+    assert precisions, "no products found"
+    highest = jax.lax.Precision.HIGHEST
+    assert all(p == (highest, highest) or p == highest for p in precisions), precisions
+
+
 def test_unit_box_hand_computed_cases():
   """A single unit box [0,1]³: entry, exit from inside, parallel rays inside/outside a slab, behind."""
   lo, hi = jnp.zeros((1, 3)), jnp.ones((1, 3))

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from msmem_jax import _linalg as L
 from msmem_jax._validate import check_finite_vector, check_pose, check_positive, check_shape
 
 
@@ -271,5 +272,5 @@ def _rays_unchecked(intrinsics, pose, stride):
   d_cam = _pixel_directions(intrinsics, stride)
   norm = np.linalg.norm(d_cam, axis=-1, keepdims=True)
   d_unit = jnp.asarray(d_cam / norm, jnp.float32)
-  dirs = d_unit @ pose[:3, :3].T
+  dirs = L.matmul(d_unit, pose[:3, :3].T)
   return jnp.broadcast_to(pose[:3, 3], dirs.shape), dirs, jnp.asarray(1.0 / norm[:, 0], jnp.float32)

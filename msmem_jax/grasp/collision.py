@@ -56,6 +56,7 @@ from msmem_jax.sim.mjcf import GripperSpec
 from msmem_jax.sim.render import Polytopes, _resolve_library, check_scene, scene_polytopes
 from msmem_jax.sim.skills import SkillConfig
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
+from msmem_jax import _linalg as L
 
 __all__ = ["CollisionConfig", "GraspCollisions", "GripperPoints", "belief_grasp_collisions", "gripper_points",
            "gripper_world_points", "obstacle_grid", "scene_grasp_collisions"]
@@ -326,9 +327,9 @@ def gripper_points(spec: GripperSpec | None = None, point_spacing: float = 0.01,
 def gripper_world_points(gp: GripperPoints, pos, rot, width):
   """World positions ``(Q, 3)`` of the samples for one pose (``pos (3,)``, ``rot (3, 3)``, ``width``)."""
   hand = jnp.asarray(gp.hand) + (0.5 * width * jnp.asarray(gp.finger))[:, None] * jnp.array([1.0, 0.0, 0.0])
-  pts = pos + hand @ rot.T
+  pts = pos + L.matmul(hand, rot.T)
   if len(gp.forearm):
-    wrist = pos + rot @ jnp.asarray(gp.wrist_end)
+    wrist = pos + L.matmul(rot, jnp.asarray(gp.wrist_end))
     pts = jnp.concatenate([pts, wrist + jnp.asarray(gp.forearm)])
   return pts
 
@@ -337,9 +338,9 @@ def _max_y_extent(gp: GripperPoints, rot, width):
   """Largest world-y offset of the gripper (boxes, wrist and forearm) from the grasp origin (exact: box
   corners, capsule axis ends + radius)."""
   c = jnp.asarray(gp.corners) + (0.5 * width * jnp.asarray(gp.corner_finger))[:, None] * jnp.array([1.0, 0.0, 0.0])
-  ey = jnp.maximum(jnp.max(c @ rot[1]), jnp.max(jnp.asarray(gp.wrist_axis) @ rot[1]) + gp.wrist_radius)
+  ey = jnp.maximum(jnp.max(L.matmul(c, rot[1])), jnp.max(L.matmul(jnp.asarray(gp.wrist_axis), rot[1])) + gp.wrist_radius)
   if gp.forearm_length > 0:
-    ey = jnp.maximum(ey, rot[1] @ jnp.asarray(gp.wrist_end) + gp.forearm_radius)
+    ey = jnp.maximum(ey, L.matmul(rot[1], jnp.asarray(gp.wrist_end)) + gp.forearm_radius)
   return ey
 
 

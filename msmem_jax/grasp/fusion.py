@@ -39,6 +39,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from msmem_jax import evidential
+from msmem_jax import _linalg as L
 
 
 @struct.dataclass
@@ -142,7 +143,7 @@ def _pair_match(a: GraspBuffer, b: GraspBuffer, cfg: FusionConfig):
   ca2, cb2 = a.second_contact[:, None], b.second_contact[None]
   same = jnp.minimum(jnp.linalg.norm(ca - cb, axis=-1), jnp.linalg.norm(ca2 - cb2, axis=-1))
   flip = jnp.minimum(jnp.linalg.norm(ca2 - cb, axis=-1), jnp.linalg.norm(ca - cb2, axis=-1))
-  cos = a.mu_b @ b.mu_b.T
+  cos = L.matmul(a.mu_b, b.mu_b.T)
   red_same = (same < cfg.d_th) & (cos > cfg.cos_th)
   red_flip = (flip < cfg.d_th) & (-cos > cfg.cos_th)
   use_flip = red_flip & (~red_same | (flip < same))

@@ -42,6 +42,7 @@ from msmem_jax.grasp.collision import _max_y_extent, gripper_points
 from msmem_jax.sim.mjcf import GripperSpec
 from msmem_jax.sim.skills import SkillConfig
 from msmem_jax.sim.types import ShelfSpec
+from msmem_jax import _linalg as L
 
 __all__ = ["GraspKeyframes", "grasp_keyframes", "grasp_swept_volume"]
 
@@ -111,7 +112,7 @@ def _box_sweep_dist2(x, c, rb, h, delta):
   """
   rel = [x[k] - c[k] for k in range(3)]
   y0 = [rel[0] * rb[0, i] + rel[1] * rb[1, i] + rel[2] * rb[2, i] for i in range(3)]
-  v = rb.T @ delta
+  v = L.matmul(rb.T, delta)
   tiny = 1e-12
   moving = jnp.abs(v) > tiny
   vs = jnp.where(moving, v, tiny)
@@ -152,7 +153,7 @@ def _box_sweep_dist2(x, c, rb, h, delta):
 
 def _seg_dist2(w, d):
   """Squared distance of points at offsets ``w`` (triple) from a segment [0, d]."""
-  dd = jnp.maximum(d @ d, 1e-18)
+  dd = jnp.maximum(L.matmul(d, d), 1e-18)
   t = jnp.clip((w[0] * d[0] + w[1] * d[1] + w[2] * d[2]) / dd, 0.0, 1.0)
   return sum((w[k] - t * d[k]) ** 2 for k in range(3))
 
@@ -161,7 +162,7 @@ def _capsule_sweep_dist2(x, p0, p1, delta):
   """Squared distance from points (triple of arrays) to the parallelogram swept by ``p0 → p1`` along delta."""
   e1, e2 = p1 - p0, delta
   w = [x[k] - p0[k] for k in range(3)]
-  g11, g12, g22 = e1 @ e1, e1 @ e2, e2 @ e2
+  g11, g12, g22 = L.matmul(e1, e1), L.matmul(e1, e2), L.matmul(e2, e2)
   det = g11 * g22 - g12 * g12
   ok = det > 1e-9 * jnp.maximum(g11 * g22, 1e-30)
   b1 = w[0] * e1[0] + w[1] * e1[1] + w[2] * e1[2]
@@ -230,7 +231,7 @@ def _swept_impl(pos, rot, width, final_width, grid, shelf, spec, skill, conserva
 
     def fingers(vol, at, w0, w1, stage):
       for sign, c, h in finger:
-        centre = at + r @ jnp.asarray(c, jnp.float32) + (0.5 * sign * w0) * b
+        centre = at + L.matmul(r, jnp.asarray(c, jnp.float32)) + (0.5 * sign * w0) * b
         delta = (0.5 * sign * (w1 - w0)) * b
         vol = paint(vol, centre, delta, box_bound(h), stage,
                     lambda x, centre=centre, delta=delta, h=h: _box_sweep_dist2(x, centre, r, jnp.asarray(h), delta))
@@ -238,14 +239,14 @@ def _swept_impl(pos, rot, width, final_width, grid, shelf, spec, skill, conserva
 
     def all_parts(vol, start, delta, width, stage):
       for sign, c, h in finger:
-        centre = start + r @ jnp.asarray(c, jnp.float32) + (0.5 * sign * width) * b
+        centre = start + L.matmul(r, jnp.asarray(c, jnp.float32)) + (0.5 * sign * width) * b
         vol = paint(vol, centre, delta, box_bound(h), stage,
                     lambda x, centre=centre, h=h: _box_sweep_dist2(x, centre, r, jnp.asarray(h), delta))
-      pc = start + r @ jnp.asarray(palm[0], jnp.float32)
+      pc = start + L.matmul(r, jnp.asarray(palm[0], jnp.float32))
       vol = paint(vol, pc, delta, box_bound(palm[1]), stage,
                   lambda x: _box_sweep_dist2(x, pc, r, jnp.asarray(palm[1], jnp.float32), delta))
-      q0 = start + r @ jnp.asarray(wp0, jnp.float32)
-      q1 = start + r @ jnp.asarray(wp1, jnp.float32)
+      q0 = start + L.matmul(r, jnp.asarray(wp0, jnp.float32))
+      q1 = start + L.matmul(r, jnp.asarray(wp1, jnp.float32))
       vol = paint(vol, 0.5 * (q0 + q1), delta, wrist_bound, stage, lambda x: _capsule_test(x, q0, q1, delta, wr, g))
       f1 = q1 - jnp.array([0.0, fl, 0.0], jnp.float32)  # the forearm runs from the wrist end towards −y
       vol = paint(vol, 0.5 * (q1 + f1), delta, fore_bound, stage, lambda x: _capsule_test(x, q1, f1, delta, fr, g))

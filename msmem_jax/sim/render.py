@@ -45,6 +45,7 @@ from flax import struct
 from msmem_jax._validate import check_pose, check_shape, is_concrete
 from msmem_jax.geometry.camera import MEM_FAR, Intrinsics, ViewPool, camera_rays
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
+from msmem_jax import _linalg as L
 
 __all__ = [
     "CastConfig", "Hits", "Polytopes", "box_planes", "cast_ray", "cast_rays", "quat_to_mat", "render",
@@ -251,9 +252,9 @@ def scene_polytopes(scene: Scene, library: ObjectLibrary | None = None, shelf: S
   rot = quat_to_mat(jnp.asarray(scene.quat, lib_planes.dtype))  # (N, 3, 3)
   safe = jnp.clip(cid, 0, k)
   p_obj = lib_planes[safe]  # (N, P, 4)
-  n_w = jnp.einsum("nij,npj->npi", rot, p_obj[..., :3])
-  d_w = p_obj[..., 3] + jnp.einsum("npi,ni->np", n_w, pos)
-  v_w = jnp.einsum("nij,nvj->nvi", rot, lib_verts[safe]) + pos[:, None, :]
+  n_w = L.einsum("nij,npj->npi", rot, p_obj[..., :3])
+  d_w = p_obj[..., 3] + L.einsum("npi,ni->np", n_w, pos)
+  v_w = L.einsum("nij,nvj->nvi", rot, lib_verts[safe]) + pos[:, None, :]
   planes = jnp.concatenate([n_w, d_w[..., None]], axis=-1)
   num_planes = max(int(lib_planes.shape[1]), 6)
   objs = Polytopes(_pad_planes(planes, num_planes), cid, jnp.asarray(scene.valid, bool) & (cid >= 1) & (cid <= k),
