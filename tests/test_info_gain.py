@@ -49,6 +49,20 @@ def test_all_view_gains_match_brute_force(strategy):
   assert np.ptp(mine) > 0.05 * mine.max()  # the views really differ
 
 
+def test_pallas_ig_kernel_lowers_to_triton_for_cuda():
+  """The IG kernel compiles to Triton IR for a CUDA target (cross-platform `jax.export`, no GPU needed), so
+  constructs Triton's lowering rejects are caught here, not first on a GPU."""
+  from jax import export  # pylint: disable=import-outside-toplevel
+
+  from msmem_jax.geometry import raycast_pallas  # pylint: disable=import-outside-toplevel
+
+  n, r = GRID.num_voxels, 300
+  fn = jax.jit(lambda h, q, o, d, lo, hi: raycast_pallas.ray_sums(h, q, o, d, lo, hi, GRID, block=64))
+  args = (jnp.zeros(n), jnp.ones(n), jnp.zeros((r, 3)), jnp.ones((r, 3)), jnp.zeros(r), jnp.ones(r))
+  skip = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+  assert "__gpu$xla.gpu.triton" in export.export(fn, platforms=["cuda"], disabled_checks=skip)(*args).mlir_module()
+
+
 def test_early_stop_error_is_bounded():
   prob = _mixed_prob(1, unknown=0.8)
   exact = np.asarray(all_view_gains_jit(prob, POOL, GRID, EXACT))
