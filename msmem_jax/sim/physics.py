@@ -114,12 +114,17 @@ class SimWorld:
     The compiled `model` runs NoSlip only with ``config.noslip_always``; otherwise this is a copy of it
     that differs only in ``opt.noslip_iterations`` (the same model when that is already the value).
     """
-    n = int(self.config.noslip_iterations)
-    if self.model.opt.noslip_iterations == n:
-      return self.model
-    m = copy.copy(self.model)
-    m.opt.noslip_iterations = n
-    return m
+    return _with_noslip(self.model, int(self.config.noslip_iterations))
+
+
+def _with_noslip(model: mujoco.MjModel, iterations: int) -> mujoco.MjModel:
+  """``model`` with ``opt.noslip_iterations = iterations``: the model itself when it already has that value,
+  else a copy that differs only there."""
+  if model.opt.noslip_iterations == iterations:
+    return model
+  m = copy.copy(model)
+  m.opt.noslip_iterations = iterations
+  return m
 
 
 def make_world(class_id, library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
@@ -589,11 +594,7 @@ def mjx_host_model(world: SimWorld) -> mujoco.MjModel:
 
   With the default ``ModelConfig.noslip_always=False`` this is the world's model itself.
   """
-  if world.model.opt.noslip_iterations == 0:
-    return world.model
-  m = copy.copy(world.model)
-  m.opt.noslip_iterations = 0
-  return m
+  return _with_noslip(world.model, 0)
 
 
 def mjx_model(world: SimWorld, impl: str = "jax"):

@@ -35,6 +35,7 @@ or beyond ``far``), class ids are 0 for shelf/background hits, 1..K for objects 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -271,7 +272,7 @@ METHODS = ("dense", "culled", "pallas", "auto")
 
 #: Bounding boxes are grown by this much (metres) before culling, so that rounding in the exact plane
 #: test can never put a hit in front of its box's entry distance.
-_AABB_PAD = 1e-5
+AABB_PAD = 1e-5
 
 
 def _slab_hits(planes, origin, dirs):
@@ -285,36 +286,61 @@ def _slab_hits(planes, origin, dirs):
   ``+inf`` when inside (no constraint); a ray lying exactly in a face plane gives NaN and misses
   (a measure-zero grazing case).
   """
-  inf = jnp.asarray(jnp.inf, dirs.dtype)
   o = [origin[..., i] for i in range(3)]  # () or (T,)
   u = [dirs[:, i] for i in range(3)]  # (T,)
   t_in = t_out = None
   for p in range(planes.shape[-2]):
-    n0, n1, n2, d = (planes[:, p, i:i + 1] for i in range(4))  # (k, 1)
-    num = d - (n0 * o[0] + n1 * o[1] + n2 * o[2])
-    den = n0 * u[0] + n1 * u[1] + n2 * u[2]
-    front = den < 0
-    ti = jnp.where(front, num / den, -inf)
-    to = jnp.where(front, inf, num / jnp.abs(den))
-    t_in = ti if t_in is None else jnp.maximum(t_in, ti)
-    t_out = to if t_out is None else jnp.minimum(t_out, to)
+    t_in, t_out = clip_by_plane(t_in, t_out, [planes[:, p, i:i + 1] for i in range(3)], planes[:, p, 3:4], o, u)
+  return interval_hit(t_in, t_out)
+
+
+# The ray–polytope arithmetic below works on per-axis components (lists of three broadcastable arrays), so
+# the XLA methods here and the GPU kernel (`render_pallas`) run the same operations in the same order.
+def clip_by_plane(t_in, t_out, n, d, o, u):
+  """Clip the ray intervals ``[t_in, t_out]`` of rays ``o + t·u`` by the half-space ``n·x ≤ d``.
+
+  ``n``, ``o``, ``u``: per-axis components; ``t_in``/``t_out`` ``None`` start unconstrained. A front-facing
+  plane (n·u < 0) raises ``t_in`` to ``(d − n·o) / (n·u)``; any other plane lowers ``t_out`` to
+  ``(d − n·o) / |n·u|`` (``−inf`` for a parallel plane with the origin outside, ``+inf`` inside).
+  """
+  inf = math.inf  # Python scalars, not array constants: Triton's lowering (render_pallas) takes only these
+  num = d - (n[0] * o[0] + n[1] * o[1] + n[2] * o[2])
+  den = n[0] * u[0] + n[1] * u[1] + n[2] * u[2]
+  front = den < 0
+  ti = jnp.where(front, num / den, -inf)
+  to = jnp.where(front, inf, num / jnp.abs(den))
+  return (ti if t_in is None else jnp.maximum(t_in, ti)), (to if t_out is None else jnp.minimum(t_out, to))
+
+
+def interval_hit(t_in, t_out):
+  """Hit distance of clipped ray intervals: ``t_in``, or ``t_out`` for a ray starting inside; inf if missed."""
   t_hit = jnp.where(t_in >= 0, t_in, t_out)  # a ray starting inside exits at t_out
-  return jnp.where((t_in <= t_out) & (t_out >= 0), t_hit, inf)
+  return jnp.where((t_in <= t_out) & (t_out >= 0), t_hit, math.inf)
+
+
+def safe_inverse(u):
+  """``1 / u`` with components below 1e-30 in magnitude pushed to ±1e-30 (slab tests of axis-parallel rays)."""
+  tiny = 1e-30
+  return 1.0 / jnp.where(jnp.abs(u) < tiny, jnp.where(u < 0, -tiny, tiny), u)
+
+
+def box_entry(lower, upper, o, inv):
+  """Ray length ``≥ 0`` at which rays ``o + t·u`` (``inv`` = `safe_inverse` of ``u``) enter the boxes
+  ``[lower, upper]`` (per-axis components); inf where they miss."""
+  t0 = t1 = None
+  for i in range(3):
+    ta = (lower[i] - o[i]) * inv[i]
+    tb = (upper[i] - o[i]) * inv[i]
+    lo, hi = jnp.minimum(ta, tb), jnp.maximum(ta, tb)
+    t0 = lo if t0 is None else jnp.maximum(t0, lo)
+    t1 = hi if t1 is None else jnp.minimum(t1, hi)
+  return jnp.where((t0 <= t1) & (t1 >= 0), jnp.maximum(t0, 0.0), math.inf)
 
 
 def _box_entry(lower, upper, origin, dirs):
   """Ray length at which each of ``T`` rays enters each AABB ``(M, 3)`` → ``(M, T)`` (≥ 0; inf: missed)."""
-  tiny = jnp.asarray(1e-30, dirs.dtype)
-  t0 = t1 = None
-  for i in range(3):
-    u = dirs[:, i]
-    inv = 1.0 / jnp.where(jnp.abs(u) < tiny, jnp.where(u < 0, -tiny, tiny), u)
-    ta = (lower[:, i:i + 1] - origin[..., i]) * inv
-    tb = (upper[:, i:i + 1] - origin[..., i]) * inv
-    lo, hi = jnp.minimum(ta, tb), jnp.maximum(ta, tb)
-    t0 = lo if t0 is None else jnp.maximum(t0, lo)
-    t1 = hi if t1 is None else jnp.minimum(t1, hi)
-  return jnp.where((t0 <= t1) & (t1 >= 0), jnp.maximum(t0, 0.0), jnp.asarray(jnp.inf, dirs.dtype))
+  return box_entry([lower[:, i:i + 1] for i in range(3)], [upper[:, i:i + 1] for i in range(3)],
+                   [origin[..., i] for i in range(3)], [safe_inverse(dirs[:, i]) for i in range(3)])
 
 
 def _finish(polytopes, t_best, idx, t_max):
@@ -363,7 +389,7 @@ def _tile_culled(polytopes: Polytopes, origin, dirs, t_max, config):
   m = polytopes.count
   k = min(config.group_size, m)
   n_groups = -(-m // k)
-  pad = jnp.asarray(_AABB_PAD, dirs.dtype)
+  pad = jnp.asarray(AABB_PAD, dirs.dtype)
   inf = jnp.asarray(jnp.inf, dirs.dtype)
   entry = _box_entry(polytopes.lower - pad, polytopes.upper + pad, origin, dirs)  # (M, T)
   entry = jnp.where(polytopes.valid[:, None] & (entry <= t_max[None, :]), entry, inf)

@@ -26,12 +26,10 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from msmem_jax.sim.render import AABB_PAD, box_entry, clip_by_plane, interval_hit, safe_inverse
+
 __all__ = ["plane_counts", "tile_order", "nearest_hits"]
 
-#: Bounding boxes are grown by this much (metres) so rounding in the plane test cannot put a hit in front
-#: of its box (the same pad as `render._AABB_PAD`).
-AABB_PAD = 1e-5
-_TINY = 1e-30
 
 
 def plane_counts(planes) -> jax.Array:
@@ -50,7 +48,7 @@ def tile_order(lower, upper, valid, origins):
   """Nearest-first polytope order of each tile and the matching lower bounds on hit distance.
 
   Args:
-    lower, upper: ``(M, 3)`` bounding boxes (padded here by `AABB_PAD`).
+    lower, upper: ``(M, 3)`` bounding boxes (padded here by `render.AABB_PAD`).
     valid: ``(M,)`` bool.
     origins: ``(n, 3)`` one origin per tile, or ``(n, T, 3)`` per ray (the bound is then the minimum over
       the tile's rays).
@@ -91,7 +89,7 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
   u = (dx[...], dy[...], dz[...])
   tmax = tmax_ref[...]
   inf = jnp.full((block,), jnp.inf, jnp.float32)
-  inv = [1.0 / jnp.where(jnp.abs(ua) < _TINY, jnp.where(ua < 0, -_TINY, _TINY), ua) for ua in u]
+  inv = [safe_inverse(ua) for ua in u]
   base = tile * m
 
   def walk_cond(c):
@@ -104,15 +102,8 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
   def walk_body(c):
     k, best_t, best_i = c
     idx = bcast(order_ref, base + k)
-    t0 = t1 = None
-    for a in range(3):
-      lo = bcast(box_ref, idx * 6 + a) - AABB_PAD  # the same pad as in tile_order
-      hi = bcast(box_ref, idx * 6 + 3 + a) + AABB_PAD
-      ta = (lo - o[a]) * inv[a]
-      tb = (hi - o[a]) * inv[a]
-      t0 = jnp.minimum(ta, tb) if t0 is None else jnp.maximum(t0, jnp.minimum(ta, tb))
-      t1 = jnp.maximum(ta, tb) if t1 is None else jnp.minimum(t1, jnp.maximum(ta, tb))
-    entry = jnp.where((t0 <= t1) & (t1 >= 0), jnp.maximum(t0, 0.0), inf)
+    entry = box_entry([bcast(box_ref, idx * 6 + a) - AABB_PAD for a in range(3)],  # the pad of tile_order
+                      [bcast(box_ref, idx * 6 + 3 + a) + AABB_PAD for a in range(3)], o, inv)
     need = (entry <= jnp.minimum(best_t, tmax)) & (entry < jnp.inf)
     go = jnp.max(need.astype(jnp.int32))
     count = jnp.max(bcast(count_ref, idx))
@@ -121,21 +112,14 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
     def plane_body(j, io):
       t_in, t_out = io
       n0, n1, n2, d = (bcast(planes_ref, row + j * 4 + a) for a in range(4))
-      num = d - (n0 * o[0] + n1 * o[1] + n2 * o[2])
-      den = n0 * u[0] + n1 * u[1] + n2 * u[2]
-      front = den < 0
-      t_in = jnp.maximum(t_in, jnp.where(front, num / den, -inf))
-      t_out = jnp.minimum(t_out, jnp.where(front, inf, num / jnp.abs(den)))
-      return t_in, t_out
+      return clip_by_plane(t_in, t_out, (n0, n1, n2), d, o, u)
 
     def test_cond(s):
       return s[0] > 0
 
     def test_body(s):  # runs once when some ray of the tile needs this polytope (lax.cond-free)
       go_, bt, bi = s
-      t_in, t_out = jax.lax.fori_loop(0, count, plane_body, (-inf, inf))
-      t_hit = jnp.where(t_in >= 0, t_in, t_out)
-      t = jnp.where((t_in <= t_out) & (t_out >= 0), t_hit, inf)
+      t = interval_hit(*jax.lax.fori_loop(0, count, plane_body, (-inf, inf)))
       better = (t < bt) | ((t == bt) & (idx < bi))
       # a computed 0, not a literal: Triton's while lowering cannot yield constants
       return jnp.minimum(go_, 0), jnp.where(better, t, bt), jnp.where(better, idx, bi)
