@@ -12,6 +12,7 @@ Prints a table and appends one JSON line per case and method to ``--out``. Runs 
   python experiments/bench_camera.py --quick              # ~1 min on a 2-core CPU
   python experiments/bench_camera.py --out bench.jsonl    # full sizes, all casting methods of the device
   python experiments/bench_camera.py --methods pallas --tiles 8x8,8x16,16x16   # kernel tile sizes (GPU)
+  python experiments/bench_camera.py --cases pool300_640x480 --methods dense   # one case
 """
 
 from __future__ import annotations
@@ -124,6 +125,7 @@ def main(argv=None):
   ap.add_argument("--reps", type=int, default=None, help="timed repeats per case")
   ap.add_argument("--ref-images", type=int, default=None, help="images timed with mj_multiRay per case")
   ap.add_argument("--chunk-size", type=int, default=None, help="CastConfig.chunk_size (rays per lax.map step)")
+  ap.add_argument("--cases", default=None, help="comma list of case names to run (default: all of the size)")
   ap.add_argument("--seed", type=int, default=0)
   args = ap.parse_args(argv)
   reps = args.reps or (3 if args.quick else 5)
@@ -142,6 +144,12 @@ def main(argv=None):
   device = f"{jax.default_backend()}:{jax.devices()[0].device_kind}"
   library, shelf = default_library(), ShelfSpec()
   cases = _cases(args.quick)
+  if args.cases:
+    names = args.cases.split(",")
+    unknown = sorted(set(names) - {c.name for c in cases})
+    if unknown:
+      ap.error(f"unknown case(s) {unknown}; choose from {[c.name for c in cases]}")
+    cases = [c for c in cases if c.name in names]
   n_worlds = max(1, max(c.worlds for c in cases))
   scenes = sample_scenes(jax.random.key(args.seed), n_worlds, SceneConfig(), library, shelf)
   models = _mj_models(scenes, min(n_worlds, 16), library)  # worlds reuse 16 C models for the reference

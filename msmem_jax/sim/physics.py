@@ -624,9 +624,8 @@ def mjx_data(state: SimState, impl: str = "jax"):
   m = mjx_host_model(w)
   d = mujoco.MjData(m)
   pp, pq = w.park_pose
-  kw = {}
   if impl == "warp":
-    kw = dict(naconmax=w.caps.nconmax * state.batch_size, njmax=w.caps.njmax)
+    return _warp_data(state, m, d, pp, pq)
   out = []
   for i in range(state.batch_size):
     mujoco.mj_setState(m, d, state.physics[i], FULLPHYSICS)
@@ -634,8 +633,33 @@ def mjx_data(state: SimState, impl: str = "jax"):
     d.mocap_quat[:] = pq
     d.ctrl[:] = 0.0
     mujoco.mj_forward(m, d)
-    out.append(mjx.put_data(m, d, impl=impl, **kw))
+    out.append(mjx.put_data(m, d, impl=impl))
   return jax.tree.map(lambda *x: jnp.stack(x), *out)
+
+
+def _warp_data(state: SimState, m: mujoco.MjModel, d: mujoco.MjData, pp, pq):
+  """Batched MJX-Warp data: ``vmap(make_data)`` filled with the worlds' C states.
+
+  MJX-Warp batches implicitly: some of its fields (the contact buffer of ``naconmax`` contacts shared by
+  all worlds, empty placeholders) carry no world axis, so per-world ``put_data`` results cannot simply be
+  stacked. The state that `mjx.step` reads (time, qpos, qvel, act, mocap, ctrl, warm start) is copied in.
+  """
+  from mujoco import mjx
+
+  b = state.batch_size
+  w = state.world
+  naconmax, njmax = w.caps.nconmax * b, w.caps.njmax
+  fields = {k: [] for k in ("time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")}
+  for i in range(b):
+    mujoco.mj_setState(m, d, state.physics[i], FULLPHYSICS)
+    d.mocap_pos[:] = pp
+    d.mocap_quat[:] = pq
+    d.ctrl[:] = 0.0
+    mujoco.mj_forward(m, d)
+    for k, v in fields.items():
+      v.append(np.array(getattr(d, k), np.float32))
+  dx = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=naconmax, njmax=njmax))(jnp.arange(b))
+  return dx.replace(**{k: jnp.asarray(np.stack(v)).reshape(getattr(dx, k).shape) for k, v in fields.items()})
 
 
 def make_mjx_step(mx, nstep: int):
