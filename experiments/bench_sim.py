@@ -96,6 +96,12 @@ def make_state(args) -> P.SimState:
   return state
 
 
+def _with_seed(args, seed: int):
+  out = argparse.Namespace(**vars(args))
+  out.seed = seed
+  return out
+
+
 def bench_mj_step(state: P.SimState, nstep: int, repeats: int) -> float:
   m = state.world.model
   d = mujoco.MjData(m)
@@ -192,6 +198,9 @@ def main(argv=None) -> None:
   parser.add_argument("--impl", default="jax", choices=("jax", "warp"))
   parser.add_argument("--no-mjx", action="store_true")
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--more-scenes", type=int, default=0,
+                      help="also time C mj_step on this many further scenes (seeds seed+1, ...) and report the "
+                           "median over all of them (scenes differ in object count and mix)")
   parser.add_argument("--cache-dir", default=os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
   args = parser.parse_args(argv)
 
@@ -220,6 +229,16 @@ def main(argv=None) -> None:
   ref_rate = args.steps / ref_t
   rows.append(dict(name="c_mj_step", backend="c", batch=1, threads=1, steps=args.steps, median_s=ref_t,
                    world_steps_per_s=ref_rate))
+  if args.more_scenes > 0:
+    rates, counts = [ref_rate], [nobj]
+    for k in range(1, args.more_scenes + 1):
+      other = make_state(_with_seed(args, args.seed + k))
+      rates.append(args.steps / bench_mj_step(other, args.steps, args.repeats))
+      counts.append(int(np.sum(other.valid)))
+    print("C mj_step per scene (objects: steps/s):", ", ".join(f"{c}: {r:.0f}" for c, r in zip(counts, rates)))
+    rows.append(dict(name="c_mj_step_scenes", backend="c", batch=1, threads=1, steps=args.steps,
+                     median_s=args.steps / statistics.median(rates), world_steps_per_s=statistics.median(rates),
+                     scenes=len(rates), scene_objects=counts, scene_rates=rates))
   for nthread in _ints(args.threads):
     for b in _ints(args.batches):
       t = bench_rollout(state, b, nthread, args.steps, args.repeats)

@@ -313,8 +313,8 @@ def test_pallas_kernel_matches_dense():
   assert (np.asarray(cr) > 0).mean() > 0.1  # the views see objects
 
 
-@pytest.mark.parametrize("per_ray_origin", [False, True])
-def test_pallas_kernel_lowers_to_triton_for_cuda(per_ray_origin):
+@pytest.mark.parametrize("origin_shape", [(6, 3), (2, 3), (6, 20, 3)], ids=["per-tile", "per-group", "per-ray"])
+def test_pallas_kernel_lowers_to_triton_for_cuda(origin_shape):
   """The kernel compiles to Triton IR for a CUDA target (cross-platform `jax.export`, no GPU needed):
   the interpreter tests above cannot catch constructs that Triton's lowering rejects. Vmapped too."""
   from jax import export  # pylint: disable=import-outside-toplevel
@@ -323,7 +323,7 @@ def test_pallas_kernel_lowers_to_triton_for_cuda(per_ray_origin):
 
   polys = R.scene_polytopes(random_scene(25), LIB, SHELF)
   n, t = 6, 20
-  origins = jnp.zeros((n, t, 3) if per_ray_origin else (n, 3))
+  origins = jnp.zeros(origin_shape)
   args = (polys.planes, polys.lower, polys.upper, polys.valid, origins, jnp.ones((n, t, 3)), jnp.ones((n, t)))
   skip = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
   one = jax.jit(lambda *a: RP.nearest_hits(*a, interpret=False))
@@ -332,6 +332,29 @@ def test_pallas_kernel_lowers_to_triton_for_cuda(per_ray_origin):
   worlds = jax.jit(jax.vmap(lambda *a: RP.nearest_hits(*a, interpret=False), in_axes=(0, 0, 0, 0, None, None, None)))
   stacked = [jnp.stack([x, x]) for x in args[:4]] + list(args[4:])
   assert "__gpu$xla.gpu.triton" in export.export(worlds, platforms=["cuda"], disabled_checks=skip)(*stacked).mlir_module()
+
+
+def test_pallas_grouped_origins_equal_repeated_origins():
+  """Origins shared by runs of consecutive tiles (a view's camera centre: one nearest-first order per
+  origin) give the same hits as the origin repeated for every tile; a group count not dividing the tiles
+  is refused."""
+  from msmem_jax.sim import render_pallas as RP  # pylint: disable=import-outside-toplevel
+
+  rng = np.random.default_rng(5)
+  polys = R.scene_polytopes(random_scene(26, n_objects=14), LIB, SHELF)
+  g, per, t = 3, 4, 16
+  centres = jnp.asarray(rng.uniform([-0.3, -0.5, 0.05], [0.3, -0.3, 0.25], (g, 3)), jnp.float32)
+  d = rng.normal(size=(g * per, t, 3)) + np.array([0.0, 3.0, 0.0])  # towards the shelf
+  dirs = jnp.asarray(d / np.linalg.norm(d, axis=-1, keepdims=True), jnp.float32)
+  t_max = jnp.full((g * per, t), 1.5, jnp.float32)
+  args = (polys.planes, polys.lower, polys.upper, polys.valid)
+  grouped = RP.nearest_hits(*args, centres, dirs, t_max, interpret=True)
+  repeated = RP.nearest_hits(*args, jnp.repeat(centres, per, axis=0), dirs, t_max, interpret=True)
+  assert np.isfinite(np.asarray(repeated[0])).mean() > 0.5
+  np.testing.assert_array_equal(np.asarray(grouped[1]), np.asarray(repeated[1]))
+  np.testing.assert_array_equal(np.asarray(grouped[0]), np.asarray(repeated[0]))
+  with pytest.raises(ValueError, match="origins"):
+    RP.nearest_hits(*args, jnp.zeros((5, 3)), dirs, t_max, interpret=True)  # 5 does not divide 12 tiles
 
 
 def test_pallas_culling_bounds_are_lower_bounds():

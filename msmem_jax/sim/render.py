@@ -439,11 +439,14 @@ def resolve_method(method: str) -> str:
 
 
 def _cast_tiles(polytopes, origins, dirs, t_max, config: CastConfig) -> Hits:
-  """Hits ``(n, T)`` of ``n`` tiles of ``T`` rays: ``origins (n, 3)`` (one per tile) or ``(n, T, 3)``,
-  ``dirs (n, T, 3)``, ``t_max (n, T)``. XLA methods vmap the tiles, ``chunk_size // T`` at a time
-  (`jax.lax.map`); ``"pallas"`` runs one kernel program per tile (interpreted off the GPU)."""
+  """Hits ``(n, T)`` of ``n`` tiles of ``T`` rays: ``origins (n, 3)`` (one per tile), ``(g, 3)`` (one per
+  run of ``n / g`` consecutive tiles, e.g. a view's camera centre) or ``(n, T, 3)``, ``dirs (n, T, 3)``,
+  ``t_max (n, T)``. XLA methods vmap the tiles, ``chunk_size // T`` at a time (`jax.lax.map`); ``"pallas"``
+  runs one kernel program per tile (interpreted off the GPU)."""
   n, tile = dirs.shape[:2]
   method = resolve_method(config.method)
+  if method != "pallas" and origins.ndim == 2 and origins.shape[0] != n:
+    origins = jnp.repeat(origins, n // origins.shape[0], axis=0)
   if method == "pallas":
     from msmem_jax.sim import render_pallas  # pylint: disable=import-outside-toplevel
 
@@ -572,7 +575,7 @@ def _render_cameras(polytopes, origins, dirs, factor, rows, cols, far, config):
   dirs_t = dirs[:, order].reshape(v * n, tile, 3)
   factor_t = jnp.asarray(factor, dirs.dtype)[:, order].reshape(v * n, tile)
   polytopes = jax.tree.map(lambda a: a.astype(dirs.dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, polytopes)
-  hits = _cast_tiles(polytopes, jnp.repeat(origins, n, axis=0), dirs_t, far / factor_t, cfg)
+  hits = _cast_tiles(polytopes, origins, dirs_t, far / factor_t, cfg)  # one origin per view's n tiles
   depth = (hits.t * factor_t).reshape(v, -1)[:, back]
   cls = hits.label.reshape(v, -1)[:, back]
   ok = jnp.isfinite(depth)

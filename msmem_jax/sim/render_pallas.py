@@ -69,7 +69,7 @@ def tile_order(lower, upper, valid, origins):
   return order, jnp.take_along_axis(dist, order, axis=1)
 
 
-def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
+def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool, tiles_per_origin: int):
   if per_ray_origin:
     ox, oy, oz, dx, dy, dz, tmax_ref, order_ref, bound_ref, planes_ref, box_ref, count_ref, t_ref, i_ref = refs
   else:
@@ -77,6 +77,7 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
   from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
 
   tile = pl.program_id(0)
+  group = tile // tiles_per_origin if tiles_per_origin > 1 else tile  # the row of the origin / order tables
   lane0 = jnp.zeros((block,), jnp.int32)
 
   def bcast(ref, index):  # every lane loads the same element (one broadcast transaction)
@@ -85,12 +86,12 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool):
   if per_ray_origin:
     o = (ox[...], oy[...], oz[...])
   else:
-    o = tuple(bcast(orig_ref, tile * 3 + a) for a in range(3))
+    o = tuple(bcast(orig_ref, group * 3 + a) for a in range(3))
   u = (dx[...], dy[...], dz[...])
   tmax = tmax_ref[...]
   inf = jnp.full((block,), jnp.inf, jnp.float32)
   inv = [safe_inverse(ua) for ua in u]
-  base = tile * m
+  base = group * m
 
   def walk_cond(c):
     k, best_t, _ = c
@@ -140,7 +141,9 @@ def nearest_hits(planes, lower, upper, valid, origins, dirs, t_max, num_warps: i
 
   Args:
     planes: ``(M, P, 4)`` half-spaces; lower, upper: ``(M, 3)`` bounding boxes; valid: ``(M,)`` bool.
-    origins: ``(n, 3)`` (one per tile) or ``(n, T, 3)``; dirs: ``(n, T, 3)`` unit; t_max: ``(n, T)``.
+    origins: ``(n, 3)`` (one per tile), ``(g, 3)`` with ``g`` dividing ``n`` (one per run of ``n / g``
+      consecutive tiles — a camera centre shared by a view's tiles: the nearest-first order is then
+      computed once per origin, not per tile) or ``(n, T, 3)``; dirs: ``(n, T, 3)`` unit; t_max: ``(n, T)``.
     num_warps: Triton warps per program (default: one per 32 rays of a tile, 1 to 4).
     interpret: run in the Pallas interpreter (any backend).
 
@@ -158,6 +161,9 @@ def nearest_hits(planes, lower, upper, valid, origins, dirs, t_max, num_warps: i
   planes = planes.astype(f32)
   lower, upper = lower.astype(f32), upper.astype(f32)
   per_ray = origins.ndim == 3
+  groups = n if per_ray else origins.shape[0]
+  if groups <= 0 or n % groups:
+    raise ValueError(f"origins must be (n, 3), (g, 3) with g dividing n = {n}, or (n, T, 3); got {origins.shape}")
   order, bound = tile_order(lower, upper, valid, origins.astype(f32))
 
   def cols(x):  # (n, T) -> (n·block,), tiles padded with copies of their last ray
@@ -184,7 +190,7 @@ def nearest_hits(planes, lower, upper, valid, origins, dirs, t_max, num_warps: i
 
     warps = max(1, min(4, block // 32)) if num_warps is None else int(num_warps)
     params = plgpu.CompilerParams(num_warps=warps, num_stages=1)
-  kernel = functools.partial(_kernel, m=m, p=p, block=block, per_ray_origin=per_ray)
+  kernel = functools.partial(_kernel, m=m, p=p, block=block, per_ray_origin=per_ray, tiles_per_origin=n // groups)
   t, idx = pl.pallas_call(
       kernel,
       out_shape=(jax.ShapeDtypeStruct((n * block,), f32), jax.ShapeDtypeStruct((n * block,), jnp.int32)),
