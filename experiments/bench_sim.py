@@ -146,7 +146,10 @@ def bench_mjx(state: P.SimState, batch: int, nstep: int, repeats: int, impl: str
   drift = float(np.nanmax(np.abs(new.select(0).object_pos() - ref.object_pos())))
   groups = P._condim_groups(mx)  # pylint: disable=protected-access
   peak = np.asarray(out[1])
-  full = bool(groups) and bool(np.any(peak >= np.asarray([b - a for a, b in groups])[None]))
+  if groups:  # MJX-JAX: a condim group's slots all active at some step
+    full = bool(np.any(peak >= np.asarray([b - a for a, b in groups])[None]))
+  else:  # MJX-Warp: the shared contact buffer reached naconmax
+    full = bool(np.any(np.asarray(out[0]._impl.nacon) >= state.world.caps.nconmax * batch))  # pylint: disable=protected-access
   return statistics.median(times), compile_s, drift, full
 
 

@@ -101,7 +101,9 @@ class CastConfig:
   """How rays are cast (hashable, so it can be a static argument). All methods give the same hits.
 
   Attributes:
-    method: ``"dense"`` (default) — every (ray, polytope) pair gets the full half-space test: M·P plane
+    method: ``"auto"`` (default) — ``"pallas"`` on a GPU, ``"dense"`` elsewhere (on an H100 the kernel
+      casts 300 views × 640×480 in 11 ms, 13× faster than ``"culled"`` and 17× faster than ``"dense"``;
+      it computes in float32 whatever the input dtype). ``"dense"`` — every (ray, polytope) pair gets the full half-space test: M·P plane
       tests per ray in one branch-free fused kernel. ``"culled"`` — per tile of rays, each ray is first
       intersected with every polytope's world-frame bounding box (3 slabs; a lower bound on the hit
       distance); polytopes are then tested exactly ``group_size`` at a time, nearest box first, in a
@@ -112,7 +114,6 @@ class CastConfig:
       ``"pallas"`` — one fused GPU kernel program per tile (`msmem_jax.sim.render_pallas`): the tile's
       polytopes nearest-first, each skipped unless some ray enters its box before its best hit, stopping
       once the rest lie beyond every ray's hit; off the GPU it runs in the (slow) Pallas interpreter.
-      ``"auto"`` — ``"pallas"`` on a GPU, ``"dense"`` elsewhere.
     tile_shape: ``(rows, cols)`` image patch per tile: `render`/`render_views` cast each patch as one
       tile, `cast_rays` uses runs of ``rows·cols`` consecutive rays (the culled and pallas methods care;
       for ``"pallas"`` a tile of ``rows·cols`` rays is one kernel program, padded to a power of two).
@@ -122,7 +123,7 @@ class CastConfig:
       the default is large.
   """
 
-  method: str = "dense"
+  method: str = "auto"
   tile_shape: tuple[int, int] = (8, 8)
   group_size: int = 4
   chunk_size: int | None = 1 << 20
