@@ -265,3 +265,30 @@ def test_mjx_warp_matches_c_mujoco():
   np.testing.assert_allclose(new.object_pos(), ref.object_pos(), atol=1e-3)
   assert not mreport.contact_overflow.any()
   assert report.max_penetration.max() < 0.002
+
+
+def test_midphase_proxy_changes_nothing_but_the_pair_filter():
+  """`ModelConfig.midphase_proxy` adds one massless, non-colliding, ray-invisible geom per object: a dense
+  sampled scene (with pushes of contact-rich neighbours: a falling start) steps bit-identically with and
+  without it, masses and inertias are unchanged, and `mj_ray` from inside an object never reports it."""
+  scene = sample_scene(jax.random.key(3), SceneConfig(capacity=24, fill_range=(0.30, 0.40)))
+  with_proxy = P.init_state(scene, config=mjcf.ModelConfig(gripper=None))
+  without = P.init_state(scene, config=mjcf.ModelConfig(gripper=None, midphase_proxy=False))
+  m1, m0 = with_proxy.world.model, without.world.model
+  n_obj = int(np.sum(np.asarray(scene.valid)))
+  assert m1.ngeom == m0.ngeom + n_obj and m1.nq == m0.nq
+  np.testing.assert_array_equal(m1.body_mass, m0.body_mass)
+  np.testing.assert_array_equal(m1.body_inertia, m0.body_inertia)
+  proxies = [g for g in range(m1.ngeom) if m1.geom(g).name.endswith("_midphase")]
+  assert len(proxies) == n_obj
+  assert all(m1.geom_contype[g] == 0 and m1.geom_conaffinity[g] == 0 for g in proxies)
+  a, _ = P.rollout(with_proxy, 150, check=False)  # settling from the sampled poses: many contacts
+  b, _ = P.rollout(without, 150, check=False)
+  np.testing.assert_array_equal(a.physics, b.physics)
+  d = mujoco.MjData(m1)
+  mujoco.mj_setState(m1, d, a.physics[0], P.FULLPHYSICS)
+  mujoco.mj_forward(m1, d)
+  geomid = np.zeros(1, np.int32)
+  for g in proxies:  # a ray from the proxy's centre (inside its object) exits through the object
+    mujoco.mj_ray(m1, d, d.geom_xpos[g], np.array([0.0, 0.0, 1.0]), None, 1, -1, geomid)
+    assert geomid[0] not in proxies

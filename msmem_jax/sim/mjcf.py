@@ -51,6 +51,7 @@ SHELF_BOARDS = ("shelf_floor", "shelf_ceiling", "shelf_left", "shelf_right", "sh
 CONTACT_BITS_SHELF = 1
 CONTACT_BITS_GRIPPER = 2
 CONTACT_BITS_OBJECT = CONTACT_BITS_SHELF | CONTACT_BITS_GRIPPER
+MIDPHASE_PROXY_RADIUS = 0.001  # metres: the per-object midphase geom (ModelConfig.midphase_proxy)
 
 
 # ------------------------------------------------------------------------------------ gripper
@@ -217,6 +218,12 @@ class ModelConfig:
       puts whole constraint islands to sleep, so ``sleep=True`` keeps islands on whatever ``islands``
       says. Every `mujoco.rollout` call (and so every chunk of `physics.rollout`, see
       `physics.ROLLOUT_CHUNK_BYTES`, and every NoSlip switch) starts each world with all bodies awake.
+    midphase_proxy: give every object body a second geom — a massless 1 mm sphere at its origin that
+      collides with nothing and that rays ignore (alpha 0) — so that MuJoCo sends object–object pairs
+      through its midphase, which tests the geoms' oriented bounding boxes before the convex solver. With
+      one geom per body only the bounding spheres are compared, and those of tall neighbours a few cm apart
+      always overlap: on the dense shelf scene 21 such near-miss mesh pairs ran GJK every step. Bit-identical
+      trajectories; collision 51 → 44 µs per step there.
     gripper: the gripper, or None for a model without one.
     contacts_per_object: contact slots per object body: sets ``nconmax`` (C and MJX-Warp) and MJX-JAX's
       ``max_contact_points`` (per condim group).
@@ -238,6 +245,7 @@ class ModelConfig:
   noslip_always: bool = False
   islands: bool = False
   sleep: bool = False
+  midphase_proxy: bool = True
   gripper: GripperSpec | None = GripperSpec()
   contacts_per_object: int = 12
   pairs_per_object: int = 10
@@ -435,6 +443,9 @@ def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
       ET.SubElement(body, "geom", type="box", size=_fmt(obj.half_extents), **geom)
     else:
       ET.SubElement(body, "geom", type="mesh", mesh=f"mesh_{obj.name}", **geom)
+    if config.midphase_proxy:  # see ModelConfig.midphase_proxy: massless, never collides, never seen by rays
+      ET.SubElement(body, "geom", name=f"obj{i}_midphase", type="sphere", size=_fmt(MIDPHASE_PROXY_RADIUS),
+                    mass="0", contype="0", conaffinity="0", group="5", rgba="0 0 0 0")
   if config.gripper is not None:
     p, r = gripper_park_pose(shelf, config)
     _add_gripper(root, world, config.gripper, p, r)
