@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -253,4 +254,4 @@ def test_bench_mode_prints_json_lines(capsys):
   rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
   names = [r["name"] for r in rows]
   assert names == ["grasp_data_antipodal_tables", "grasp_data_first_shard", "grasp_data_scenes_per_hour"]
-  assert rows[-1]["scenes_per_hour"] > 0 and rows[-1]["device"].startswith("cpu")
+  assert rows[-1]["scenes_per_hour"] > 0 and rows[-1]["device"].startswith(jax.default_backend())
