@@ -217,6 +217,8 @@ def test_bad_arguments():
   if not P.warp_available():
     with pytest.raises(ValueError, match="warp"):
       P.mjx_model(state.world, impl="warp")
+  with pytest.raises(ValueError, match="impl"):
+    P.mjx_rollout(state, 1, impl="mjwarp")
   other = make_scene([("chips_can", 0.0, 0.2, 0.0)])
   with pytest.raises(ValueError, match="class_id"):
     P.state_from_scene(state.world, other)
@@ -292,3 +294,15 @@ def test_midphase_proxy_changes_nothing_but_the_pair_filter():
   for g in proxies:  # a ray from the proxy's centre (inside its object) exits through the object
     mujoco.mj_ray(m1, d, d.geom_xpos[g], np.array([0.0, 0.0, 1.0]), None, 1, -1, geomid)
     assert geomid[0] not in proxies
+
+
+def test_auto_impl_takes_warp_only_on_a_gpu_with_warp_lang(monkeypatch):
+  """``impl="auto"`` (the `mjx_rollout` default) is MJX-Warp on a GPU when warp-lang is importable, else
+  MJX-JAX; explicit choices pass through."""
+  assert P.resolve_impl("jax") == "jax" and P.resolve_impl("warp") == "warp"
+  assert P.resolve_impl("auto") == "jax"  # the test process runs on the CPU
+  monkeypatch.setattr(P.jax, "default_backend", lambda: "gpu")
+  monkeypatch.setattr(P, "warp_available", lambda: True)
+  assert P.resolve_impl("auto") == "warp"
+  monkeypatch.setattr(P, "warp_available", lambda: False)
+  assert P.resolve_impl("auto") == "jax"

@@ -10,7 +10,8 @@ vectors plus which objects are still in the scene. Functions take a state and re
 * `settle` — let a freshly sampled scene come to rest; returns a `PhysicsReport`.
 * `check_state` — contacts (penetration, buffer overflow) and objects that left the shelf.
 * `mjx_rollout` — the same steps with ``jax.vmap(mjx.step)`` under ``jit`` (``impl="jax"``, or
-  ``"warp"`` when warp-lang is installed), with MJX contact-capacity checks.
+  ``"warp"`` when warp-lang is installed; ``"auto"``, the default, takes MJX-Warp on a GPU when it can),
+  with MJX contact-capacity checks.
 * `scene_from_data` — read object poses back into a `Scene`.
 
 Problems are never silent: contact-buffer overflow and objects leaving the shelf are flagged in the
@@ -578,11 +579,23 @@ def warp_available() -> bool:
   return importlib.util.find_spec("warp") is not None
 
 
-def _check_impl(impl: str) -> None:
-  if impl not in ("jax", "warp"):
-    raise ValueError(f"impl must be 'jax' or 'warp', got {impl!r}")
+def resolve_impl(impl: str) -> str:
+  """The MJX implementation ``impl`` stands for: ``"auto"`` is ``"warp"`` on a GPU when warp-lang is
+  installed (MJX-Warp: 393 k world-steps/s on 1024 shelf worlds on an H100, 32× MJX-JAX), else ``"jax"``;
+  ``"jax"`` and ``"warp"`` are returned unchanged."""
+  if impl == "auto":
+    return "warp" if jax.default_backend() == "gpu" and warp_available() else "jax"
+  return impl
+
+
+def _check_impl(impl: str) -> str:
+  if impl not in ("auto", "jax", "warp"):
+    raise ValueError(f"impl must be 'auto', 'jax' or 'warp', got {impl!r}")
+  impl = resolve_impl(impl)
   if impl == "warp" and not warp_available():
-    raise ValueError("impl='warp' needs warp-lang (pip install 'mujoco-mjx[warp]'); it is not installed")
+    raise ValueError("impl='warp' needs warp-lang (pip install 'msmem_jax[warp]' or 'mujoco-mjx[warp]'); "
+                     "it is not installed")
+  return impl
 
 
 _MJX_MODELS: dict[tuple[int, str], tuple[SimWorld, object]] = {}
@@ -605,7 +618,7 @@ def mjx_model(world: SimWorld, impl: str = "jax"):
   """
   from mujoco import mjx
 
-  _check_impl(impl)
+  impl = _check_impl(impl)
   key = (id(world), impl)
   if key not in _MJX_MODELS or _MJX_MODELS[key][0] is not world:
     if len(_MJX_MODELS) > 8:
@@ -618,7 +631,7 @@ def mjx_data(state: SimState, impl: str = "jax"):
   """Batched ``mjx.Data`` ``(B, ...)`` of the state (removed objects parked, gripper parked)."""
   from mujoco import mjx
 
-  _check_impl(impl)
+  impl = _check_impl(impl)
   state = park_removed(state)
   w = state.world
   m = mjx_host_model(w)
@@ -750,20 +763,21 @@ def pair_overflow(world: SimWorld, state: SimState) -> np.ndarray:
   return out
 
 
-def mjx_rollout(state: SimState, nstep: int, impl: str = "jax", warn: bool = True):
+def mjx_rollout(state: SimState, nstep: int, impl: str = "auto", warn: bool = True):
   """Step every world ``nstep`` times with MJX (``jit(vmap(scan(mjx.step)))``), gripper parked.
 
   Args:
     state: B worlds.
     nstep: steps (a new value recompiles; MJX-JAX on CPU compiles for ~1–2 min).
-    impl: ``"jax"`` or ``"warp"`` (needs warp-lang).
+    impl: ``"auto"`` (default: MJX-Warp on a GPU when warp-lang is installed, else MJX-JAX; see
+      `resolve_impl`), ``"jax"`` or ``"warp"`` (needs warp-lang).
     warn: emit a `PhysicsWarning` for overflow or objects leaving the shelf.
 
   Returns:
     ``(state, report, mjx_report)``: the new worlds (converted back to C state vectors; MJX-JAX runs
     in float32), the C-checked `PhysicsReport` of the end state, and the `MjxReport`.
   """
-  _check_impl(impl)
+  impl = _check_impl(impl)
   w = state.world
   start = park_removed(state)
   mx = mjx_model(w, impl)
