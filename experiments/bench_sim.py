@@ -144,12 +144,7 @@ def bench_mjx(state: P.SimState, batch: int, nstep: int, repeats: int, impl: str
   new = batched.replace(physics=P.mjx_to_physics(state.world, out[0]))
   ref, _ = P.rollout(batched.select(0), nstep, check=False)
   drift = float(np.nanmax(np.abs(new.select(0).object_pos() - ref.object_pos())))
-  groups = P._condim_groups(mx)  # pylint: disable=protected-access
-  peak = np.asarray(out[1])
-  if groups:  # MJX-JAX: a condim group's slots all active at some step
-    full = bool(np.any(peak >= np.asarray([b - a for a, b in groups])[None]))
-  else:  # MJX-Warp: the shared contact buffer reached naconmax
-    full = bool(np.any(np.asarray(out[0]._impl.nacon) >= state.world.caps.nconmax * batch))  # pylint: disable=protected-access
+  full = bool(P.mjx_contact_overflow(state.world, mx, out[0], out[1]).any())
   return statistics.median(times), compile_s, drift, full
 
 

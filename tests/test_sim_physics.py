@@ -229,8 +229,11 @@ def test_bad_arguments():
 
 
 @pytest.mark.slow
-def test_mjx_matches_c_mujoco():
-  """MJX-JAX (float32) and C MuJoCo agree on a short rollout of a small falling scene (≤ 1 mm)."""
+@pytest.mark.parametrize("impl", ["jax", pytest.param("warp", marks=pytest.mark.skipif(
+    not P.warp_available(), reason="impl='warp' needs warp-lang (mujoco-mjx[warp])"))])
+def test_mjx_matches_c_mujoco(impl):
+  """MJX (float32; MJX-JAX, and MJX-Warp when warp-lang is installed) and C MuJoCo agree on a short
+  rollout of two differing worlds of a small falling scene (≤ 1 mm); contacts are counted."""
   scene = make_scene([("sugar_box", -0.1, 0.2, 0.01), ("tomato_soup_can", 0.1, 0.2, 0.005),
                       ("gelatin_box", 0.0, 0.3, 0.02)], capacity=3)
   cfg = mjcf.ModelConfig(gripper=None, noslip_iterations=0)
@@ -240,32 +243,15 @@ def test_mjx_matches_c_mujoco():
   ph[1, state.world.state_slices["qvel"].start + state.world.layout.dof[1] + 1] = 0.2  # slide the can in y
   state = state.replace(physics=ph)
   nstep = 40
-  new, report, mreport = P.mjx_rollout(state, nstep)
+  new, report, mreport = P.mjx_rollout(state, nstep, impl=impl)
   ref, _ = P.rollout(state, nstep)
   moved = np.nanmax(np.abs(ref.object_pos() - state.object_pos()))
   assert moved > 5e-3  # the objects really fall / slide
-  np.testing.assert_allclose(new.object_pos(), ref.object_pos(), atol=1e-3)
-  assert not mreport.contact_overflow.any() and not mreport.pair_overflow.any()
-  assert mreport.peak_active.max() > 0  # contacts happened and were counted
-  assert report.max_penetration.max() < 0.002
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not P.warp_available(), reason="impl='warp' needs warp-lang (mujoco-mjx[warp])")
-def test_mjx_warp_matches_c_mujoco():
-  """MJX-Warp agrees with C MuJoCo on a short rollout of two differing worlds (≤ 1 mm), nacon counted."""
-  scene = make_scene([("sugar_box", -0.1, 0.2, 0.01), ("tomato_soup_can", 0.1, 0.2, 0.005),
-                      ("gelatin_box", 0.0, 0.3, 0.02)], capacity=3)
-  state = P.init_state(scene, config=mjcf.ModelConfig(gripper=None, noslip_iterations=0))
-  state = P.SimState(state.world, np.repeat(state.physics, 2, 0), np.repeat(state.valid, 2, 0))
-  ph = state.physics.copy()
-  ph[1, state.world.state_slices["qvel"].start + state.world.layout.dof[1] + 1] = 0.2  # slide the can in y
-  state = state.replace(physics=ph)
-  new, report, mreport = P.mjx_rollout(state, 40, impl="warp")
-  ref, _ = P.rollout(state, 40)
   assert np.nanmax(np.abs(ref.object_pos()[1] - ref.object_pos()[0])) > 1e-3  # the worlds differ
   np.testing.assert_allclose(new.object_pos(), ref.object_pos(), atol=1e-3)
-  assert not mreport.contact_overflow.any()
+  assert not mreport.contact_overflow.any() and not mreport.pair_overflow.any()
+  if impl == "jax":  # MJX-Warp has no per-group contact slots to count
+    assert mreport.peak_active.max() > 0  # contacts happened and were counted
   assert report.max_penetration.max() < 0.002
 
 

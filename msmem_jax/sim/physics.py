@@ -581,7 +581,7 @@ def warp_available() -> bool:
 
 def resolve_impl(impl: str) -> str:
   """The MJX implementation ``impl`` stands for: ``"auto"`` is ``"warp"`` on a GPU when warp-lang is
-  installed (MJX-Warp: 393 k world-steps/s on 1024 shelf worlds on an H100, 32× MJX-JAX), else ``"jax"``;
+  installed (MJX-Warp: 393 k world-steps/s on 1024 shelf worlds on an H100; MJX-JAX: 12 k), else ``"jax"``;
   ``"jax"`` and ``"warp"`` are returned unchanged."""
   if impl == "auto":
     return "warp" if jax.default_backend() == "gpu" and warp_available() else "jax"
@@ -633,24 +633,27 @@ def mjx_data(state: SimState, impl: str = "jax"):
 
   impl = _check_impl(impl)
   state = park_removed(state)
-  w = state.world
-  m = mjx_host_model(w)
-  d = mujoco.MjData(m)
-  pp, pq = w.park_pose
+  m = mjx_host_model(state.world)
   if impl == "warp":
-    return _warp_data(state, m, d, pp, pq)
-  out = []
+    return _warp_data(state, m)
+  return jax.tree.map(lambda *x: jnp.stack(x), *(mjx.put_data(m, d, impl=impl) for d in _forward_worlds(state, m)))
+
+
+def _forward_worlds(state: SimState, m: mujoco.MjModel):
+  """Yield, world by world, one `mujoco.MjData` of ``m`` set to the world's state with the gripper parked
+  and zero controls, after `mj_forward` (the same object each time: read it before the next)."""
+  d = mujoco.MjData(m)
+  pp, pq = state.world.park_pose
   for i in range(state.batch_size):
     mujoco.mj_setState(m, d, state.physics[i], FULLPHYSICS)
     d.mocap_pos[:] = pp
     d.mocap_quat[:] = pq
     d.ctrl[:] = 0.0
     mujoco.mj_forward(m, d)
-    out.append(mjx.put_data(m, d, impl=impl))
-  return jax.tree.map(lambda *x: jnp.stack(x), *out)
+    yield d
 
 
-def _warp_data(state: SimState, m: mujoco.MjModel, d: mujoco.MjData, pp, pq):
+def _warp_data(state: SimState, m: mujoco.MjModel):
   """Batched MJX-Warp data: ``vmap(make_data)`` filled with the worlds' C states.
 
   MJX-Warp batches implicitly: some of its fields (the contact buffer of ``naconmax`` contacts shared by
@@ -663,12 +666,7 @@ def _warp_data(state: SimState, m: mujoco.MjModel, d: mujoco.MjData, pp, pq):
   w = state.world
   naconmax, njmax = w.caps.nconmax * b, w.caps.njmax
   fields = {k: [] for k in ("time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "ctrl", "qacc_warmstart")}
-  for i in range(b):
-    mujoco.mj_setState(m, d, state.physics[i], FULLPHYSICS)
-    d.mocap_pos[:] = pp
-    d.mocap_quat[:] = pq
-    d.ctrl[:] = 0.0
-    mujoco.mj_forward(m, d)
+  for d in _forward_worlds(state, m):
     for k, v in fields.items():
       v.append(np.array(getattr(d, k), np.float32))
   dx = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=naconmax, njmax=njmax))(jnp.arange(b))
@@ -763,6 +761,22 @@ def pair_overflow(world: SimWorld, state: SimState) -> np.ndarray:
   return out
 
 
+def mjx_contact_overflow(world: SimWorld, mx, dx, peak) -> np.ndarray:
+  """``(B,)`` whether MJX's contact buffer filled up during a `make_mjx_step` call returning ``(dx, peak)``.
+
+  MJX-JAX: some condim group had all its slots active at some step. MJX-Warp (no groups): the contact
+  buffer that all B worlds share reached ``naconmax`` (then every world is flagged).
+  """
+  b = int(np.shape(dx.qpos)[0])
+  groups = _condim_groups(mx)
+  if groups:
+    return np.any(np.asarray(peak) >= np.asarray([e - a for a, e in groups])[None], axis=-1)
+  nacon = getattr(getattr(dx, "_impl", None), "nacon", None)
+  if nacon is None:
+    return np.zeros(b, bool)
+  return np.broadcast_to(np.any(np.asarray(nacon) >= world.caps.nconmax * b), (b,)).copy()
+
+
 def mjx_rollout(state: SimState, nstep: int, impl: str = "auto", warn: bool = True):
   """Step every world ``nstep`` times with MJX (``jit(vmap(scan(mjx.step)))``), gripper parked.
 
@@ -791,15 +805,8 @@ def mjx_rollout(state: SimState, nstep: int, impl: str = "auto", warn: bool = Tr
   dx, peak = fn(dx)
   new = start.replace(physics=mjx_to_physics(w, dx))
   peak = np.asarray(peak)
-  groups = _condim_groups(mx)
-  sizes = tuple(b - a for a, b in groups)
-  if groups:
-    cover = np.any(peak >= np.asarray(sizes)[None], axis=-1)
-  elif impl == "warp":
-    nacon = np.asarray(dx._impl.nacon).reshape(-1)  # pylint: disable=protected-access
-    cover = np.broadcast_to(nacon >= w.caps.nconmax * state.batch_size, (state.batch_size,)).copy()
-  else:
-    cover = np.zeros(state.batch_size, bool)
+  sizes = tuple(b - a for a, b in _condim_groups(mx))
+  cover = mjx_contact_overflow(w, mx, dx, peak)
   pairs = pair_overflow(w, new)
   report = check_state(new, start, overflow=cover)
   mreport = MjxReport(sizes, peak, cover, pairs)
