@@ -1,6 +1,6 @@
 <mujoco model="msmem_shelf">
   <compiler angle="radian" autolimits="true" />
-  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="10" ls_iterations="8" cone="pyramidal" impratio="1" noslip_iterations="0">
+  <option timestep="0.004" integrator="Euler" solver="Newton" iterations="10" ls_iterations="8" cone="pyramidal" impratio="1" noslip_iterations="0">
     <flag eulerdamp="disable" island="disable" />
   </option>
   <size nconmax="28" njmax="184" />

@@ -17,7 +17,8 @@ counts, contact capacities and solver iterations are printed so the bottleneck c
   python experiments/bench_sim.py --mjx-batches 1,64,1024 --mjx-steps 100   # GPU
 
 The model is the default `ModelConfig` (NoSlip only inside grasps, so none on the idle scene; MuJoCo
-constraint islands off); ``--noslip-always`` / ``--islands`` restore the earlier options; ``--sleep``
+constraint islands off, semi-implicit Euler); ``--noslip-always`` / ``--islands`` /
+``--integrator implicitfast`` restore the earlier options; ``--sleep``
 turns on MuJoCo sleeping (C only; the settled scene then sleeps, so its steps/s are not comparable). For
 sweeping MJX's pair and contact work on a GPU: ``--hull-segments`` (polygon vertices of the cans' and the
 mustard bottle's cross-sections; default 20 / 12), ``--pairs-per-object`` and ``--contacts-per-object``
@@ -79,7 +80,7 @@ def make_state(args) -> P.SimState:
   defaults = mjcf.ModelConfig()
   mcfg = mjcf.ModelConfig(gripper=None if args.no_gripper else mjcf.GripperSpec(),
                           noslip_iterations=args.noslip, noslip_always=args.noslip_always, islands=args.islands,
-                          sleep=args.sleep, cone=args.cone, iterations=args.iterations,
+                          sleep=args.sleep, cone=args.cone, integrator=args.integrator, iterations=args.iterations,
                           ls_iterations=args.ls_iterations,
                           pairs_per_object=args.pairs_per_object or defaults.pairs_per_object,
                           contacts_per_object=args.contacts_per_object or defaults.contacts_per_object)
@@ -186,6 +187,8 @@ def main(argv=None) -> None:
   parser.add_argument("--pairs-per-object", type=int, default=None, help="ModelConfig.pairs_per_object")
   parser.add_argument("--contacts-per-object", type=int, default=None, help="ModelConfig.contacts_per_object")
   parser.add_argument("--cone", default="pyramidal", choices=("pyramidal", "elliptic"))
+  parser.add_argument("--integrator", default=mjcf.ModelConfig().integrator,
+                      choices=("Euler", "implicitfast", "implicit", "RK4"), help="ModelConfig.integrator")
   parser.add_argument("--iterations", type=int, default=10, help="solver iterations")
   parser.add_argument("--ls-iterations", type=int, default=8, help="line-search iterations")
   parser.add_argument("--steps", type=int, default=500, help="C MuJoCo steps per timing")

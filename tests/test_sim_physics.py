@@ -4,6 +4,7 @@ References: C MuJoCo itself (contact distances, compiled geometry and masses), t
 for MJX a C MuJoCo rollout of the same model from the same state.
 """
 
+import dataclasses
 import warnings
 
 import jax
@@ -182,6 +183,55 @@ def test_noslip_only_where_asked_and_solver_flags():
   assert mjcf.build_model(scene, config=mjcf.ModelConfig(islands=True))[0].opt.disableflags & island == 0
   sleepy = mjcf.build_model(scene, config=mjcf.ModelConfig(sleep=True))[0].opt
   assert sleepy.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP) and not sleepy.disableflags & island
+
+
+def _servo_response(spec: mjcf.GripperSpec, timestep: float, steps: int = 400) -> np.ndarray:
+  """|q| per step of one finger slide (mass + armature, slide damping, the grip's position servo through
+  gear ``GRIP_GEAR``) released 1 cm off target under the default model's options (stops on divergence)."""
+  xml = f"""<mujoco><option timestep="{timestep}" integrator="Euler" gravity="0 0 0"><flag eulerdamp="disable"/>
+    </option><worldbody><body><joint name="q" type="slide" axis="1 0 0" damping="{spec.slide_damping}"
+    armature="{spec.finger_armature}"/><geom type="box" size=".01 .01 .01" mass="{spec.finger_mass}"
+    contype="0" conaffinity="0"/></body></worldbody><actuator><position joint="q" gear="{mjcf.GRIP_GEAR}"
+    kp="{spec.grip_kp}"/></actuator></mujoco>"""
+  m = mujoco.MjModel.from_xml_string(xml)
+  d = mujoco.MjData(m)
+  d.qpos[0] = 0.01
+  out = []
+  for _ in range(steps):
+    mujoco.mj_step(m, d)
+    if abs(d.qpos[0]) > 1.0:
+      out.append(abs(d.qpos[0]))
+      break
+    out.append(abs(d.qpos[0]))
+  return np.asarray(out)
+
+
+def test_default_integrator_and_finger_servo_stability_bound():
+  """The default model steps semi-implicit Euler with explicit damping; `GripperSpec.explicit_stability`
+  is C MuJoCo's stability boundary of the finger servo (decays below 4, grows above), and the check
+  refuses unstable gains."""
+  cfg = mjcf.ModelConfig()
+  m = mjcf.build_model(make_scene([("sugar_box", 0.0, 0.2, 0.0)]), config=cfg)[0]
+  assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+  assert m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+  assert np.count_nonzero(m.dof_damping) == 2  # only the finger slides are damped
+  np.testing.assert_allclose(m.dof_damping[m.dof_damping > 0], cfg.gripper.slide_damping)
+  spec, h = cfg.gripper, cfg.timestep
+  assert spec.explicit_stability(h) <= mjcf.EULER_STABILITY_LIMIT
+  assert _servo_response(spec, h)[-1] < 1e-6  # the default servo settles
+  # scale kp so that 2a + b sits just below / above 4: C MuJoCo decays / diverges accordingly
+  m_f = spec.finger_mass + spec.finger_armature
+  two_a = 2 * h * spec.slide_damping / m_f
+  for target, grows in ((3.9, False), (4.1, True)):
+    kp = (target - two_a) * m_f / (h ** 2 * mjcf.GRIP_GEAR ** 2)
+    s = dataclasses.replace(spec, grip_kp=kp)
+    assert s.explicit_stability(h) == pytest.approx(target)
+    q = _servo_response(s, h)
+    assert (q.max() > 0.02) == grows and (q[-1] < 1e-6) != grows, (target, q.max(), q[-1])
+  with pytest.raises(ValueError, match="explicit_stability"):
+    mjcf.ModelConfig(timestep=0.008)
+  mjcf.ModelConfig(timestep=0.008, integrator="implicitfast")  # implicit damping: no bound checked
+  mjcf.ModelConfig(timestep=0.008, gripper=None)
 
 
 @pytest.mark.parametrize("name", ["sugar_box", "tomato_soup_can"])

@@ -52,6 +52,10 @@ CONTACT_BITS_SHELF = 1
 CONTACT_BITS_GRIPPER = 2
 CONTACT_BITS_OBJECT = CONTACT_BITS_SHELF | CONTACT_BITS_GRIPPER
 MIDPHASE_PROXY_RADIUS = 0.001  # metres: the per-object midphase geom (ModelConfig.midphase_proxy)
+GRIP_GEAR = 2.0  # the grip actuator drives the opening 2q of the two coupled finger slides
+#: Largest ``2a + b`` (`GripperSpec.explicit_stability`) accepted under the Euler integrator; the
+#: discrete finger servo diverges at 4.
+EULER_STABILITY_LIMIT = 3.2
 
 
 # ------------------------------------------------------------------------------------ gripper
@@ -69,7 +73,13 @@ class GripperSpec:
     palm_size: the gripper base housing ``(x, y, z)``.
     wrist_radius, wrist_length: the wrist/tool-flange capsule behind the palm (along −z).
     forearm_radius, forearm_length: the forearm proxy capsule, from the wrist end towards −y (world).
-    finger_mass: kg per finger. grip_force: maximum actuator force (N). grip_kp, grip_kv: position gains.
+    finger_mass: kg per finger. finger_armature: reflected drive inertia per finger slide (kg).
+    grip_force: maximum actuator force (N). grip_kp: position gain on the opening (N/m).
+    grip_kv: velocity gain on the opening (N·s/m), applied as joint damping of ``2 grip_kv`` on each
+      finger slide (the opening is twice a slide's travel, so that is ``grip_kv`` on the opening), on top
+      of ``finger_damping`` (N·s/m per slide). The default model integrates with MuJoCo's semi-implicit
+      Euler with Euler damping off (`ModelConfig.integrator`), so these gains are explicit and must keep
+      the discrete servo stable: `explicit_stability`.
     pad_friction: sliding friction of the pads. pad_torsion: their torsional friction (metres, ≈ μ ×
       contact patch radius), which keeps a grasped object from pivoting about the closing axis.
     drive_timeconst: time constant (s) of the weld that makes the gripper body track its mocap target
@@ -85,9 +95,11 @@ class GripperSpec:
   forearm_radius: float = 0.045
   forearm_length: float = 0.40
   finger_mass: float = 0.05
+  finger_armature: float = 0.05
   grip_force: float = 60.0
   grip_kp: float = 1500.0
-  grip_kv: float = 40.0
+  grip_kv: float = 10.0
+  finger_damping: float = 2.0
   pad_friction: float = 1.0
   pad_torsion: float = 0.02
   drive_timeconst: float = 0.01
@@ -101,6 +113,24 @@ class GripperSpec:
       v = getattr(self, name)
       if len(v) != 3 or any(not x > 0 for x in v):
         raise ValueError(f"GripperSpec.{name} must be three positive sizes, got {v!r}")
+    for name in ("finger_armature", "grip_kv", "finger_damping"):
+      if not getattr(self, name) >= 0:
+        raise ValueError(f"GripperSpec.{name} must be non-negative, got {getattr(self, name)!r}")
+
+  @property
+  def slide_damping(self) -> float:
+    """Joint damping of each finger slide (N·s/m): the passive part plus the grip's velocity gain."""
+    return self.finger_damping + 2.0 * self.grip_kv
+
+  def explicit_stability(self, timestep: float) -> float:
+    """``2a + b`` of the driven finger under explicit (semi-implicit Euler) damping and stiffness.
+
+    With ``m`` a slide's mass plus armature, ``a = h c / m`` (damping ``c`` = `slide_damping`) and
+    ``b = h² kp gear² / m``, the step ``v' = v + h a(x, v)``, ``x' = x + h v'`` is stable iff
+    ``2a + b < 4``; `scene_mjcf` refuses Euler models above `EULER_STABILITY_LIMIT`.
+    """
+    m = self.finger_mass + self.finger_armature
+    return 2.0 * timestep * self.slide_damping / m + timestep ** 2 * self.grip_kp * GRIP_GEAR ** 2 / m
 
   @property
   def palm_z(self) -> tuple[float, float]:
@@ -188,7 +218,13 @@ class ModelConfig:
 
   Attributes:
     timestep: seconds per step.
-    integrator: MuJoCo integrator name (``"implicitfast"``, ``"Euler"``, ``"RK4"``).
+    integrator: MuJoCo integrator name (``"Euler"``, ``"implicitfast"``, ``"implicit"``, ``"RK4"``). The
+      default is semi-implicit Euler with MuJoCo's implicit Euler damping off: the only damped joints
+      are the two finger slides, whose gains are sized to be stable explicitly
+      (`GripperSpec.explicit_stability`, checked here), and on the dense 27-object scene a step costs
+      ≈ 100 µs instead of ≈ 120 µs under ``"implicitfast"`` (whose implicit damping adds a factorization
+      to the advance and slows the constraint solve). Free bodies carry no damping, so for the objects
+      both integrators take the same step.
     solver: ``"Newton"`` or ``"CG"``.
     iterations, ls_iterations: solver / line-search iterations (MJX-JAX cost grows with them).
     cone: ``"pyramidal"`` or ``"elliptic"``. Elliptic cones need many more Newton iterations than the
@@ -235,7 +271,7 @@ class ModelConfig:
   """
 
   timestep: float = 0.004
-  integrator: str = "implicitfast"
+  integrator: str = "Euler"
   solver: str = "Newton"
   iterations: int = 10
   ls_iterations: int = 8
@@ -259,6 +295,13 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.timestep must be positive, got {self.timestep!r}")
     if self.integrator not in ("implicitfast", "Euler", "RK4", "implicit"):
       raise ValueError(f"ModelConfig.integrator must be implicitfast/Euler/RK4/implicit, got {self.integrator!r}")
+    if self.integrator == "Euler" and self.gripper is not None:
+      x = self.gripper.explicit_stability(self.timestep)
+      if x > EULER_STABILITY_LIMIT:
+        raise ValueError(
+            f"the gripper's finger servo is unstable under explicit Euler at timestep {self.timestep}: "
+            f"2a + b = {x:.2f} > {EULER_STABILITY_LIMIT} (GripperSpec.explicit_stability); lower "
+            "grip_kp/grip_kv or the timestep, raise finger_armature, or use integrator='implicitfast'")
     if self.solver not in ("Newton", "CG", "PGS"):
       raise ValueError(f"ModelConfig.solver must be Newton/CG/PGS, got {self.solver!r}")
     if self.cone not in ("pyramidal", "elliptic"):
@@ -320,7 +363,7 @@ def _root(model_name: str, config: ModelConfig, caps: ContactCaps | None) -> ET.
                       ls_iterations=str(config.ls_iterations), cone=config.cone,
                       impratio=f"{config.impratio:.9g}",
                       noslip_iterations=str(config.noslip_iterations if config.noslip_always else 0))
-  flags = dict(eulerdamp="disable")
+  flags = dict(eulerdamp="disable")  # Euler damping factors M + hD each step (and slows the solver)
   if not (config.islands or config.sleep):  # MuJoCo puts whole islands to sleep: sleep needs them
     flags["island"] = "disable"
   if config.sleep:
@@ -372,8 +415,11 @@ def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, ro
   half = 0.5 * spec.max_width
   for side, sign in (("left", -1.0), ("right", 1.0)):
     fb = ET.SubElement(body, "body", name=f"finger_{side}", gravcomp="1")
+    # The grip's velocity gain is joint damping split over both slides rather than the actuator's kv on
+    # the driven one: under explicit damping that halves the largest damping a single slide carries.
     ET.SubElement(fb, "joint", name=f"finger_{side}", type="slide", axis=_fmt([sign, 0, 0]),
-                  range=f"0 {half:.9g}", damping="2", armature="0.01")
+                  range=f"0 {half:.9g}", damping=f"{spec.slide_damping:.9g}",
+                  armature=f"{spec.finger_armature:.9g}")
     for gname, c, h in spec.finger_boxes():
       c = c * np.array([sign, 1.0, 1.0])
       attrs = dict(bits)
@@ -395,8 +441,8 @@ def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, ro
   ET.SubElement(eq, "joint", joint1="finger_right", joint2="finger_left", polycoef="0 1 0 0 0",
                 solref="0.01 1")
   act = ET.SubElement(root, "actuator")
-  ET.SubElement(act, "position", name="grip", joint="finger_left", gear="2", kp=f"{spec.grip_kp:.9g}",
-                kv=f"{spec.grip_kv:.9g}", ctrlrange=f"0 {spec.max_width:.9g}",
+  ET.SubElement(act, "position", name="grip", joint="finger_left", gear=f"{GRIP_GEAR:.9g}",
+                kp=f"{spec.grip_kp:.9g}", ctrlrange=f"0 {spec.max_width:.9g}",
                 forcerange=f"{-spec.grip_force:.9g} {spec.grip_force:.9g}")
 
 
