@@ -342,3 +342,25 @@ def test_auto_impl_takes_warp_only_on_a_gpu_with_warp_lang(monkeypatch):
   assert P.resolve_impl("auto") == "warp"
   monkeypatch.setattr(P, "warp_available", lambda: False)
   assert P.resolve_impl("auto") == "jax"
+
+
+def test_ab_sim_script_parses_options_and_runs(tmp_path, capsys):
+  """`experiments/ab_sim.py`: ModelConfig key=value option sets, a one-scene run, JSON lines out."""
+  import json
+  import os
+  import sys
+  sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+  import ab_sim
+  assert ab_sim.parse_options("integrator=implicitfast, midphase_proxy=False iterations=4") == dict(
+      integrator="implicitfast", midphase_proxy=False, iterations=4)
+  assert ab_sim.parse_options("") == {} and ab_sim.seeds_from("2-4") == [2, 3, 4]
+  with pytest.raises(ValueError, match="ModelConfig field"):
+    ab_sim.parse_options("integrater=Euler")
+  out = tmp_path / "ab.jsonl"
+  ab_sim.main(["--a", "integrator=implicitfast", "--seeds", "3", "--rounds", "1", "--steps", "20",
+               "--settle", "0.05", "--out", str(out)])
+  row = json.loads(out.read_text().strip())
+  assert row["seed"] == 3 and row["a_options"] == {"integrator": "implicitfast"} and row["b_options"] == {}
+  assert row["a"] > 0 and row["b"] > 0 and row["ratio"] == pytest.approx(row["b"] / row["a"])
+  assert row["apart_m"] < 1e-3  # 20 idle steps from the same settled state
+  assert "median over 1 scenes" in capsys.readouterr().out
