@@ -59,6 +59,7 @@ def seeds_from(text: str) -> list[int]:
 
 
 def time_steps(state: P.SimState, physics0: np.ndarray, nstep: int) -> tuple[float, np.ndarray]:
+  """Steps/s of ``nstep`` C `mj_step` calls from ``physics0`` (gripper parked), and the end state vector."""
   m = state.world.model
   d = mujoco.MjData(m)
   mujoco.mj_setState(m, d, physics0, P.FULLPHYSICS)
@@ -67,7 +68,9 @@ def time_steps(state: P.SimState, physics0: np.ndarray, nstep: int) -> tuple[flo
   for _ in range(nstep):
     mujoco.mj_step(m, d)
   dt = time.perf_counter() - t
-  return nstep / dt, d.qpos.copy()
+  out = np.empty(state.world.nstate)
+  mujoco.mj_getState(m, d, out, P.FULLPHYSICS)
+  return nstep / dt, out
 
 
 def main(argv=None) -> None:
@@ -91,6 +94,9 @@ def main(argv=None) -> None:
   for seed in seeds_from(args.seeds):
     scene = sample_scene(jax.random.key(seed), SceneConfig())
     states = {k: P.init_state(scene, config=c) for k, c in cfgs.items()}
+    if states["a"].world.nstate != states["b"].world.nstate:
+      raise ValueError("option sets A and B give models with different state vectors (e.g. gripper=None on "
+                       "one side): both must start from the same settled state")
     settled, _ = P.settle(states["b"], args.settle)
     start = settled.physics[0]
     best = {k: 0.0 for k in cfgs}
@@ -100,7 +106,7 @@ def main(argv=None) -> None:
         rate, final[k] = time_steps(st, start, args.steps)
         best[k] = max(best[k], rate)
     nobj = int(np.sum(settled.valid))
-    pos = {k: P._object_pose(settled.world, q[None])[0][0] for k, q in final.items()}
+    pos = {k: settled.replace(physics=ph[None]).object_pos()[0] for k, ph in final.items()}
     valid = settled.valid[0]
     apart = float(np.max(np.linalg.norm(pos["a"][valid] - pos["b"][valid], axis=-1)))
     row = dict(name="c_mj_step_ab", seed=seed, objects=nobj, a=best["a"], b=best["b"], ratio=best["b"] / best["a"],

@@ -188,7 +188,7 @@ def main(argv=None) -> None:
   parser.add_argument("--contacts-per-object", type=int, default=None, help="ModelConfig.contacts_per_object")
   parser.add_argument("--cone", default="pyramidal", choices=("pyramidal", "elliptic"))
   parser.add_argument("--integrator", default=mjcf.ModelConfig().integrator,
-                      choices=("Euler", "implicitfast", "implicit", "RK4"), help="ModelConfig.integrator")
+                      choices=mjcf.INTEGRATORS, help="ModelConfig.integrator")
   parser.add_argument("--iterations", type=int, default=10, help="solver iterations")
   parser.add_argument("--ls-iterations", type=int, default=8, help="line-search iterations")
   parser.add_argument("--steps", type=int, default=500, help="C MuJoCo steps per timing")

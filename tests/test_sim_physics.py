@@ -199,10 +199,9 @@ def _servo_response(spec: mjcf.GripperSpec, timestep: float, steps: int = 400) -
   out = []
   for _ in range(steps):
     mujoco.mj_step(m, d)
-    if abs(d.qpos[0]) > 1.0:
-      out.append(abs(d.qpos[0]))
-      break
     out.append(abs(d.qpos[0]))
+    if out[-1] > 1.0:  # diverged (MuJoCo would soon reset the state)
+      break
   return np.asarray(out)
 
 

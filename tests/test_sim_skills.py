@@ -70,10 +70,7 @@ def test_push_moves_target_and_not_far_object():
   r = S.execute_push(state, start, end, h, grid=GRID)
   p0, p1 = state.object_pos()[0], r.state.object_pos()[0]
   assert p1[0, 1] - p0[0, 1] > 0.04  # the can went into the shelf with the tool
-  # ... mostly straight: a round can rolls off the flat fingertips to either side, and how far is chaotic
-  # (start offsets of 0.1–1 mm moved it 0.0–2.9 cm sideways over this 11 cm push, under both Euler and
-  # implicitfast), so the bound is relative to the push distance
-  assert abs(p1[0, 0] - p0[0, 0]) < 0.3 * (p1[0, 1] - p0[0, 1])
+  assert abs(p1[0, 0] - p0[0, 0]) < 0.02
   assert np.linalg.norm(p1[1] - p0[1]) < 2e-3  # the far box stayed put
   assert r.success[0] and r.moved[0, 0] and not r.moved[0, 1] and not r.shelf_hit[0]
   assert r.held[0] == -1 and r.state.valid[0, :2].all()

@@ -56,6 +56,7 @@ GRIP_GEAR = 2.0  # the grip actuator drives the opening 2q of the two coupled fi
 #: Largest ``2a + b`` (`GripperSpec.explicit_stability`) accepted under the Euler integrator; the
 #: discrete finger servo diverges at 4.
 EULER_STABILITY_LIMIT = 3.2
+INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")  # MuJoCo integrators `ModelConfig` accepts
 
 
 # ------------------------------------------------------------------------------------ gripper
@@ -127,7 +128,7 @@ class GripperSpec:
 
     With ``m`` a slide's mass plus armature, ``a = h c / m`` (damping ``c`` = `slide_damping`) and
     ``b = h² kp gear² / m``, the step ``v' = v + h a(x, v)``, ``x' = x + h v'`` is stable iff
-    ``2a + b < 4``; `scene_mjcf` refuses Euler models above `EULER_STABILITY_LIMIT`.
+    ``2a + b < 4``; `ModelConfig` refuses Euler models above `EULER_STABILITY_LIMIT`.
     """
     m = self.finger_mass + self.finger_armature
     return 2.0 * timestep * self.slide_damping / m + timestep ** 2 * self.grip_kp * GRIP_GEAR ** 2 / m
@@ -293,8 +294,8 @@ class ModelConfig:
   def __post_init__(self):
     if not self.timestep > 0:
       raise ValueError(f"ModelConfig.timestep must be positive, got {self.timestep!r}")
-    if self.integrator not in ("implicitfast", "Euler", "RK4", "implicit"):
-      raise ValueError(f"ModelConfig.integrator must be implicitfast/Euler/RK4/implicit, got {self.integrator!r}")
+    if self.integrator not in INTEGRATORS:
+      raise ValueError(f"ModelConfig.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
     if self.integrator == "Euler" and self.gripper is not None:
       x = self.gripper.explicit_stability(self.timestep)
       if x > EULER_STABILITY_LIMIT:
