@@ -1,10 +1,13 @@
-"""The ``msmem`` command line.
+"""The msmem command line.
 
-``msmem run`` runs closed-loop MS-MEM episodes on the CPU path (C MuJoCo shelf, ray-cast camera, geometric
-belief predictors, UPS pushes, UGS grasps from the geometric proposer, one jitted MMAS `decide` per step),
-prints a per-step progress bar and a final metrics table, and writes ``summary.json``, ``steps.jsonl`` and
-PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to ``--out``.
-``msmem generate grasps`` runs the FE-vMF training-data job.
+msmem run runs closed-loop MS-MEM episodes on the CPU path (C MuJoCo shelf, ray-cast camera, geometric
+belief predictors, UPS pushes, UGS grasps from the geometric proposer, one jitted MMAS decide per step),
+prints a per-step progress bar and a final metrics table, and writes summary.json, steps.jsonl and
+PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to --out.
+msmem generate grasps runs the FE-vMF training-data job.
+
+Only the standard library is imported at module level: argument parsing (and --help) never loads JAX,
+MuJoCo or the rest of msmem_jax; the command functions import them.
 """
 
 from __future__ import annotations
@@ -85,23 +88,45 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   return summary
 
 
-def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(prog="msmem", description=__doc__.split("\n\n")[0])
-  sub = parser.add_subparsers(dest="command", required=True)
-  r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)")
-  r.add_argument("--policy", default="ms-mem", choices=("ms-mem", "push-only", "grasp-only", "no-cdc"))
-  r.add_argument("--scenes", type=int, default=1, help="seeded scenes (episodes)")
-  r.add_argument("--steps", type=int, default=12, help="actions per episode (MEM: 40)")
-  r.add_argument("--seed", type=int, default=0, help="scene i uses key seed + i")
+def _parser() -> argparse.ArgumentParser:
+  """The msmem argument parser (standard library only: building it and --help import nothing heavy)."""
+  fmt = argparse.RawDescriptionHelpFormatter
+  parser = argparse.ArgumentParser(
+      prog="msmem", formatter_class=fmt,
+      description="Multi-skill manipulation-enhanced mapping (MS-MEM) in JAX: closed-loop episodes and data jobs.",
+      epilog="examples:\n"
+             "  msmem run                                   # one MS-MEM episode, small preset, CPU\n"
+             "  msmem run --policy push-only --scenes 5 --steps 40\n"
+             "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)")
+  sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+  r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)", formatter_class=fmt,
+                     description="Run seeded closed-loop episodes; print the final metrics and write summary.json,\n"
+                                 "steps.jsonl, belief.png and curves.png to --out.")
+  r.add_argument("--policy", default="ms-mem", choices=("ms-mem", "push-only", "grasp-only", "no-cdc"),
+                 help="planner policy; push-only is MEM (default: %(default)s)")
+  r.add_argument("--scenes", type=int, default=1,
+                 help="number of seeded scenes, one episode each (default: %(default)s)")
+  r.add_argument("--steps", type=int, default=12, help="actions per episode; MEM uses 40 (default: %(default)s)")
+  r.add_argument("--seed", type=int, default=0, help="scene i uses key seed + i (default: %(default)s)")
   r.add_argument("--preset", default="small", choices=("small", "paper", "tiny"),
-                 help="small: 1 cm grid (CPU); paper: 5 mm (GPU); tiny: 2 cm, seconds-scale smoke run")
+                 help="small: 1 cm grid (CPU); paper: 5 mm (GPU); tiny: 2 cm, seconds-scale smoke run "
+                      "(default: %(default)s)")
   r.add_argument("--hard", action="store_true", help="tall objects in front (SceneConfig.hard)")
-  r.add_argument("--out", default="runs/msmem", help="output folder for summary, step log and figures ('' = none)")
-  r.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
-  r.add_argument("--quiet", action="store_true")
-  g = sub.add_parser("generate", help="data-generation jobs (sharded, atomic, resumable)")
+  r.add_argument("--out", default="runs/msmem",
+                 help="output folder for summary, step log and figures; '' writes nothing (default: %(default)s)")
+  r.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  r.add_argument("--quiet", action="store_true", help="no progress bar or tables")
+  g = sub.add_parser("generate", help="data-generation jobs (sharded, atomic, resumable)", formatter_class=fmt,
+                     description="Data-generation jobs. Options of a job: msmem generate grasps --help")
   g.add_argument("dataset", choices=("grasps",), help="grasps: the FE-vMF training data (MS-MEM App. C)")
   g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps --help)")
+  return parser
+
+
+def main(argv=None) -> int:
+  """Entry point of the msmem command; returns the exit status."""
+  parser = _parser()
   if argv is None:
     argv = sys.argv[1:]
   if len(argv) >= 2 and argv[0] == "generate" and argv[1] == "grasps":

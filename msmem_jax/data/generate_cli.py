@@ -39,18 +39,25 @@ from typing import Callable, Sequence
 
 
 def _parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="msmem generate grasps", description=__doc__.split("\n")[0])
+  """The job's argument parser (standard library only: building it and --help import nothing heavy)."""
+  examples = "\n".join(line for line in __doc__.splitlines() if line.startswith("  msmem "))
+  p = argparse.ArgumentParser(
+      prog="msmem generate grasps", formatter_class=argparse.RawDescriptionHelpFormatter,
+      description=__doc__.split("\n")[0],
+      epilog=f"examples:\n{examples}\n\nShard i is a pure function of (--seed, i) and the config: a resumed, "
+             "sharded or\nmulti-process job writes the same bytes as a clean single-device run.")
   p.add_argument("--out", help="dataset folder (required unless --bench)")
   p.add_argument("--scenes", type=int, default=None, help="number of scenes (default: the preset's)")
-  p.add_argument("--seed", type=int, default=0, help="job seed (default 0)")
+  p.add_argument("--seed", type=int, default=0, help="job seed (default: %(default)s)")
   p.add_argument("--shard-size", type=int, default=None, help="scenes per shard (default: the preset's)")
-  p.add_argument("--preset", choices=("default", "tiny"), default="default", help="config preset")
+  p.add_argument("--preset", choices=("default", "tiny"), default="default",
+                 help="default: App. C sizes (4000 scenes); tiny: 4 scenes, 1 cm grid, seconds (default: %(default)s)")
   p.add_argument("--resume", action="store_true", help="continue the job in --out (keeps valid shards)")
   p.add_argument("--source", choices=("views", "fpp"), default=None, help="point source (default: views)")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
-  p.add_argument("--jax-cache", default=None, help="persistent JAX compilation cache folder")
+  p.add_argument("--jax-cache", default=None, help="persistent JAX compilation cache folder (default: none)")
   p.add_argument("--bench", action="store_true", help="measure scenes/hour instead of writing --out")
-  p.add_argument("--bench-out", default=None, help="append the benchmark's JSON lines to this file")
+  p.add_argument("--bench-out", default=None, help="append the benchmark's JSON lines to this file (default: none)")
   p.add_argument("--devices", type=int, default=None,
                  help="shard the batched stages over the first N local devices (default: all)")
   p.add_argument("--batch-scenes", type=int, default=None,
