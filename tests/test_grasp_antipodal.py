@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from msmem_jax.grasp import antipodal as ap
+from msmem_jax.sim import antipodal as ap
 from msmem_jax.sim.library import ClassSpec, class_mesh, default_library, make_class
 from msmem_jax.sim.mjcf import GripperSpec
 

@@ -7,9 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from msmem_jax import robot as RB
 from msmem_jax.belief import Belief, uniform_prior
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp import collision as C
+from msmem_jax.sim import grasp_collisions as SC
 from msmem_jax.grasp import representation as R
 from msmem_jax.sim import mjcf
 from msmem_jax.sim import skills as S
@@ -21,7 +23,7 @@ from msmem_jax.sim.types import ShelfSpec
 from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
-SPEC = mjcf.GripperSpec()
+SPEC = RB.GripperSpec()
 SHELF = ShelfSpec()
 GRID = GridSpec.preset("small")
 CFG = C.CollisionConfig()
@@ -73,7 +75,7 @@ def test_hand_built_cases_scene_and_belief(case):
   expected = {"free": (False, False, True, False), "narrow": (True, True, False, False),
               "corridor": (False, True, False, False), "wall": (True, True, False, True),
               "floor": (True, True, False, True)}[case]
-  res = C.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width)
+  res = SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width)
   assert flags(res) == expected
   # a belief holding the true occupancy on the 1 cm grid agrees
   res_b = C.belief_grasp_collisions(gt_belief(scene), GRID, pose.pos, pose.rot, pose.width)
@@ -91,14 +93,14 @@ def test_belief_unknown_and_margin_rules():
   assert bool(r.at_grasp[0]) and not bool(r.free[0])
   # a 1 cm margin closes the 5 mm finger clearance, in the scene and in the belief
   wide = C.CollisionConfig(margin=0.01)
-  assert bool(C.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=wide).at_grasp[0])
+  assert bool(SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=wide).at_grasp[0])
   assert bool(C.belief_grasp_collisions(gt_belief(scene), GRID, pose.pos, pose.rot, pose.width, config=wide).at_grasp[0])
 
 
 def test_path_matches_simulator_entry():
   """The exit point of the checked path is the simulator's entry point (`skills._grasp_path`)."""
   rng = np.random.default_rng(3)
-  gp = C._points_of(CFG, SPEC)
+  gp = C.collision_points(CFG, SPEC)
   world = type("W", (), {"config": mjcf.ModelConfig(), "shelf": SHELF})()
   for i in range(12):
     a = rng.normal(size=3)
@@ -107,7 +109,7 @@ def test_path_matches_simulator_entry():
     pose = R.contact_to_pose(rng.uniform(-0.2, 0.2, 3) + [0, 0.2, 0.1], rng.normal(size=3), a, 0.05)
     path, _ = S._grasp_path(world, S.SkillConfig(), np.asarray(pose.pos, np.float64), np.asarray(pose.rot, np.float64),
                             0.05)
-    x0, u1, len1, u2, len2 = C._path(gp, pose.pos, pose.rot, pose.width, SPEC, SHELF, CFG)
+    x0, u1, len1, u2, len2 = C.approach_path(gp, pose.pos, pose.rot, pose.width, SPEC, SHELF, CFG)
     exit_origin = np.asarray(pose.pos) + float(len1) * np.asarray(u1) + float(len2) * np.asarray(u2)
     np.testing.assert_allclose(exit_origin, path.pos[0], atol=1e-5)
     np.testing.assert_allclose(np.asarray(pose.pos) + float(len1) * np.asarray(u1), path.pos[2], atol=1e-5)  # [1]: wait
@@ -127,9 +129,9 @@ def test_culled_equals_dense_on_a_sampled_scene():
   w = np.clip(2 * he[np.arange(g), ax] + rng.uniform(-0.006, 0.01, g), 0.0, SPEC.max_width)
   c = np.asarray(scene.pos)[k] - 0.5 * w[:, None] * b + rng.uniform(-0.5, 0.5, (g, 1)) * [0, 0, 1] * he[:, 2:]
   pose = R.contact_to_pose(c, b, np.array([0, 1.0, 0]) + 0.3 * rng.normal(size=(g, 3)), w)
-  ref = C.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=C.CollisionConfig(pairs_per_grasp=None))
+  ref = SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=C.CollisionConfig(pairs_per_grasp=None))
   for cfg in (CFG, C.CollisionConfig(pairs_per_grasp=8, chunk_size=32)):  # the second overflows → dense
-    res = C.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=cfg)
+    res = SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=cfg)
     for f in ("at_grasp", "on_approach", "free", "shelf_hit"):
       np.testing.assert_array_equal(getattr(res, f), getattr(ref, f))
   assert int(ref.free.sum()) >= 8 and int(ref.at_grasp.sum()) >= 8 and int(ref.shelf_hit.sum()) >= 8
@@ -172,7 +174,7 @@ def segment_box_distance(p0, p1, lo, hi, iters=80):
 def reference_separation(pos, rot, width, lo, hi):
   """Smallest signed separation of the rigid gripper (boxes + capsules, fixed ``rot`` and ``width``) from
   the AABB at each of the positions ``pos (T, 3)``: ``(T,)``."""
-  bc, br, bh, caps = S.gripper_primitives(SPEC, np.zeros(3), rot, width)
+  bc, br, bh, caps = RB.gripper_primitives(SPEC, np.zeros(3), rot, width)
   t, nb = len(pos), len(bc)
   c = (pos[:, None] + bc[None]).reshape(-1, 3)
   sep = obb_aabb_separation(c, np.tile(br, (t, 1, 1)), np.tile(bh, (t, 1)), lo, hi).reshape(t, nb).min(1)
@@ -185,7 +187,7 @@ def reference_path(pos, rot, w_open, cfg=CFG, step=0.002):
   """Densely sampled poses of the checked path: grasp, back-off along −a, exit along −y (simulator entry)."""
   a = rot[:, 2]
   pre = pos - cfg.approach_distance * a
-  _, emax = S._gripper_extent(SPEC, rot, w_open)
+  _, emax = RB.gripper_extent(SPEC, rot, w_open)
   y_entry = SHELF.interior_lower[1] - cfg.front_clearance - emax[1]
   n1 = int(np.ceil(cfg.approach_distance / step)) + 1
   back = pos + np.linspace(0, 1, n1)[:, None] * (pre - pos)
@@ -240,7 +242,7 @@ def test_scene_check_against_brute_force_reference():
   cfg = C.CollisionConfig(check_shelf=False)
   got_at, got_any = [], []
   for sc, pose in zip(scenes, poses):
-    res = C.scene_grasp_collisions(sc, pose.pos[None], pose.rot[None], pose.width[None], BIG, config=cfg)
+    res = SC.scene_grasp_collisions(sc, pose.pos[None], pose.rot[None], pose.width[None], BIG, config=cfg)
     got_at.append(bool(res.at_grasp[0]))
     got_any.append(not bool(res.free[0]))
   got_at, got_any = np.array(got_at), np.array(got_any)
@@ -287,13 +289,13 @@ def test_belief_check_against_brute_force_reference():
 def test_validation():
   scene = make_scene([("sugar_box", 0.0, 0.3)])
   with pytest.raises(ValueError, match="rot"):
-    C.scene_grasp_collisions(scene, np.zeros((2, 3)), np.zeros((3, 3, 3)), np.zeros(2))
+    SC.scene_grasp_collisions(scene, np.zeros((2, 3)), np.zeros((3, 3, 3)), np.zeros(2))
   with pytest.raises(ValueError, match="width"):
-    C.scene_grasp_collisions(scene, np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)), np.zeros(3))
+    SC.scene_grasp_collisions(scene, np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)), np.zeros(3))
   with pytest.raises(ValueError, match="approach_samples"):
     C.CollisionConfig(approach_samples=1)
   with pytest.raises(ValueError, match="grid"):
     C.belief_grasp_collisions(uniform_prior(GRID, 3), GridSpec((0, 0, 0), 0.02, (4, 4, 4)), np.zeros((1, 3)),
                               np.eye(3)[None], np.zeros(1))
-  empty = C.scene_grasp_collisions(scene, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0))
+  empty = SC.scene_grasp_collisions(scene, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0))
   assert empty.free.shape == (0,)

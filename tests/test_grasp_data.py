@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import jax
 import numpy as np
@@ -16,10 +15,12 @@ import pytest
 from msmem_jax.data import grasp_data as gd
 from msmem_jax.data import shards as S
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.grasp import antipodal as ap
+from msmem_jax.sim import antipodal as ap
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.render import quat_to_mat
 from msmem_jax.sim.types import Scene, ShelfSpec
+
+import hang_guard  # noqa: E402  pylint: disable=wrong-import-order  (tests/)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "experiments", "generate_grasp_data.py")  # thin wrapper of msmem_jax.data.generate_cli
@@ -95,7 +96,7 @@ def test_labels_are_consistent_with_the_gt_contacts(dataset):
 
 
 def test_gt_grasps_are_valid_in_their_scene(dataset):
-  from msmem_jax.grasp.collision import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
+  from msmem_jax.sim.grasp_collisions import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
 
   _, _, d = dataset
   lib = default_library()
@@ -203,30 +204,58 @@ def test_config_validation(kw, name):
     gd.GraspDataConfig.preset("huge")
 
 
+# The job in a child process that stops itself in the middle of writing shard 1, after shard 0 and its manifest
+# entry are on disk: it leaves that shard's half-written temporary file, prints BLOCKED and waits to be killed.
+# The parent kills it on that line, so where the kill lands does not depend on how fast either process runs.
+_KILLABLE_JOB = """
+import os, sys, threading
+sys.path.insert(0, sys.argv[1])
+from msmem_jax.data import shards
+blocked_name, write = sys.argv[2], shards.write_atomic
+
+def write_atomic(path, data):
+  if os.path.basename(path) == blocked_name:
+    tmp = os.path.join(os.path.dirname(path), f"{shards._TMP_PREFIX}{os.getpid()}-{blocked_name}")
+    with open(tmp, "wb") as f:
+      f.write(data[: len(data) // 2])
+    print("BLOCKED", flush=True)
+    threading.Event().wait()  # until SIGKILL
+  write(path, data)
+
+shards.write_atomic = write_atomic
+import generate_grasp_data as job
+sys.exit(job.main(sys.argv[3:]))
+"""
+
+
 def test_killed_job_resumes_without_losing_or_duplicating_shards(tmp_path, dataset):
-  """SIGKILL a subprocess running the job after its first shard, resume it, compare with a clean run."""
+  """SIGKILL a subprocess running the job while it writes its second shard, resume it, compare with a clean run."""
   args = ["--preset", "tiny", "--scenes", "6", "--shard-size", "1", "--seed", "3", "--no-progress"]
   killed, clean = str(tmp_path / "killed"), str(tmp_path / "clean")
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   cache = os.environ.get("MSMEM_JAX_CACHE", os.path.join(ROOT, ".jax_cache"))
-  proc = subprocess.Popen([sys.executable, SCRIPT, "--out", killed, "--jax-cache", cache] + args, cwd=ROOT, env=env,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-  deadline = time.time() + 150
-  try:
-    while time.time() < deadline and proc.poll() is None:
-      if os.path.isdir(killed) and any(n.startswith("shard-") for n in os.listdir(killed)):
-        break
-      time.sleep(0.02)
-    assert proc.poll() is None, f"the job ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-  finally:
-    if proc.poll() is None:
-      proc.kill()
+  with open(tmp_path / "stderr.txt", "w+b") as err:
+    proc = subprocess.Popen([sys.executable, "-c", _KILLABLE_JOB, os.path.join(ROOT, "experiments"),
+                             S.shard_filename(1, 6), "--out", killed, "--jax-cache", cache] + args,
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err)
+    try:
+      blocked = hang_guard.wait_for_line(proc, "BLOCKED")
+      if not blocked:
+        proc.wait()
+        err.seek(0)
+        pytest.fail(f"the job ended (rc {proc.returncode}) before it reached shard 1: "
+                    f"{err.read().decode(errors='replace')[-2000:]}")
+      proc.send_signal(signal.SIGKILL)
       proc.wait()
+    finally:
+      if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+      proc.stdout.close()
   assert proc.returncode == -signal.SIGKILL
   man = S.read_manifest(killed)
-  assert not man["complete"] and len(man["shards"]) < 6
+  assert not man["complete"] and sorted(man["shards"]) == ["0"]  # shard 0 committed, shard 1 not
+  assert [n for n in os.listdir(killed) if n.startswith(".tmp-")] == [f".tmp-{proc.pid}-{S.shard_filename(1, 6)}"]
   # resume (the same entry point the CLI runs) and a clean run, both in this process
   assert job.main(["--out", killed, "--resume"] + args) == 0
   assert job.main(["--out", clean] + args) == 0

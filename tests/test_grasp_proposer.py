@@ -7,10 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from msmem_jax import robot as RB
 from msmem_jax.belief import Belief, expected_occupancy, uniform_prior
 from msmem_jax.geometry import Intrinsics, ViewPool, ViewPoolLayout, viewpoint_pool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp import collision as C
+from msmem_jax.sim import grasp_collisions as SC
 from msmem_jax.grasp import proposer as PR
 from msmem_jax.grasp import representation as R
 from msmem_jax.grasp.fpp import SurfacePoints, frontier_point_projection, occupancy_normals
@@ -24,7 +26,7 @@ from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
 GRID = GridSpec.preset("small")
-SPEC = mjcf.GripperSpec()
+SPEC = RB.GripperSpec()
 CFG = PR.ProposerConfig(capacity=32, num_contacts=128, num_partners=512)
 N_POINTS = 1024
 
@@ -92,7 +94,7 @@ def test_isolated_box_proposals_and_execution():
   pose = R.buffer_to_pose(buf)
   res_b = C.belief_grasp_collisions(belief, GRID, pose.pos, pose.rot, pose.width)
   assert np.all(np.asarray(res_b.free)[v])
-  res_s = C.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width)
+  res_s = SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width)
   assert np.asarray(res_s.free)[v].mean() >= 0.7
   # the best scene-free proposal lifts the box out of the shelf
   best = int(np.nonzero(v & np.asarray(res_s.free))[0][0])

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from msmem_jax import robot as RB
 from msmem_jax import evidential
 from msmem_jax.grasp import representation as R
 from msmem_jax.grasp.fusion import GraspBuffer
@@ -15,7 +16,7 @@ from msmem_jax.sim import skills as S
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.types import Scene
 
-SPEC = mjcf.GripperSpec()
+SPEC = RB.GripperSpec()
 
 
 def random_unit(rng, shape):
@@ -39,7 +40,7 @@ def test_hand_computed_pose():
   np.testing.assert_allclose(pose2.pos, [0.02 * s, 0.1 + 0.02 * s, 0.05], atol=1e-7)
   np.testing.assert_allclose(pose2.rot[:, 1], np.cross([s, s, 0], [0, 0, 1]), atol=1e-7)  # a × b
   # the same rotation as the simulator's grasp frame
-  np.testing.assert_allclose(pose2.rot, mjcf.grasp_rotation((s, s, 0), (0, 0, 1)), atol=1e-6)
+  np.testing.assert_allclose(pose2.rot, RB.grasp_rotation((s, s, 0), (0, 0, 1)), atol=1e-6)
 
 
 def test_gram_schmidt_keeps_baseline_and_clips_width():

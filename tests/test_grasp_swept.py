@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from msmem_jax import robot as RB
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp import representation as R
 from msmem_jax.grasp import swept as W
@@ -18,7 +19,7 @@ from msmem_jax.testing.scenes import upright_scene
 
 LIB = default_library()
 GRID = GridSpec.preset("small")
-SPEC = mjcf.GripperSpec()
+SPEC = RB.GripperSpec()
 SKILL = S.SkillConfig()
 
 
@@ -39,7 +40,7 @@ def test_keyframes_match_simulator_path():
   a[::2, 1] = np.abs(a[::2, 1])  # the others from any side (the wrist or forearm may set the entry point)
   a[0] = (0, -1.0, 0)  # pre-grasp already in front of the shelf: the entry move vanishes
   pose = R.contact_to_pose(c, rng.normal(size=(n, 3)), a, rng.uniform(0.0, SPEC.max_width, n))
-  k = W.grasp_keyframes(pose.pos, pose.rot, pose.width)
+  k = W.grasp_keyframes_batch(pose.pos, pose.rot, pose.width)
   for i in range(n):
     path, _ = S._grasp_path(world, SKILL, np.asarray(pose.pos[i], np.float64), np.asarray(pose.rot[i], np.float64),
                             float(pose.width[i]))
@@ -110,10 +111,10 @@ def test_volume_matches_rasterised_dense_path(conservative):
   b = np.array([[1.0, 0, 0], rng.normal(size=3)])
   pose = R.contact_to_pose(c, b, a, np.array([0.05, 0.03]))
   vol = np.asarray(W.grasp_swept_volume(GRID, pose.pos, pose.rot, pose.width, conservative=conservative))
-  k = W.grasp_keyframes(pose.pos, pose.rot, pose.width)
+  k = W.grasp_keyframes_batch(pose.pos, pose.rot, pose.width)
   for i in range(2):
     pos, wid = dense_path(k, i)
-    ref = S.rasterize_gripper(GRID, pos, np.repeat(np.asarray(pose.rot[i])[None], len(pos), 0), wid, SPEC,
+    ref = RB.rasterize_gripper(GRID, pos, np.repeat(np.asarray(pose.rot[i])[None], len(pos), 0), wid, SPEC,
                               conservative=conservative)
     assert ref.sum() > 1000
     assert (vol[i] & ref).sum() == ref.sum()  # exact sweeps contain the sampled ones

@@ -8,6 +8,7 @@ import pytest
 
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.push import PushCandidates
+from msmem_jax import robot as R
 from msmem_jax.push import swept as W
 from msmem_jax.sim import physics as P
 from msmem_jax.sim import skills as S
@@ -60,8 +61,8 @@ def test_path_samples_spacing():
   for vs in (0.01, 0.005, 0.02):
     p = W.push_path_samples((0.1, 0.1), (0.2, 0.3), 0.06, vs)
     gaps = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    assert gaps.max() <= 0.5 * min(vs, W.SIM_MAX_SAMPLE_SPACING) + 1e-12
-    wp = W.push_waypoints((0.1, 0.1), (0.2, 0.3), 0.06)
+    assert gaps.max() <= 0.5 * min(vs, R.MAX_SAMPLE_SPACING) + 1e-12
+    wp = R.push_waypoints((0.1, 0.1), (0.2, 0.3), 0.06)
     tip = np.array([0.0, 0.019, 0.0])  # grasp origin → fingertip (pads 38 mm long, pointing +y)
     np.testing.assert_allclose(wp[2] + tip, [0.1, 0.1, 0.06], atol=1e-12)
     np.testing.assert_allclose(wp[3] + tip, [0.2, 0.3, 0.06], atol=1e-12)

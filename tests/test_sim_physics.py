@@ -185,7 +185,7 @@ def test_noslip_only_where_asked_and_solver_flags():
   assert sleepy.enableflags & int(mujoco.mjtEnableBit.mjENBL_SLEEP) and not sleepy.disableflags & island
 
 
-def _servo_response(spec: mjcf.GripperSpec, timestep: float, steps: int = 400) -> np.ndarray:
+def _servo_response(spec: mjcf.GripperDrive, timestep: float, steps: int = 400) -> np.ndarray:
   """|q| per step of one finger slide (mass + armature, slide damping, the grip's position servo through
   gear ``GRIP_GEAR``) released 1 cm off target under the default model's options (stops on divergence)."""
   xml = f"""<mujoco><option timestep="{timestep}" integrator="Euler" gravity="0 0 0"><flag eulerdamp="disable"/>
@@ -206,7 +206,7 @@ def _servo_response(spec: mjcf.GripperSpec, timestep: float, steps: int = 400) -
 
 
 def test_default_integrator_and_finger_servo_stability_bound():
-  """The default model steps semi-implicit Euler with explicit damping; `GripperSpec.explicit_stability`
+  """The default model steps semi-implicit Euler with explicit damping; `GripperDrive.explicit_stability`
   is C MuJoCo's stability boundary of the finger servo (decays below 4, grows above), and the check
   refuses unstable gains."""
   cfg = mjcf.ModelConfig()
@@ -214,8 +214,8 @@ def test_default_integrator_and_finger_servo_stability_bound():
   assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
   assert m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
   assert np.count_nonzero(m.dof_damping) == 2  # only the finger slides are damped
-  np.testing.assert_allclose(m.dof_damping[m.dof_damping > 0], cfg.gripper.slide_damping)
-  spec, h = cfg.gripper, cfg.timestep
+  np.testing.assert_allclose(m.dof_damping[m.dof_damping > 0], cfg.drive.slide_damping)
+  spec, h = cfg.drive, cfg.timestep
   assert spec.explicit_stability(h) <= mjcf.EULER_STABILITY_LIMIT
   assert _servo_response(spec, h)[-1] < 1e-6  # the default servo settles
   # scale kp so that 2a + b sits just below / above 4: C MuJoCo decays / diverges accordingly

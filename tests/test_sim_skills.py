@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from msmem_jax import robot as RB
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.sim import mjcf
 from msmem_jax.sim import physics as P
@@ -139,7 +140,7 @@ def test_grasp_path_runs_noslip_from_the_closing_on():
   state = settled([("sugar_box", 0.0, 0.2)])
   w = state.world
   assert w.model.opt.noslip_iterations == 0 and w.noslip_model.opt.noslip_iterations > 0
-  rot = mjcf.grasp_rotation((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
+  rot = RB.grasp_rotation((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
   path, t_lift = S._grasp_path(w, S.SkillConfig(), np.array([0.0, 0.19, 0.1]), rot, 0.06)
   t, width = np.asarray(path.t), np.asarray(path.width)
   closing = np.flatnonzero(np.diff(width) < 0)[0]  # first segment that closes the fingers
@@ -180,11 +181,11 @@ def test_grasp_validation():
 
 @pytest.mark.parametrize("conservative", [False, True])
 def test_rasterize_gripper_matches_brute_force(conservative):
-  spec = mjcf.GripperSpec()
+  spec = RB.GripperSpec()
   grid = GridSpec.from_bounds((-0.2, -0.6, -0.1), (0.2, 0.3, 0.3), 0.008)
-  rot = mjcf.grasp_rotation((0.3, 1.0, -0.2), (1.0, 0.0, 0.4))
+  rot = RB.grasp_rotation((0.3, 1.0, -0.2), (1.0, 0.0, 0.4))
   pos = np.array([0.01, 0.1, 0.1])
-  vox = S.rasterize_gripper(grid, pos[None], rot[None], np.array([0.05]), spec, conservative=conservative)
+  vox = RB.rasterize_gripper(grid, pos[None], rot[None], np.array([0.05]), spec, conservative=conservative)
   grow = 0.5 * np.sqrt(3) * grid.voxel_size if conservative else 0.0
   # brute force: classify every voxel centre against the boxes and capsules directly
   c = np.asarray(grid.voxel_centers(), np.float64).reshape(-1, 3)
@@ -194,7 +195,7 @@ def test_rasterize_gripper_matches_brute_force(conservative):
     local = (c - (pos + rot @ cc)) @ rot
     inside |= np.linalg.norm(np.maximum(np.abs(local) - hh, 0), axis=1) <= grow + 1e-12
   p0, p1, r = spec.wrist_capsule()
-  fa = mjcf.forearm_pose(spec, pos, rot)
+  fa = RB.forearm_pose(spec, pos, rot)
   for a, b, rad in ((pos + rot @ p0, pos + rot @ p1, r), (fa, fa - np.array([0, spec.forearm_length, 0]), spec.forearm_radius)):
     t = np.clip((c - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
     inside |= np.linalg.norm(c - (a + t[:, None] * (b - a)), axis=1) <= rad + grow

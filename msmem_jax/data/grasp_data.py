@@ -13,7 +13,7 @@ optionally settled with C MuJoCo):
    (`msmem_jax.grasp.antipodal`, 1e5 per class, cached) are moved to the object poses; candidates are
    drawn per object, screened by a fast conservative box test (`prefilter_collisions`: gripper boxes
    swept along the pre-grasp approach and the forearm, against every object and shelf board), and the
-   survivors are checked exactly with `msmem_jax.grasp.collision.scene_grasp_collisions` (gripper, the
+   survivors are checked exactly with `msmem_jax.sim.grasp_collisions.scene_grasp_collisions` (gripper, the
    whole approach path from outside the shelf, the shelf boards) in fixed-size batches until enough
    collision-free grasps are found. 100–400 of them are kept (the count drawn uniformly per scene).
 3. **labels** — every GT grasp gives two contacts, ``c`` with baseline ``b`` and ``c' = c + w·b`` with
@@ -92,7 +92,7 @@ from msmem_jax.data.scene_grasps import (SHELF_INWARD, CollisionFn, SceneGrasps,
                                          prefilter_collisions, scene_ground_truth)
 from msmem_jax.geometry.camera import MEM_FAR, ViewPool
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.grasp import antipodal as ap
+from msmem_jax.sim import antipodal as ap
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.render import CastConfig, render_views
 from msmem_jax.sim.scene import SceneConfig, sample_scene

@@ -2,7 +2,7 @@
 
 The object-frame antipodal grasps (`msmem_jax.grasp.antipodal`) are moved to the object poses, drawn per
 object, screened by `prefilter_collisions` (a sound numpy box test: it flags only certain collisions) and
-checked exactly by `msmem_jax.grasp.collision.scene_grasp_collisions` in fixed-size batches
+checked exactly by `msmem_jax.sim.grasp_collisions.scene_grasp_collisions` in fixed-size batches
 (`scene_ground_truth`).
 """
 
@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msmem_jax.grasp import antipodal as ap
+from msmem_jax.sim import antipodal as ap
 from msmem_jax.sim.library import default_library
-from msmem_jax.sim.mjcf import GripperSpec
+from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.sim.render import quat_to_mat
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 
@@ -192,10 +192,7 @@ def prefilter_collisions(scene: Scene, grasps: SceneGrasps, library: ObjectLibra
 
 
 def _default_collision_fn():
-  try:
-    from msmem_jax.grasp.collision import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
-  except ImportError as e:  # pragma: no cover - depends on the other module
-    raise RuntimeError("msmem_jax.grasp.collision.scene_grasp_collisions is unavailable; pass collision_fn") from e
+  from msmem_jax.sim.grasp_collisions import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
   return scene_grasp_collisions
 
 
@@ -274,7 +271,7 @@ def scene_ground_truth(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: 
 
   Candidates come from ``table`` (object-frame antipodal grasps per class id), are screened by
   `prefilter_collisions` and checked exactly by ``collision_fn`` (default
-  `msmem_jax.grasp.collision.scene_grasp_collisions`; called as ``fn(scene, pos, rot, width,
+  `msmem_jax.sim.grasp_collisions.scene_grasp_collisions`; called as ``fn(scene, pos, rot, width,
   library=, shelf=, spec=[, config=])`` and returning an object with a ``free`` mask, or the mask) in
   batches of ``config.check_batch`` (padded, so it compiles once). `batch_ground_truth` does the same
   for many scenes at once, their checks sharded over devices.
@@ -307,7 +304,7 @@ def _sharded_checker(library: ObjectLibrary, shelf: ShelfSpec, spec: GripperSpec
   so the culling branch of the exact check stays a real branch, and inactive rows are skipped.
   """
   from msmem_jax import distributed  # pylint: disable=import-outside-toplevel
-  from msmem_jax.grasp.collision import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
+  from msmem_jax.sim.grasp_collisions import scene_grasp_collisions  # pylint: disable=import-outside-toplevel
 
   def one(active, scene, pos, rot, width):
     def check():

@@ -129,7 +129,8 @@ def dda_init_axes(origins, directions, t_enter, grid: GridSpec):
   return _DDA(*idx, *t_next, t0), tuple(steps), tuple(deltas)
 
 
-def _dda_advance(s: _DDA, step, t_delta) -> _DDA:
+def dda_advance(s: _DDA, step, t_delta) -> _DDA:
+  """One DDA step: into the next voxel across the nearest boundary (the state of `dda_init_axes`)."""
   ax0 = (s.tx <= s.ty) & (s.tx <= s.tz)
   ax1 = ~ax0 & (s.ty <= s.tz)
   ax2 = ~ax0 & ~ax1
@@ -139,7 +140,8 @@ def _dda_advance(s: _DDA, step, t_delta) -> _DDA:
               jnp.where(ax1, s.ty + t_delta[1], s.ty), jnp.where(ax2, s.tz + t_delta[2], s.tz), t_new)
 
 
-def _segment(s: _DDA, t_exit, grid: GridSpec) -> Segment:
+def dda_segment(s: _DDA, t_exit, grid: GridSpec) -> Segment:
+  """The `Segment` (voxel, entry and exit distances, inside flag) of the DDA state's current voxel."""
   nx, ny, nz = grid.shape
   in_grid = (s.i >= 0) & (s.i < nx) & (s.j >= 0) & (s.j < ny) & (s.k >= 0) & (s.k < nz)
   inside = in_grid & (s.t < t_exit)
@@ -170,8 +172,8 @@ def traverse(origin, direction, grid: GridSpec, max_steps: int | None = None, t_
   s0, step, t_delta = _dda_init(o, d, t_enter, grid)
 
   def body(s, _):
-    seg = _segment(s, t_exit, grid)
-    return _dda_advance(s, step, t_delta), (seg.index[0], seg.t_in[0], seg.t_out[0], seg.inside[0])
+    seg = dda_segment(s, t_exit, grid)
+    return dda_advance(s, step, t_delta), (seg.index[0], seg.t_in[0], seg.t_out[0], seg.inside[0])
 
   _, (idx, t_in, t_out, valid) = jax.lax.scan(body, s0, None, length=max_steps)
   return Traversal(idx, t_in, t_out, valid)
@@ -215,10 +217,10 @@ def march(
   s0, step, t_delta = _dda_init(origins, directions, t_enter, grid)
 
   def one_step(s, user):
-    seg = _segment(s, t_exit, grid)
+    seg = dda_segment(s, t_exit, grid)
     if alive_fn is not None:
       seg = seg._replace(inside=seg.inside & alive_fn(user))
-    return _dda_advance(s, step, t_delta), step_fn(user, seg)
+    return dda_advance(s, step, t_delta), step_fn(user, seg)
 
   def body(carry):
     i, s, user = carry
@@ -232,7 +234,7 @@ def march(
 
   def cond(carry):
     i, s, user = carry
-    alive = _segment(s, t_exit, grid).inside
+    alive = dda_segment(s, t_exit, grid).inside
     if alive_fn is not None:
       alive = alive & alive_fn(user)
     return (i < n_iter) & jnp.any(alive)
@@ -306,7 +308,7 @@ def march_wavefront(
     return dda, step, t_delta, t_exit, init_fn(safe)
 
   def alive(l: _Lanes):
-    a = _segment(l.dda, l.t_exit, grid).inside
+    a = dda_segment(l.dda, l.t_exit, grid).inside
     return a if alive_fn is None else a & alive_fn(l.user)
 
   ids0 = jnp.arange(n_lanes, dtype=jnp.int32)
@@ -319,11 +321,11 @@ def march_wavefront(
     it, nxt, l, out = carry
     dda, user = l.dda, l.user
     for _ in range(unroll):
-      seg = _segment(dda, l.t_exit, grid)
+      seg = dda_segment(dda, l.t_exit, grid)
       if alive_fn is not None:
         seg = seg._replace(inside=seg.inside & alive_fn(user))
       user = step_fn(user, seg)
-      dda = _dda_advance(dda, l.step, l.t_delta)
+      dda = dda_advance(dda, l.step, l.t_delta)
     l = l._replace(dda=dda, user=user)
     done = ~alive(l)
     held = l.ray < r

@@ -2,7 +2,7 @@
 
 The XLA marchers in `raycast` keep every ray's DDA state in device memory between loop iterations and
 step all rays until the longest one is done. This kernel keeps a block of rays in registers, runs the
-same DDA (`raycast.dda_init_axes`, `_dda_advance`, `_segment` — one implementation of the traversal) in a
+same DDA (`raycast.dda_init_axes`, `dda_advance`, `dda_segment` — one implementation of the traversal) in a
 loop that ends as soon as *its* block is done, and gathers the per-voxel table from L2. It computes
 
     out[r] = Σ_k T_{r,k} · h[v_{r,k}],   T_{r,k} = Π_{j<k} q[v_{r,j}]
@@ -32,7 +32,7 @@ def _kernel(ox, oy, oz, dx, dy, dz, tmin, tmax, h_ref, q_ref, out_ref, *, grid: 
   n_iter = -(-max_steps // unroll)
 
   def alive(s, trans):
-    seg = raycast._segment(s, t_exit, grid)
+    seg = raycast.dda_segment(s, t_exit, grid)
     return seg.inside & (trans > eps)
 
   def cond(c):
@@ -42,14 +42,14 @@ def _kernel(ox, oy, oz, dx, dy, dz, tmin, tmax, h_ref, q_ref, out_ref, *, grid: 
   def body(c):
     it, s, trans, gain = c
     for _ in range(unroll):
-      seg = raycast._segment(s, t_exit, grid)
+      seg = raycast.dda_segment(s, t_exit, grid)
       act = seg.inside & (trans > eps)
       flat = jnp.where(act, seg.flat, 0)
       h = h_ref[flat]
       q = q_ref[flat]
       gain = gain + jnp.where(act, trans * h, 0.0)
       trans = jnp.where(act, trans * q, trans)
-      s = raycast._dda_advance(s, step, delta)
+      s = raycast.dda_advance(s, step, delta)
     return it + 1, s, trans, gain
 
   b = t_enter.shape[0]

@@ -1,15 +1,15 @@
-"""Grasp side of MS-MEM: contact grasps ↔ gripper poses, gripper collision checks, antipodal ground truth,
-frontier point projection (FPP), FE-UMGF fusion, grasp swept volumes and the geometric grasp proposer."""
+"""Agent-side grasp reasoning of MS-MEM: contact grasps ↔ gripper poses, gripper collision checks against a
+belief, frontier point projection (FPP), FE-UMGF fusion, grasp swept volumes and the geometric grasp proposer.
 
-from msmem_jax.grasp.antipodal import AntipodalConfig
-from msmem_jax.grasp.antipodal import ObjectGrasps
-from msmem_jax.grasp.antipodal import antipodal_grasps
-from msmem_jax.grasp.antipodal import grasp_table
+Never imports the simulator. Ground truth from a simulated scene — antipodal grasps of the object meshes and
+exact collision checks against the true scene — is simulator side: `msmem_jax.sim.antipodal`,
+`msmem_jax.sim.grasp_collisions`.
+"""
+
 from msmem_jax.grasp.collision import CollisionConfig
 from msmem_jax.grasp.collision import GraspCollisions
 from msmem_jax.grasp.collision import belief_grasp_collisions
 from msmem_jax.grasp.collision import obstacle_grid
-from msmem_jax.grasp.collision import scene_grasp_collisions
 from msmem_jax.grasp.fpp import SurfacePoints
 from msmem_jax.grasp.fpp import frontier_point_projection
 from msmem_jax.grasp.fpp import occupancy_normals
@@ -26,5 +26,5 @@ from msmem_jax.grasp.representation import buffer_to_pose
 from msmem_jax.grasp.representation import contact_to_pose
 from msmem_jax.grasp.representation import pose_to_contact
 from msmem_jax.grasp.representation import pose_to_sim_grasp
-from msmem_jax.grasp.swept import grasp_keyframes
+from msmem_jax.grasp.swept import grasp_keyframes_batch
 from msmem_jax.grasp.swept import grasp_swept_volume

@@ -50,12 +50,12 @@ import numpy as np
 from msmem_jax._validate import instance_or_default
 from msmem_jax.belief import Belief, expected_occupancy, occupancy_uncertainty
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.grasp.collision import CollisionConfig, _belief_impl
+from msmem_jax.grasp.collision import CollisionConfig, belief_grasp_collisions_unchecked
 from msmem_jax.grasp.fpp import SurfacePoints
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.representation import contact_to_pose, orthonormalize
-from msmem_jax.sim.mjcf import GripperSpec
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.gripper import GripperSpec
+from msmem_jax.robot.workspace import ShelfSpec
 
 __all__ = ["ProposerConfig", "geometric_grasp_proposals"]
 
@@ -196,7 +196,7 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   pose = contact_to_pose(jnp.broadcast_to(contact[:, None], bb.shape), bb, app,
                          jnp.broadcast_to(w[:, None], bb.shape[:2]), depth=cfg.depth, spec=spec)
   flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
-  col = _belief_impl(belief, flat(pose.pos), flat(pose.rot), flat(pose.width), grid, shelf, spec, cfg.collision)
+  col = belief_grasp_collisions_unchecked(belief, flat(pose.pos), flat(pose.rot), flat(pose.width), grid, shelf, spec, cfg.collision)
   free = col.free.reshape(cfg.num_contacts, ne) & (resid >= 0.5)
   first = jnp.argmax(free, axis=1)
   has = jnp.any(free, axis=1)

@@ -32,8 +32,8 @@ from flax import struct
 from msmem_jax import evidential
 from msmem_jax._validate import instance_or_default, is_concrete
 from msmem_jax.grasp.fusion import GraspBuffer
-from msmem_jax.sim.mjcf import GripperSpec
-from msmem_jax.sim.skills import Grasp
+from msmem_jax.robot.gripper import GripperSpec
+from msmem_jax.robot.motion import Grasp
 
 __all__ = [
     "ContactGrasp", "GraspPose", "buffer_to_contact", "buffer_to_pose", "contact_to_buffer", "contact_to_pose",

@@ -1,7 +1,7 @@
 r"""Swept volume of an executed grasp on a voxel grid, in JAX, batched over grasps (grasp-CNABU input).
 
-The trajectory is the simulator's (`msmem_jax.sim.skills.execute_grasp`), rebuilt from the same
-`SkillConfig` fields (`grasp_keyframes`; a test checks it against ``skills._grasp_path``):
+The trajectory is the robot's grasp path (`msmem_jax.robot.grasp_keyframes`, which
+`msmem_jax.sim.skills.execute_grasp` executes):
 
 1. **open** at the entry pose E (in front of the shelf, every gripper point ``front_clearance`` before its
    front): fingers 0 → ``w_open = min(w + open_margin, max_width)``;
@@ -17,7 +17,7 @@ one straight translation, so the swept set of each primitive in each stage is co
 swept along a segment by minimising the (convex, piecewise-quadratic) squared distance along the
 segment in closed form, a capsule swept along a segment as the distance to a parallelogram. A voxel is
 marked when its centre lies within ``g`` of a swept primitive, with ``g = (√3/2)·voxel_size`` when
-``conservative`` (every voxel the gripper may touch — `skills.rasterize_gripper`'s rule, which the
+``conservative`` (every voxel the gripper may touch — `robot.rasterize_gripper`'s rule, which the
 simulator applies at sampled poses) or ``g = 0`` (centre inside). Each test runs on a static window of
 voxels around its sweep (`jax.lax.dynamic_slice`), so the cost does not grow with the grid's size.
 
@@ -34,39 +34,15 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from msmem_jax._validate import check_shape, instance_or_default, is_concrete
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.grasp.collision import _max_y_extent, gripper_points
-from msmem_jax.sim.mjcf import GripperSpec
-from msmem_jax.sim.skills import SkillConfig
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.gripper import GripperSpec
+from msmem_jax.robot.motion import GraspKeyframes, SkillConfig, grasp_keyframes
+from msmem_jax.robot.workspace import ShelfSpec
 from msmem_jax import _linalg as L
 
-__all__ = ["GraspKeyframes", "grasp_keyframes", "grasp_swept_volume"]
-
-
-@struct.dataclass
-class GraspKeyframes:
-  """Grasp-frame origins of the executed grasp path (leading batch axes allowed).
-
-  Attributes:
-    entry: ``(..., 3)`` start, in front of the shelf (fingers open here).
-    pre: ``(..., 3)`` pre-grasp pose.
-    grasp: ``(..., 3)`` grasp pose (fingers close here).
-    lifted: ``(..., 3)`` after the lift.
-    retracted: ``(..., 3)`` end of the retraction.
-    w_open: ``(...)`` opening on the way in; w_final: ``(...)`` opening from the closure on.
-  """
-
-  entry: jax.Array
-  pre: jax.Array
-  grasp: jax.Array
-  lifted: jax.Array
-  retracted: jax.Array
-  w_open: jax.Array
-  w_final: jax.Array
+__all__ = ["GraspKeyframes", "grasp_keyframes_batch", "grasp_swept_volume"]
 
 
 def _resolve(shelf, spec, skill):
@@ -75,21 +51,12 @@ def _resolve(shelf, spec, skill):
 
 
 def _keyframes(pos, rot, width, final_width, shelf: ShelfSpec, spec: GripperSpec, skill: SkillConfig):
-  gp = gripper_points(spec, 1.0, 1.0, True)  # only its extreme points are used
-  w_open = jnp.minimum(width + skill.open_margin, spec.max_width)
-  a = rot[:, 2]
-  pre = pos - skill.pregrasp_distance * a
-  y_entry = jnp.minimum(pre[1], shelf.interior_lower[1] - skill.front_clearance - _max_y_extent(gp, rot, w_open))
-  entry = pre.at[1].set(y_entry)
-  lifted = pos + jnp.array([0.0, 0.0, skill.lift_height], pos.dtype)
-  retracted = lifted.at[1].set(shelf.interior_lower[1] - skill.retract_distance)
-  w_final = jnp.clip(final_width, 0.0, w_open)
-  return GraspKeyframes(entry, pre, pos, lifted, retracted, w_open, w_final)
+  return grasp_keyframes(pos, rot, width, shelf, spec, skill, final_width=final_width, xp=jnp)
 
 
-def grasp_keyframes(pos, rot, width, final_width=None, shelf: ShelfSpec | None = None,
-                    spec: GripperSpec | None = None, skill: SkillConfig | None = None) -> GraspKeyframes:
-  """Keyframes of the executed grasp path for grasps ``pos (G, 3)``, ``rot (G, 3, 3)``, ``width (G,)``.
+def grasp_keyframes_batch(pos, rot, width, final_width=None, shelf: ShelfSpec | None = None,
+                          spec: GripperSpec | None = None, skill: SkillConfig | None = None) -> GraspKeyframes:
+  """`robot.grasp_keyframes` of grasps ``pos (G, 3)``, ``rot (G, 3, 3)``, ``width (G,)`` (JAX, vmapped).
 
   ``final_width`` (default ``width``) is the opening from the closure on.
   """
@@ -197,8 +164,7 @@ def _swept_impl(pos, rot, width, final_width, grid, shelf, spec, skill, conserva
   for sign in (-1.0, 1.0):
     for _, c, h in spec.finger_boxes():
       finger.append((sign, np.array([sign * c[0], c[1], c[2]]), np.asarray(h, np.float64)))
-  zb, zt = spec.palm_z
-  palm = (np.array([0.0, 0.0, 0.5 * (zb + zt)]), 0.5 * np.array(spec.palm_size))
+  palm = spec.palm_box()
   wp0, wp1, wr = spec.wrist_capsule()
   fl, fr = spec.forearm_length, spec.forearm_radius
 

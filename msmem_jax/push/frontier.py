@@ -29,7 +29,7 @@ from msmem_jax.belief import Belief, expected_occupancy
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.push import maps
 from msmem_jax.push.candidates import PushCandidates
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.workspace import ShelfSpec
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,7 +22,7 @@ import numpy as np
 from msmem_jax import evidential
 from msmem_jax.belief import Belief, expected_occupancy
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.workspace import ShelfSpec
 
 _BIG = jnp.inf
 

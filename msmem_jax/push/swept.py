@@ -1,17 +1,18 @@
 """Swept volumes of pushes: gripper + forearm proxy along the path `sim.skills.execute_push` drives.
 
 The push skill (`msmem_jax.sim.skills.execute_push`) moves the closed gripper, pointing into the shelf
-(+y) with a fixed yaw, along a piecewise-linear path of grasp-frame origins (`push_waypoints`):
+(+y) with a fixed yaw, along a piecewise-linear path of grasp-frame origins (`msmem_jax.robot.push_waypoints`,
+which the simulator executes):
 
 * ``push_approach="above"``: in at transit height (tool below the ceiling), down onto the start, the push,
   up, out towards −y;
 * ``push_approach="front"``: in at push height along the start's y line, the push, and the same path back.
 
-The simulator rasterises the gripper's boxes and capsules (`sim.skills.rasterize_gripper`, conservative:
+The simulator rasterises the gripper's boxes and capsules (`robot.rasterize_gripper`, conservative:
 voxel centres within half a voxel diagonal of the geometry) at path samples spaced ≤ ``½ min(voxel, 8 mm)``
 apart. This module reproduces that volume in two ways:
 
-* `push_swept_volume_reference` — host numpy: the same samples, then `sim.skills.rasterize_gripper` itself;
+* `push_swept_volume_reference` — host numpy: the same samples, then `robot.rasterize_gripper` itself;
 * `push_swept_volume` / `push_swept_volumes` — JAX, jit/vmap-able, ``(K, nx, ny, nz)`` bool. With the
   fixed push orientation every gripper primitive is an axis-aligned box (a capsule is a box with zero
   extent across its axis and a larger radius), and each path segment is either horizontal or vertical, so
@@ -22,8 +23,7 @@ apart. This module reproduces that volume in two ways:
 
 The JAX volume equals the host/simulator one up to float32 rounding at voxel-centre ties (and the
 simulator's recorded finger opening, ≈ 10⁻⁵ m off closed); the tests check this against `execute_push`.
-The paths, clearances and sampling step are recomputed here from `SkillConfig`, `GripperSpec` and
-`ShelfSpec` (the simulator's path builder is private).
+Paths, gripper primitives and the sampling step all come from `msmem_jax.robot`, as the simulator's do.
 """
 
 from __future__ import annotations
@@ -35,83 +35,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msmem_jax._validate import check_shape
+from msmem_jax._validate import check_shape, instance_or_default
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.sim import mjcf
-from msmem_jax.sim.skills import SkillConfig, rasterize_gripper
-from msmem_jax.sim.types import ShelfSpec
-
-#: The simulator samples the path at most this far apart (metres; `sim.skills._sample_times` uses
-#: ``½ min(voxel, 8 mm)``).
-SIM_MAX_SAMPLE_SPACING = 0.008
+from msmem_jax.robot.gripper import GripperSpec, gripper_primitives, rasterize_gripper
+from msmem_jax.robot.motion import MAX_SAMPLE_SPACING, SkillConfig, push_rotation, push_waypoints
+from msmem_jax.robot.workspace import ShelfSpec
 
 
-def push_rotation() -> np.ndarray:
-  """Grasp-frame rotation of every push: approach +y (into the shelf), closing axis +x, no yaw."""
-  return mjcf.grasp_rotation((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))
-
-
-def _gripper_extent_max(spec: mjcf.GripperSpec, rot: np.ndarray, width: float) -> np.ndarray:
-  """World-axis maximum offset of all gripper/forearm geometry from the grasp origin (as the simulator)."""
-  cs, hs = spec.boxes(width)
-  signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
-  corners = (cs[:, None, :] + signs[None] * hs[:, None, :]).reshape(-1, 3) @ rot.T
-  p0, p1, r = spec.wrist_capsule()
-  ends = np.stack([p0, p1]) @ rot.T
-  wr = np.concatenate([ends + d for d in np.concatenate([r * np.eye(3), -r * np.eye(3)])])
-  w = mjcf.forearm_pose(spec, np.zeros(3), rot)
-  fa = np.stack([w, w - np.array([0.0, spec.forearm_length, 0.0])])
-  fr = spec.forearm_radius
-  fa = np.concatenate([fa + d for d in np.concatenate([fr * np.eye(3), -fr * np.eye(3)])])
-  return np.concatenate([corners, wr, fa]).max(0)
-
-
-@dataclasses.dataclass(frozen=True)
-class _PathConsts:
-  tip: np.ndarray  # grasp origin → fingertip centre (world)
-  y_out: float  # grasp-origin y with the whole tool in front of the shelf
-  z_top: float  # grasp-origin z with the tool below the ceiling (before max with the push height)
-
-
-def _path_consts(shelf: ShelfSpec, gripper: mjcf.GripperSpec, config: SkillConfig) -> _PathConsts:
-  rot = push_rotation()
-  emax = _gripper_extent_max(gripper, rot, 0.0)
-  lo, hi = np.asarray(shelf.interior_lower, np.float64), np.asarray(shelf.interior_upper, np.float64)
-  return _PathConsts(gripper.tip_z * rot[:, 2], float(lo[1] - config.front_clearance - emax[1]),
-                     float(hi[2] - config.ceiling_clearance - emax[2]))
-
-
-def push_waypoints(start_xy, end_xy, height, shelf: ShelfSpec = ShelfSpec(),
-                   gripper: mjcf.GripperSpec | None = None, config: SkillConfig | None = None) -> np.ndarray:
-  """Grasp-frame origins ``(W, 3)`` of the push path's corners, as `execute_push` builds them (host).
-
-  Args:
-    start_xy, end_xy: ``(2,)`` fingertip-centre x, y (metres).
-    height: fingertip-centre z.
-    shelf, gripper, config: the simulator's shelf, gripper and `SkillConfig`.
-  """
-  gripper = gripper or mjcf.GripperSpec()
-  config = config or SkillConfig()
-  c = _path_consts(shelf, gripper, config)
-  s = np.array([start_xy[0], start_xy[1], height], np.float64) - c.tip
-  e = np.array([end_xy[0], end_xy[1], height], np.float64) - c.tip
-  z_up = max(c.z_top, s[2])
-  if config.push_approach == "above":
-    pts = [[s[0], c.y_out, z_up], [s[0], s[1], z_up], s, e, [e[0], e[1], z_up], [e[0], c.y_out, z_up]]
-  else:
-    pts = [[s[0], c.y_out, s[2]], s, e, s, [s[0], c.y_out, s[2]]]
-  return np.asarray(pts, np.float64)
+def _resolve(gripper, config):
+  return instance_or_default("gripper", gripper, GripperSpec), instance_or_default("config", config, SkillConfig)
 
 
 def push_path_samples(start_xy, end_xy, height, voxel_size: float, shelf: ShelfSpec = ShelfSpec(),
-                      gripper: mjcf.GripperSpec | None = None, config: SkillConfig | None = None) -> np.ndarray:
+                      gripper: GripperSpec | None = None, config: SkillConfig | None = None) -> np.ndarray:
   """The path samples ``(S, 3)`` (grasp-frame origins) the simulator rasterises (host, float64).
 
-  Each segment of `push_waypoints` is cut into ``max(1, ceil(length / step))`` equal parts with
-  ``step = ½ min(voxel_size, SIM_MAX_SAMPLE_SPACING)``; zero-length segments add nothing.
+  Each segment of `robot.push_waypoints` is cut into ``max(1, ceil(length / step))`` equal parts with
+  ``step = ½ min(voxel_size, MAX_SAMPLE_SPACING)``; zero-length segments add nothing.
   """
-  wp = push_waypoints(start_xy, end_xy, height, shelf, gripper, config)
-  step = 0.5 * min(float(voxel_size), SIM_MAX_SAMPLE_SPACING)
+  gripper, config = _resolve(gripper, config)
+  wp = push_waypoints(np.asarray(start_xy, np.float64), np.asarray(end_xy, np.float64), np.float64(height), shelf,
+                      gripper, config)
+  step = 0.5 * min(float(voxel_size), MAX_SAMPLE_SPACING)
   out = [wp[0]]
   for a, b in zip(wp[:-1], wp[1:]):
     dist = float(np.linalg.norm(b - a))
@@ -124,10 +69,10 @@ def push_path_samples(start_xy, end_xy, height, voxel_size: float, shelf: ShelfS
 
 
 def push_swept_volume_reference(grid: GridSpec, start_xy, end_xy, height, shelf: ShelfSpec = ShelfSpec(),
-                                gripper: mjcf.GripperSpec | None = None,
+                                gripper: GripperSpec | None = None,
                                 config: SkillConfig | None = None) -> np.ndarray:
-  """Host reference: ``grid.shape`` bool swept volume via `sim.skills.rasterize_gripper` (closed gripper)."""
-  gripper = gripper or mjcf.GripperSpec()
+  """Host reference: ``grid.shape`` bool swept volume via `robot.rasterize_gripper` (closed gripper)."""
+  gripper, config = _resolve(gripper, config)
   pos = push_path_samples(start_xy, end_xy, height, grid.voxel_size, shelf, gripper, config)
   rot = np.repeat(push_rotation()[None], len(pos), 0)
   return rasterize_gripper(grid, pos, rot, np.zeros(len(pos)), gripper)
@@ -143,26 +88,20 @@ class _Primitives:
   r2: np.ndarray
 
 
-def _primitives(gripper: mjcf.GripperSpec, voxel_size: float) -> _Primitives:
+def _primitives(gripper: GripperSpec, voxel_size: float) -> _Primitives:
   rot = push_rotation()
   if not np.allclose(np.abs(rot).sum(0), 1.0) or not np.allclose(np.abs(rot).sum(1), 1.0):
     raise ValueError("the push rotation must be axis-aligned for the separable swept volume")
   grow = 0.5 * math.sqrt(3.0) * voxel_size  # `rasterize_gripper(conservative=True)`
-  cs, hs = gripper.boxes(0.0)
-  offs = list(cs @ rot.T)
+  centres, _, hs, capsules = gripper_primitives(gripper, np.zeros(3), rot, 0.0)
+  offs = list(centres)
   halves = [np.abs(rot) @ h for h in hs]
-  r2 = [grow * grow + 1e-15] * len(cs)
-  p0, p1, r = gripper.wrist_capsule()
-  a, b = rot @ p0, rot @ p1
-  offs.append(0.5 * (a + b))
-  halves.append(0.5 * np.abs(b - a))
-  r2.append((r + grow) ** 2)
-  w = mjcf.forearm_pose(gripper, np.zeros(3), rot)
-  fl = gripper.forearm_length
-  offs.append(w - np.array([0.0, 0.5 * fl, 0.0]))
-  halves.append(np.array([0.0, 0.5 * fl, 0.0]))
-  r2.append((gripper.forearm_radius + grow) ** 2)
-  for h in halves[-2:]:
+  r2 = [grow * grow + 1e-15] * len(centres)
+  for p0, p1, r in capsules:  # a capsule is a box of zero extent across its axis and a larger radius
+    offs.append(0.5 * (p0 + p1))
+    halves.append(0.5 * np.abs(p1 - p0))
+    r2.append((r + grow) ** 2)
+  for h in halves[-len(capsules):]:
     if np.count_nonzero(h > 1e-12) > 1:
       raise ValueError("gripper capsules must be axis-aligned in the push orientation")
   return _Primitives(np.asarray(offs, np.float32), np.asarray(halves, np.float32), np.asarray(r2, np.float32))
@@ -216,22 +155,8 @@ def _discrete_min(deltas, ds, hs, n):
   return jnp.minimum(f(k0), f(k1))
 
 
-def _waypoints_jax(start_xy, end_xy, height, consts: _PathConsts, approach: str):
-  tip = jnp.asarray(consts.tip, jnp.float32)
-  s = jnp.stack([start_xy[0], start_xy[1], height]) - tip
-  e = jnp.stack([end_xy[0], end_xy[1], height]) - tip
-  z_up = jnp.maximum(consts.z_top, s[2])
-  y_out = jnp.asarray(consts.y_out, jnp.float32)
-  if approach == "above":
-    pts = [jnp.stack([s[0], y_out, z_up]), jnp.stack([s[0], s[1], z_up]), s, e, jnp.stack([e[0], e[1], z_up]),
-           jnp.stack([e[0], y_out, z_up])]
-  else:
-    pts = [jnp.stack([s[0], y_out, s[2]]), s, e, s, jnp.stack([s[0], y_out, s[2]])]
-  return jnp.stack(pts)
-
-
 def push_swept_volume(grid: GridSpec, start_xy, end_xy, height, shelf: ShelfSpec = ShelfSpec(),
-                      gripper: mjcf.GripperSpec | None = None, config: SkillConfig | None = None):
+                      gripper: GripperSpec | None = None, config: SkillConfig | None = None):
   """``grid.shape`` bool swept volume of one push (JAX; jit with ``grid``/``shelf``/``gripper``/``config`` static).
 
   Args:
@@ -244,18 +169,16 @@ def push_swept_volume(grid: GridSpec, start_xy, end_xy, height, shelf: ShelfSpec
     The voxels the closed gripper and forearm proxy touch along the whole path (conservatively, as
     `sim.skills.rasterize_gripper`), ``(nx, ny, nz)`` bool.
   """
-  gripper = gripper or mjcf.GripperSpec()
-  config = config or SkillConfig()
+  gripper, config = _resolve(gripper, config)
   check_shape("start_xy", start_xy, (2,))
   check_shape("end_xy", end_xy, (2,))
   check_shape("height", height, ())
   start_xy = jnp.asarray(start_xy, jnp.float32)
   end_xy = jnp.asarray(end_xy, jnp.float32)
   height = jnp.asarray(height, jnp.float32)
-  consts = _path_consts(shelf, gripper, config)
   prims = _primitives(gripper, grid.voxel_size)
-  wp = _waypoints_jax(start_xy, end_xy, height, consts, config.push_approach)
-  step = 0.5 * min(grid.voxel_size, SIM_MAX_SAMPLE_SPACING)
+  wp = push_waypoints(start_xy, end_xy, height, shelf, gripper, config, xp=jnp)
+  step = 0.5 * min(grid.voxel_size, MAX_SAMPLE_SPACING)
   axes = [jnp.asarray(grid.origin[a] + (np.arange(n) + 0.5) * grid.voxel_size, jnp.float32)
           for a, n in enumerate(grid.shape)]
   # all (segment, primitive) pairs at once; every push segment is horizontal or vertical, so the minimum
@@ -276,7 +199,7 @@ def push_swept_volume(grid: GridSpec, start_xy, end_xy, height, shelf: ShelfSpec
 
 
 def push_swept_volumes(grid: GridSpec, start_xy, end_xy, height, shelf: ShelfSpec = ShelfSpec(),
-                       gripper: mjcf.GripperSpec | None = None, config: SkillConfig | None = None):
+                       gripper: GripperSpec | None = None, config: SkillConfig | None = None):
   """Batched `push_swept_volume`: ``start_xy``/``end_xy`` ``(K, 2)``, ``height`` ``(K,)`` or scalar →
   ``(K, nx, ny, nz)`` bool. Accepts a `PushCandidates` via ``push_swept_volumes_for``."""
   check_shape("start_xy", start_xy, (None, 2))
@@ -288,7 +211,7 @@ def push_swept_volumes(grid: GridSpec, start_xy, end_xy, height, shelf: ShelfSpe
 
 
 def push_swept_volumes_for(candidates, grid: GridSpec, shelf: ShelfSpec = ShelfSpec(),
-                           gripper: mjcf.GripperSpec | None = None, config: SkillConfig | None = None):
+                           gripper: GripperSpec | None = None, config: SkillConfig | None = None):
   """``(K, nx, ny, nz)`` swept volumes of a `PushCandidates` (padding slots are all False)."""
   vol = push_swept_volumes(grid, candidates.start_xy, candidates.end_xy, candidates.height, shelf, gripper, config)
   return vol & candidates.valid[:, None, None, None]

@@ -57,7 +57,7 @@ from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.push import maps
 from msmem_jax.push.candidates import PushCandidates
 from msmem_jax.push.corridors import CorridorWeights, cast_ray_features, exit_distance, group_corridors
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.workspace import ShelfSpec
 
 
 @dataclasses.dataclass(frozen=True)

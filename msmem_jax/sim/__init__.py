@@ -6,7 +6,8 @@ Importing this package loads MuJoCo. Engineers: add re-exports by appending line
 from msmem_jax.sim.types import ObjectClass, ObjectLibrary, Scene, ShelfSpec
 from msmem_jax.sim.library import OBJECT_TABLE, ClassSpec, default_library, export_meshes, footprint
 from msmem_jax.sim.scene import SceneConfig, fill_fraction, sample_scene, sample_scenes, scene_footprints
-from msmem_jax.sim.mjcf import GripperSpec, ModelConfig, build_model, scene_mjcf, shelf_mjcf, gripper_mjcf
+from msmem_jax.sim.mjcf import (GripperDrive, GripperSpec, ModelConfig, build_model, gripper_mjcf, scene_mjcf,
+                                shelf_mjcf)
 from msmem_jax.sim.physics import (MjxReport, PhysicsReport, PhysicsWarning, SimState, SimWorld, check_state,
                                    init_state, make_world, mjx_rollout, remove_fallen, rollout, scene_from_data, settle,
                                    state_from_scene, warp_available)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.sim.render import Polytopes, _resolve_library, check_scene, scene_polytopes
+from msmem_jax.sim.render import Polytopes, check_scene, resolve_library, scene_polytopes
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 
 __all__ = ["GroundTruth", "GroundTruthConfig", "column_fill", "ground_truth", "ground_truth_batch",
@@ -164,7 +164,7 @@ def ground_truth(scene: Scene, grid: GridSpec, library: ObjectLibrary | None = N
   if not isinstance(config, GroundTruthConfig):
     raise ValueError(f"config must be a GroundTruthConfig, got {type(config).__name__}")
   check_scene(scene)
-  library = _resolve_library(library)
+  library = resolve_library(library)
   polys = scene_polytopes(scene, library, shelf, include_shelf=config.include_shelf)
   occ, cls = _voxelise(polys, grid, library.n_classes, config)
   return GroundTruth(occ, _top_class(cls > 0, cls), cls)
@@ -174,7 +174,7 @@ def ground_truth_batch(scenes: Scene, grid: GridSpec, library: ObjectLibrary | N
                        shelf: ShelfSpec | None = None, config: GroundTruthConfig = GroundTruthConfig()) -> GroundTruth:
   """`ground_truth` vmapped over stacked scenes (leading axis ``B`` on every field)."""
   check_scene(scenes, "scenes", batched=True)
-  library = _resolve_library(library)
+  library = resolve_library(library)
   return jax.vmap(lambda s: ground_truth(s, grid, library, shelf, config))(scenes)
 
 

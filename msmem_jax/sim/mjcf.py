@@ -1,7 +1,8 @@
 """MJCF generation: shelf compartment, objects and the kinematic 2F-85-like gripper, all from specs.
 
 Nothing here is a hand-written XML literal: the shelf comes from `ShelfSpec`, the objects from the
-`ObjectLibrary`, the gripper from `GripperSpec`, the physics options and contact capacities from
+`ObjectLibrary`, the gripper from its geometry (`msmem_jax.robot.GripperSpec`) and how it is driven
+(`GripperDrive`), the physics options and contact capacities from
 `ModelConfig` and the scene. The shipped files under ``assets/`` are written by::
 
   python -m msmem_jax.sim.mjcf --export assets
@@ -23,7 +24,7 @@ Model layout (names are part of the contract with `physics` and `skills`):
   and ``finger_right`` (+x), coupled by an equality so the opening is ``2 q``; one position actuator
   ``grip`` whose control is the opening width in metres. A wrist capsule is part of ``gripper``; the
   forearm proxy is a second mocap body ``forearm`` (a capsule from the wrist back towards −y, out of the
-  shelf), placed by `forearm_pose`.
+  shelf), placed by `robot.forearm_pose`.
 
 Collision filtering: shelf × objects, objects × objects and gripper × objects collide; the gripper never
 collides with the shelf (it is kinematic — shelf clearance is the planner's job, checked on the swept
@@ -42,6 +43,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from msmem_jax.robot.gripper import GripperSpec, forearm_pose, grasp_rotation
 from msmem_jax.sim.library import default_library, export_meshes
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 
@@ -53,7 +55,7 @@ CONTACT_BITS_GRIPPER = 2
 CONTACT_BITS_OBJECT = CONTACT_BITS_SHELF | CONTACT_BITS_GRIPPER
 MIDPHASE_PROXY_RADIUS = 0.001  # metres: the per-object midphase geom (ModelConfig.midphase_proxy)
 GRIP_GEAR = 2.0  # the grip actuator drives the opening 2q of the two coupled finger slides
-#: Largest ``2a + b`` (`GripperSpec.explicit_stability`) accepted under the Euler integrator; the
+#: Largest ``2a + b`` (`GripperDrive.explicit_stability`) accepted under the Euler integrator; the
 #: discrete finger servo diverges at 4.
 EULER_STABILITY_LIMIT = 3.2
 INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")  # MuJoCo integrators `ModelConfig` accepts
@@ -61,19 +63,10 @@ INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")  # MuJoCo integrators
 
 # ------------------------------------------------------------------------------------ gripper
 @dataclasses.dataclass(frozen=True)
-class GripperSpec:
-  """A parallel-jaw gripper with Robotiq 2F-85 dimensions, as boxes and capsules in the grasp frame.
-
-  The grasp frame has its origin at the centre between the finger pads, z along the approach direction
-  (towards the fingertips), x along the closing direction. All sizes are full extents in metres.
+class GripperDrive:
+  """How the simulator drives the gripper (`msmem_jax.robot.GripperSpec` is its geometry): servo and contacts.
 
   Attributes:
-    max_width: stroke (finger opening) of the 2F-85.
-    pad_size: finger pad ``(thickness x, width y, length z)`` — the 2F-85 pads are ≈ 22 × 38 mm.
-    finger_size: the finger link behind each pad (towards the palm), same inner face as the pad.
-    palm_size: the gripper base housing ``(x, y, z)``.
-    wrist_radius, wrist_length: the wrist/tool-flange capsule behind the palm (along −z).
-    forearm_radius, forearm_length: the forearm proxy capsule, from the wrist end towards −y (world).
     finger_mass: kg per finger. finger_armature: reflected drive inertia per finger slide (kg).
     grip_force: maximum actuator force (N). grip_kp: position gain on the opening (N/m).
     grip_kv: velocity gain on the opening (N·s/m), applied as joint damping of ``2 grip_kv`` on each
@@ -87,14 +80,6 @@ class GripperSpec:
       (≥ 2 timesteps).
   """
 
-  max_width: float = 0.085
-  pad_size: tuple[float, float, float] = (0.008, 0.022, 0.038)
-  finger_size: tuple[float, float, float] = (0.014, 0.027, 0.050)
-  palm_size: tuple[float, float, float] = (0.125, 0.065, 0.080)
-  wrist_radius: float = 0.0375
-  wrist_length: float = 0.09
-  forearm_radius: float = 0.045
-  forearm_length: float = 0.40
   finger_mass: float = 0.05
   finger_armature: float = 0.05
   grip_force: float = 60.0
@@ -106,17 +91,12 @@ class GripperSpec:
   drive_timeconst: float = 0.01
 
   def __post_init__(self):
-    for name in ("max_width", "wrist_radius", "wrist_length", "forearm_radius", "forearm_length",
-                 "finger_mass", "grip_force", "grip_kp", "pad_friction", "drive_timeconst"):
+    for name in ("finger_mass", "grip_force", "grip_kp", "pad_friction", "drive_timeconst"):
       if not getattr(self, name) > 0:
-        raise ValueError(f"GripperSpec.{name} must be positive, got {getattr(self, name)!r}")
-    for name in ("pad_size", "finger_size", "palm_size"):
-      v = getattr(self, name)
-      if len(v) != 3 or any(not x > 0 for x in v):
-        raise ValueError(f"GripperSpec.{name} must be three positive sizes, got {v!r}")
+        raise ValueError(f"GripperDrive.{name} must be positive, got {getattr(self, name)!r}")
     for name in ("finger_armature", "grip_kv", "finger_damping"):
       if not getattr(self, name) >= 0:
-        raise ValueError(f"GripperSpec.{name} must be non-negative, got {getattr(self, name)!r}")
+        raise ValueError(f"GripperDrive.{name} must be non-negative, got {getattr(self, name)!r}")
 
   @property
   def slide_damping(self) -> float:
@@ -133,83 +113,12 @@ class GripperSpec:
     m = self.finger_mass + self.finger_armature
     return 2.0 * timestep * self.slide_damping / m + timestep ** 2 * self.grip_kp * GRIP_GEAR ** 2 / m
 
-  @property
-  def palm_z(self) -> tuple[float, float]:
-    """``(bottom, top)`` z of the palm box in the grasp frame (the top faces the fingers)."""
-    top = -0.5 * self.pad_size[2] - self.finger_size[2]
-    return top - self.palm_size[2], top
-
-  @property
-  def wrist_end(self) -> float:
-    """z (grasp frame) of the far end of the wrist capsule's axis, where the forearm proxy starts."""
-    return self.palm_z[0] - self.wrist_length
-
-  @property
-  def tip_z(self) -> float:
-    """z (grasp frame) of the fingertips."""
-    return 0.5 * self.pad_size[2]
-
-  def finger_boxes(self) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
-    """``(name, centre, half)`` of one finger's boxes in its body frame, for the +x (right) finger.
-
-    The finger body sits at ``x = +width/2`` (its inner pad face); the left finger is the mirror image.
-    """
-    pt, _, pl = self.pad_size
-    ft, _, fl = self.finger_size
-    return (("pad", np.array([0.5 * pt, 0.0, 0.0]), 0.5 * np.array(self.pad_size)),
-            ("link", np.array([0.5 * ft, 0.0, -0.5 * pl - 0.5 * fl]), 0.5 * np.array(self.finger_size)))
-
-  def boxes(self, width: float) -> tuple[np.ndarray, np.ndarray]:
-    """All gripper boxes at opening ``width`` as grasp-frame ``(centres (M, 3), halves (M, 3))``."""
-    w = float(np.clip(width, 0.0, self.max_width))
-    cs, hs = [], []
-    for sign in (-1.0, 1.0):
-      for _, c, h in self.finger_boxes():
-        cs.append(np.array([sign * (0.5 * w + c[0]), c[1], c[2]]))
-        hs.append(h)
-    zb, zt = self.palm_z
-    cs.append(np.array([0.0, 0.0, 0.5 * (zb + zt)]))
-    hs.append(0.5 * np.array(self.palm_size))
-    return np.array(cs), np.array(hs)
-
-  def wrist_capsule(self) -> tuple[np.ndarray, np.ndarray, float]:
-    """Grasp-frame ``(p0, p1, radius)`` of the wrist capsule axis."""
-    return np.array([0.0, 0.0, self.palm_z[0]]), np.array([0.0, 0.0, self.wrist_end]), self.wrist_radius
-
-
-def grasp_rotation(approach, baseline) -> np.ndarray:
-  """Rotation ``R = [b, a × b, a]`` (columns) of the grasp frame; ``b`` is orthogonalised against ``a``.
-
-  Raises:
-    ValueError: ``approach`` or ``baseline`` is not a finite non-zero 3-vector, or they are parallel.
-  """
-  a = np.asarray(approach, np.float64).reshape(-1)
-  b = np.asarray(baseline, np.float64).reshape(-1)
-  if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-9:
-    raise ValueError(f"approach must be a finite non-zero 3-vector, got {approach!r}")
-  if b.shape != (3,) or not np.all(np.isfinite(b)) or np.linalg.norm(b) < 1e-9:
-    raise ValueError(f"baseline must be a finite non-zero 3-vector, got {baseline!r}")
-  a = a / np.linalg.norm(a)
-  b = b - a * (a @ b)
-  if np.linalg.norm(b) < 1e-6:
-    raise ValueError("baseline must not be parallel to approach")
-  b = b / np.linalg.norm(b)
-  return np.stack([b, np.cross(a, b), a], axis=1)
-
 
 def mat_to_quat(rot: np.ndarray) -> np.ndarray:
   """MuJoCo (w, x, y, z) quaternion of a rotation matrix."""
   q = np.zeros(4)
   mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, np.float64).reshape(9))
   return q
-
-
-def forearm_pose(spec: GripperSpec, pos, rot) -> np.ndarray:
-  """World position of the forearm mocap body (the wrist end) for a grasp-frame pose ``(pos, rot)``.
-
-  The forearm body keeps the identity orientation; its capsule runs from there towards −y.
-  """
-  return np.asarray(pos, np.float64) + np.asarray(rot, np.float64) @ np.array([0.0, 0.0, spec.wrist_end])
 
 
 # -------------------------------------------------------------------------------------- config
@@ -222,7 +131,7 @@ class ModelConfig:
     integrator: MuJoCo integrator name (``"Euler"``, ``"implicitfast"``, ``"implicit"``, ``"RK4"``). The
       default is semi-implicit Euler with MuJoCo's implicit Euler damping off: the only damped joints
       are the two finger slides, whose gains are sized to be stable explicitly
-      (`GripperSpec.explicit_stability`, checked here), and on the dense 27-object scene a step costs
+      (`GripperDrive.explicit_stability`, checked here), and on the dense 27-object scene a step costs
       ≈ 100 µs instead of ≈ 120 µs under ``"implicitfast"`` (whose implicit damping adds a factorization
       to the advance and slows the constraint solve). Free bodies carry no damping, so for the objects
       both integrators take the same step.
@@ -261,7 +170,8 @@ class ModelConfig:
       one geom per body only the bounding spheres are compared, and those of tall neighbours a few cm apart
       always overlap: on the dense shelf scene 21 such near-miss mesh pairs ran GJK every step. Bit-identical
       trajectories; collision 51 → 44 µs per step there.
-    gripper: the gripper, or None for a model without one.
+    gripper: the gripper's geometry (`msmem_jax.robot.GripperSpec`), or None for a model without one.
+    drive: how the simulator drives it (`GripperDrive`: finger masses, servo gains, pad friction).
     contacts_per_object: contact slots per object body: sets ``nconmax`` (C and MJX-Warp) and MJX-JAX's
       ``max_contact_points`` (per condim group).
     pairs_per_object: MJX-JAX ``max_geom_pairs`` per object (per geom-type group), clipped to the group.
@@ -284,6 +194,7 @@ class ModelConfig:
   sleep: bool = False
   midphase_proxy: bool = True
   gripper: GripperSpec | None = GripperSpec()
+  drive: GripperDrive = GripperDrive()
   contacts_per_object: int = 12
   pairs_per_object: int = 10
   contact_slack: int = 16
@@ -297,11 +208,11 @@ class ModelConfig:
     if self.integrator not in INTEGRATORS:
       raise ValueError(f"ModelConfig.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
     if self.integrator == "Euler" and self.gripper is not None:
-      x = self.gripper.explicit_stability(self.timestep)
+      x = self.drive.explicit_stability(self.timestep)
       if x > EULER_STABILITY_LIMIT:
         raise ValueError(
             f"the gripper's finger servo is unstable under explicit Euler at timestep {self.timestep}: "
-            f"2a + b = {x:.2f} > {EULER_STABILITY_LIMIT} (GripperSpec.explicit_stability); lower "
+            f"2a + b = {x:.2f} > {EULER_STABILITY_LIMIT} (GripperDrive.explicit_stability); lower "
             "grip_kp/grip_kv or the timestep, raise finger_armature, or use integrator='implicitfast'")
     if self.solver not in ("Newton", "CG", "PGS"):
       raise ValueError(f"ModelConfig.solver must be Newton/CG/PGS, got {self.solver!r}")
@@ -398,7 +309,7 @@ def gripper_park_pose(shelf: ShelfSpec, config: ModelConfig) -> tuple[np.ndarray
   return pos, rot
 
 
-def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, rot) -> None:
+def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, drive: GripperDrive, pos, rot) -> None:
   bits = dict(contype=str(CONTACT_BITS_GRIPPER), conaffinity=str(CONTACT_BITS_GRIPPER))
   quat = _fmt(mat_to_quat(rot))
   # The kinematic driver: a geometry-free mocap body. The gripper itself is a free, gravity-compensated
@@ -407,9 +318,9 @@ def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, ro
   ET.SubElement(world, "body", name="gripper_target", mocap="true", pos=_fmt(pos), quat=quat)
   body = ET.SubElement(world, "body", name="gripper", pos=_fmt(pos), quat=quat, gravcomp="1")
   ET.SubElement(body, "freejoint", name="gripper")
-  zb, zt = spec.palm_z
-  ET.SubElement(body, "geom", name="palm", type="box", pos=_fmt([0, 0, 0.5 * (zb + zt)]),
-                size=_fmt(0.5 * np.array(spec.palm_size)), rgba="0.2 0.2 0.2 1", mass="0.5", **bits)
+  palm_c, palm_h = spec.palm_box()
+  ET.SubElement(body, "geom", name="palm", type="box", pos=_fmt(palm_c), size=_fmt(palm_h), rgba="0.2 0.2 0.2 1",
+                mass="0.5", **bits)
   p0, p1, r = spec.wrist_capsule()
   ET.SubElement(body, "geom", name="wrist", type="capsule", fromto=_fmt(np.r_[p0, p1]), size=f"{r:.9g}",
                 rgba="0.5 0.5 0.55 1", mass="0.5", **bits)
@@ -419,15 +330,15 @@ def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, ro
     # The grip's velocity gain is joint damping split over both slides rather than the actuator's kv on
     # the driven one: under explicit damping that halves the largest damping a single slide carries.
     ET.SubElement(fb, "joint", name=f"finger_{side}", type="slide", axis=_fmt([sign, 0, 0]),
-                  range=f"0 {half:.9g}", damping=f"{spec.slide_damping:.9g}",
-                  armature=f"{spec.finger_armature:.9g}")
+                  range=f"0 {half:.9g}", damping=f"{drive.slide_damping:.9g}",
+                  armature=f"{drive.finger_armature:.9g}")
     for gname, c, h in spec.finger_boxes():
       c = c * np.array([sign, 1.0, 1.0])
       attrs = dict(bits)
       if gname == "pad":
-        attrs.update(friction=f"{spec.pad_friction:.9g} {spec.pad_torsion:.9g} 0.0001", condim="4")
+        attrs.update(friction=f"{drive.pad_friction:.9g} {drive.pad_torsion:.9g} 0.0001", condim="4")
       ET.SubElement(fb, "geom", name=f"{gname}_{side}", type="box", pos=_fmt(c), size=_fmt(h),
-                    mass=f"{0.5 * spec.finger_mass:.9g}", rgba="0.1 0.1 0.1 1", **attrs)
+                    mass=f"{0.5 * drive.finger_mass:.9g}", rgba="0.1 0.1 0.1 1", **attrs)
   fa = ET.SubElement(world, "body", name="forearm", mocap="true", pos=_fmt(forearm_pose(spec, pos, rot)))
   ET.SubElement(fa, "geom", name="forearm", type="capsule",
                 fromto=_fmt([0, 0, 0, 0, -spec.forearm_length, 0]), size=f"{spec.forearm_radius:.9g}",
@@ -438,13 +349,13 @@ def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, pos, ro
     ET.SubElement(contact, "exclude", body1=b1, body2=b2)
   eq = ET.SubElement(root, "equality")
   ET.SubElement(eq, "weld", name="gripper_drive", body1="gripper", body2="gripper_target",
-                relpose="0 0 0 1 0 0 0", solref=f"{spec.drive_timeconst:.9g} 1")
+                relpose="0 0 0 1 0 0 0", solref=f"{drive.drive_timeconst:.9g} 1")
   ET.SubElement(eq, "joint", joint1="finger_right", joint2="finger_left", polycoef="0 1 0 0 0",
                 solref="0.01 1")
   act = ET.SubElement(root, "actuator")
   ET.SubElement(act, "position", name="grip", joint="finger_left", gear=f"{GRIP_GEAR:.9g}",
-                kp=f"{spec.grip_kp:.9g}", ctrlrange=f"0 {spec.max_width:.9g}",
-                forcerange=f"{-spec.grip_force:.9g} {spec.grip_force:.9g}")
+                kp=f"{drive.grip_kp:.9g}", ctrlrange=f"0 {spec.max_width:.9g}",
+                forcerange=f"{-drive.grip_force:.9g} {drive.grip_force:.9g}")
 
 
 def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
@@ -495,7 +406,7 @@ def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
                     mass="0", contype="0", conaffinity="0", group="5", rgba="0 0 0 0")
   if config.gripper is not None:
     p, r = gripper_park_pose(shelf, config)
-    _add_gripper(root, world, config.gripper, p, r)
+    _add_gripper(root, world, config.gripper, config.drive, p, r)
   ET.indent(root, space="  ")
   return ET.tostring(root, encoding="unicode") + "\n"
 
@@ -519,7 +430,7 @@ def gripper_mjcf(config: ModelConfig | None = None, shelf: ShelfSpec | None = No
   root = _root("msmem_gripper", config, None)
   world = ET.SubElement(root, "worldbody")
   p, r = gripper_park_pose(shelf or ShelfSpec(), config)
-  _add_gripper(root, world, config.gripper, p, r)
+  _add_gripper(root, world, config.gripper, config.drive, p, r)
   ET.indent(root, space="  ")
   return ET.tostring(root, encoding="unicode") + "\n"
 

@@ -37,6 +37,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from msmem_jax.robot.gripper import forearm_pose
 from msmem_jax.sim import mjcf
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
@@ -97,7 +98,7 @@ class SimWorld:
       p, r = mjcf.gripper_park_pose(self.shelf, self.config)
       pos[self.layout.gripper_mocap] = p
       quat[self.layout.gripper_mocap] = mjcf.mat_to_quat(r)
-      pos[self.layout.forearm_mocap] = mjcf.forearm_pose(self.config.gripper, p, r)
+      pos[self.layout.forearm_mocap] = forearm_pose(self.config.gripper, p, r)
     return pos, quat
 
   def park_position(self, slot: int) -> np.ndarray:

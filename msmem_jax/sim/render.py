@@ -200,7 +200,7 @@ def shelf_polytopes(shelf: ShelfSpec | None = None, num_planes: int = 6, dtype=j
                    jnp.ones((m,), bool), lo, hi)
 
 
-def _resolve_library(library) -> ObjectLibrary:
+def resolve_library(library) -> ObjectLibrary:
   if library is None:
     try:
       from msmem_jax.sim.library import default_library  # pylint: disable=import-outside-toplevel
@@ -244,7 +244,7 @@ def scene_polytopes(scene: Scene, library: ObjectLibrary | None = None, shelf: S
     is scene slot ``i`` (valid ⇔ ``scene.valid[i]`` and ``1 ≤ class_id[i] ≤ K``).
   """
   check_scene(scene)
-  library = _resolve_library(library)
+  library = resolve_library(library)
   dtype = jnp.result_type(jnp.asarray(scene.pos).dtype, jnp.float32)
   lib_planes = jnp.asarray(library.planes, dtype)  # (K+1, P, 4)
   lib_verts = jnp.asarray(library.vertices, dtype)  # (K+1, V, 3)
@@ -666,7 +666,7 @@ def render_worlds(scenes: Scene, views: ViewPool, library: ObjectLibrary | None 
   check_scene(scenes, "scenes", batched=True)
   _check_views(views)
   _check_far(far)
-  library = _resolve_library(library)
+  library = resolve_library(library)
   b = scenes.class_id.shape[0]
   if config.chunk_size is not None:  # keep each lax.map step at ~chunk_size rays over all worlds
     config = dataclasses.replace(config, chunk_size=max(config.tile_size, config.chunk_size // b))

@@ -1,13 +1,14 @@
 """Manipulation skills as kinematic gripper trajectories on C MuJoCo: pushes and grasps.
 
-The gripper (`mjcf.GripperSpec`, Robotiq 2F-85 dimensions) is driven kinematically: a mocap target
+The gripper (`msmem_jax.robot.GripperSpec`, Robotiq 2F-85 dimensions) is driven kinematically: a mocap target
 follows the planned path and a stiff weld drags the (gravity-compensated) gripper body along, so it
 pushes whatever is in the way, as a position-controlled arm would, and its contacts carry friction so it
 can lift what it grasps; the fingers are position-controlled slides with a force limit. The forearm
 proxy is a pure mocap capsule. Each skill:
 
 1. builds a piecewise-linear path of grasp-frame poses and finger-opening commands per world, entering
-   from outside the shelf (y < interior front);
+   from outside the shelf (y < interior front), through the keyframes the planner uses too
+   (`msmem_jax.robot.push_waypoints`, `msmem_jax.robot.grasp_keyframes`);
 2. runs it with ``mujoco.rollout`` on all B worlds at once (threads), recording the finger opening;
 3. decides success, removes a grasped object from the scene, parks the gripper and lets the scene
    settle;
@@ -34,129 +35,19 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
-from flax import struct
 
 from msmem_jax.geometry.grid import GridSpec
+from msmem_jax.robot.gripper import GripperSpec, gripper_primitives, rasterize_gripper
+from msmem_jax.robot.motion import (MAX_SAMPLE_SPACING, Grasp, SkillConfig, grasp_keyframes, push_rotation,
+                                    push_segment_speeds, push_waypoints)
 from msmem_jax.sim import mjcf
 from msmem_jax.sim import physics as phys
 from msmem_jax.sim.physics import SimState
 
-
-# ---------------------------------------------------------------------------------------- input
-@struct.dataclass
-class Grasp:
-  """A parallel-jaw grasp pose (unbatched ``(3,)`` fields or batched ``(B, 3)``).
-
-  Attributes:
-    center: world point midway between the finger pads at closure (metres).
-    approach: unit vector ``a``; the gripper moves along +a into the object (fingertips point along a).
-    baseline: unit vector ``b`` ⟂ a, the closing direction (finger to finger).
-    width: opening before closing (metres, ≤ the gripper stroke, 0.085 for the 2F-85).
-  """
-
-  center: jax.Array
-  approach: jax.Array
-  baseline: jax.Array
-  width: jax.Array
-
-  @classmethod
-  def create(cls, center, approach, baseline, width, max_width: float = 0.085) -> "Grasp":
-    """Validated grasp(s): ``approach`` normalised, ``baseline`` orthogonalised and normalised.
-
-    Raises:
-      ValueError: wrong shapes, non-finite values, zero/parallel directions, or ``width`` outside
-        ``[0, max_width]``.
-    """
-    c = np.asarray(center, np.float64)
-    if c.shape[-1:] != (3,) or c.ndim not in (1, 2):
-      raise ValueError(f"center must have shape (3,) or (B, 3), got {c.shape}")
-    c2 = c.reshape(-1, 3)
-    b = c2.shape[0]
-    vecs = {}
-    for name, v in (("approach", approach), ("baseline", baseline)):
-      v = np.asarray(v, np.float64)
-      if v.shape not in ((3,), (b, 3)):
-        raise ValueError(f"{name} must have shape (3,) or ({b}, 3), got {v.shape}")
-      vecs[name] = np.broadcast_to(v, (b, 3))
-    a, bl = vecs["approach"], vecs["baseline"]
-    w = np.asarray(width, np.float64)
-    if w.shape not in ((), (b,)):
-      raise ValueError(f"width must be a scalar or shape ({b},), got {w.shape}")
-    w = np.broadcast_to(w, (b,)).copy()
-    if not np.all(np.isfinite(c2)):
-      raise ValueError(f"center must be finite, got {c.tolist()}")
-    if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > max_width + 1e-9):
-      raise ValueError(f"width must lie in [0, {max_width}] m, got {w.tolist()}")
-    rots = np.stack([mjcf.grasp_rotation(a[i], bl[i]) for i in range(b)])
-    out = cls(jnp.asarray(c2, jnp.float32), jnp.asarray(rots[:, :, 2], jnp.float32),
-              jnp.asarray(rots[:, :, 0], jnp.float32), jnp.asarray(w, jnp.float32))
-    if c.ndim == 1:
-      out = jax.tree.map(lambda x: x[0], out)
-    return out
-
-  def rotation(self) -> jax.Array:
-    """Grasp-frame rotation(s) ``[b, a × b, a]`` ``(..., 3, 3)`` (columns)."""
-    a, b = self.approach, self.baseline
-    return jnp.stack([b, jnp.cross(a, b), a], axis=-1)
-
-
-@dataclasses.dataclass(frozen=True)
-class SkillConfig:
-  """Speeds, clearances and success thresholds of the skills.
-
-  Attributes:
-    transit_speed: m/s of moves in free space (entering / leaving the shelf).
-    push_speed: m/s along the push segment (and the descent onto its start).
-    approach_speed: m/s of the final grasp approach and the lift.
-    retract_speed: m/s of the retraction with a grasped object.
-    close_time, open_time: seconds to close / open the fingers.
-    hold_time: seconds to hold still after closing and after the retraction.
-    settle_time: seconds the scene settles with the gripper parked after the skill.
-    push_approach: ``"above"`` or ``"front"`` (see the module docstring).
-    ceiling_clearance: gap (metres) between the gripper's top and the shelf ceiling in transit.
-    front_clearance: gap between the gripper and the shelf front at entry/exit.
-    pregrasp_distance: standoff along −a before the final grasp approach.
-    open_margin: extra opening (metres) over ``grasp.width`` during the approach.
-    lift_height: how far (metres) a grasped object is lifted before the retraction.
-    retract_distance: how far in front of the shelf (−y) the grasp centre is retracted.
-    record_every: physics steps between recorded states (finger opening of the swept volume).
-    move_threshold: displacement (metres) from which an object counts as moved.
-  """
-
-  transit_speed: float = 0.25
-  push_speed: float = 0.10
-  approach_speed: float = 0.08
-  retract_speed: float = 0.15
-  close_time: float = 0.6
-  open_time: float = 0.3
-  hold_time: float = 0.25
-  settle_time: float = 0.5
-  push_approach: str = "above"
-  ceiling_clearance: float = 0.01
-  front_clearance: float = 0.02
-  pregrasp_distance: float = 0.08
-  open_margin: float = 0.01
-  lift_height: float = 0.02
-  retract_distance: float = 0.30
-  record_every: int = 5
-  move_threshold: float = 0.005
-
-  def __post_init__(self):
-    for name in ("transit_speed", "push_speed", "approach_speed", "retract_speed", "close_time", "open_time"):
-      if not float(getattr(self, name)) > 0:
-        raise ValueError(f"SkillConfig.{name} must be positive, got {getattr(self, name)!r}")
-    for name in ("hold_time", "settle_time", "ceiling_clearance", "front_clearance", "pregrasp_distance",
-                 "open_margin", "lift_height", "retract_distance", "move_threshold"):
-      if not float(getattr(self, name)) >= 0:
-        raise ValueError(f"SkillConfig.{name} must be non-negative, got {getattr(self, name)!r}")
-    if self.push_approach not in ("above", "front"):
-      raise ValueError(f"SkillConfig.push_approach must be 'above' or 'front', got {self.push_approach!r}")
-    if int(self.record_every) < 1:
-      raise ValueError(f"SkillConfig.record_every must be a positive integer, got {self.record_every!r}")
+# `Grasp`, `SkillConfig` and `rasterize_gripper` are the robot's (`msmem_jax.robot`), re-exported for callers here.
+__all__ = ["Grasp", "SkillConfig", "SkillResult", "execute_grasp", "execute_push", "rasterize_gripper"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,71 +158,31 @@ def _slerp(r0: np.ndarray, r1: np.ndarray, u: float) -> np.ndarray:
   return r0 @ (np.eye(3) + math.sin(a) * k + (1 - math.cos(a)) * k @ k)
 
 
-def _gripper_extent(spec: mjcf.GripperSpec, rot: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
-  """World-axis ``(min, max)`` offsets of all gripper/forearm geometry from the grasp origin."""
-  pts = _gripper_points(spec, rot, width)
-  return pts.min(0), pts.max(0)
-
-
-def _gripper_points(spec: mjcf.GripperSpec, rot: np.ndarray, width: float) -> np.ndarray:
-  cs, hs = spec.boxes(width)
-  signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T
-  corners = (cs[:, None, :] + signs[None] * hs[:, None, :]).reshape(-1, 3) @ rot.T
-  p0, p1, r = spec.wrist_capsule()
-  wr = np.concatenate([np.stack([p0, p1]) @ rot.T + d for d in (r * np.eye(3)).tolist() + (-r * np.eye(3)).tolist()])
-  w = mjcf.forearm_pose(spec, np.zeros(3), rot)
-  fr = spec.forearm_radius
-  fa = np.stack([w, w - np.array([0.0, spec.forearm_length, 0.0])])
-  fa = np.concatenate([fa + d for d in (fr * np.eye(3)).tolist() + (-fr * np.eye(3)).tolist()])
-  return np.concatenate([corners, wr, fa])
-
-
 def _push_path(world: phys.SimWorld, cfg: SkillConfig, start_xy, end_xy, height) -> _Path:
-  """Grasp-frame path of a push: the fingertip centre runs ``start → end`` at ``height``."""
-  spec = world.config.gripper
-  lo, hi = np.asarray(world.shelf.interior_lower), np.asarray(world.shelf.interior_upper)
-  rot = mjcf.grasp_rotation((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))  # pointing into the shelf, fixed yaw
-  tip = spec.tip_z * rot[:, 2]  # grasp origin → fingertip centre
-  _, emax = _gripper_extent(spec, rot, 0.0)
-  s = np.array([start_xy[0], start_xy[1], height]) - tip
-  e = np.array([end_xy[0], end_xy[1], height]) - tip
-  y_out = lo[1] - cfg.front_clearance - emax[1]  # origin y with the whole tool in front of the shelf
-  z_up = max(hi[2] - cfg.ceiling_clearance - emax[2], s[2])  # origin z with the tool below the ceiling
-  if cfg.push_approach == "above":
-    p = _Path.start([s[0], y_out, z_up], rot, 0.0)
-    p.move([s[0], s[1], z_up], cfg.transit_speed)
-    p.move(s, cfg.push_speed)
-    p.move(e, cfg.push_speed)
-    p.move([e[0], e[1], z_up], cfg.push_speed)
-    p.move([e[0], y_out, z_up], cfg.transit_speed)
-  else:
-    p = _Path.start([s[0], y_out, s[2]], rot, 0.0)
-    p.move(s, cfg.push_speed)
-    p.move(e, cfg.push_speed)
-    p.move(s, cfg.push_speed)
-    p.move([s[0], y_out, s[2]], cfg.push_speed)
+  """Grasp-frame path of a push: the fingertip centre runs ``start → end`` at ``height`` (`robot.push_waypoints`)."""
+  wp = push_waypoints(np.asarray(start_xy, np.float64), np.asarray(end_xy, np.float64), np.float64(height),
+                      world.shelf, world.config.gripper, cfg)
+  p = _Path.start(wp[0], push_rotation(), 0.0)
+  for point, speed in zip(wp[1:], push_segment_speeds(cfg)):
+    p.move(point, speed)
   return p
 
 
 def _grasp_path(world: phys.SimWorld, cfg: SkillConfig, center, rot, width) -> tuple[_Path, float]:
-  spec = world.config.gripper
-  lo = np.asarray(world.shelf.interior_lower)
-  w_open = min(float(width) + cfg.open_margin, spec.max_width)
-  a = rot[:, 2]
-  pre = center - cfg.pregrasp_distance * a
-  _, emax = _gripper_extent(spec, rot, w_open)
-  y_entry = min(pre[1], lo[1] - cfg.front_clearance - emax[1])
-  p = _Path.start([pre[0], y_entry, pre[2]], rot, 0.0)
+  """Path of a grasp through its `robot.grasp_keyframes`; also returns the time the lift starts."""
+  k = grasp_keyframes(np.asarray(center, np.float64), np.asarray(rot, np.float64), float(width), world.shelf,
+                      world.config.gripper, cfg)
+  w_open = float(k.w_open)
+  p = _Path.start(k.entry, rot, 0.0)
   p.wait(cfg.open_time, width=w_open)
-  p.move(pre, cfg.transit_speed)
-  p.move(center, cfg.approach_speed)
+  p.move(k.pre, cfg.transit_speed)
+  p.move(k.grasp, cfg.approach_speed)
   p.noslip_from = p.duration
   p.wait(cfg.close_time, width=0.0)
   p.wait(cfg.hold_time)
-  lifted = center + np.array([0.0, 0.0, cfg.lift_height])
-  p.move(lifted, cfg.approach_speed)
+  p.move(k.lifted, cfg.approach_speed)
   t_lift = p.duration
-  p.move([lifted[0], lo[1] - cfg.retract_distance, lifted[2]], cfg.retract_speed)
+  p.move(k.retracted, cfg.retract_speed)
   p.wait(cfg.hold_time)
   return p, t_lift
 
@@ -423,10 +274,10 @@ def _finish(state0: SimState, end: SimState, paths, rec, rec_t, grid, cfg, nthre
   return after, report, moved, hit, swept
 
 
-def _sample_times(p: _Path, voxel: float, spec: mjcf.GripperSpec) -> np.ndarray:
-  """Times along the path with motion ≤ half a voxel (and ≤ 4 mm) between samples."""
-  step = 0.5 * min(voxel, 0.008)
-  lever = spec.forearm_length - spec.wrist_end  # farthest point from the origin (for rotations)
+def _sample_times(p: _Path, voxel: float, spec: GripperSpec) -> np.ndarray:
+  """Times along the path with motion ≤ ½ min(voxel, `robot.MAX_SAMPLE_SPACING`) between samples."""
+  step = 0.5 * min(voxel, MAX_SAMPLE_SPACING)
+  lever = spec.reach  # farthest point from the origin (for rotations)
   out = [0.0]
   for k in range(len(p.t) - 1):
     dist = np.linalg.norm(p.pos[k + 1] - p.pos[k]) + lever * _rot_angle(p.rot[k].T @ p.rot[k + 1])
@@ -576,76 +427,6 @@ def _geom_world_vertices(m, d, g: int, obj) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------- swept volume
-def gripper_primitives(spec: mjcf.GripperSpec, pos, rot, width):
-  """World boxes and capsules of the gripper + forearm at one pose.
-
-  Returns:
-    ``(box_centres (M, 3), box_rots (M, 3, 3), box_halves (M, 3), capsules [(p0, p1, r), ...])``.
-  """
-  pos = np.asarray(pos, np.float64)
-  rot = np.asarray(rot, np.float64)
-  cs, hs = spec.boxes(width)
-  centres = pos + cs @ rot.T
-  p0, p1, r = spec.wrist_capsule()
-  wrist = (pos + rot @ p0, pos + rot @ p1, r)
-  w = mjcf.forearm_pose(spec, pos, rot)
-  fore = (w, w - np.array([0.0, spec.forearm_length, 0.0]), spec.forearm_radius)
-  return centres, np.repeat(rot[None], len(cs), 0), hs, [wrist, fore]
-
-
-def _index_range(grid: GridSpec, lo, hi):
-  o = np.asarray(grid.origin)
-  i0 = np.maximum(np.floor((np.asarray(lo) - o) / grid.voxel_size - 0.5).astype(int), 0)
-  i1 = np.minimum(np.ceil((np.asarray(hi) - o) / grid.voxel_size - 0.5).astype(int) + 1, np.asarray(grid.shape))
-  return i0, i1
-
-
-def rasterize_gripper(grid: GridSpec, pos, rot, width, spec: mjcf.GripperSpec | None = None,
-                      conservative: bool = True) -> np.ndarray:
-  """Boolean ``grid.shape`` mask of the voxels the gripper or forearm occupies at any of the samples.
-
-  Args:
-    grid: the voxel grid.
-    pos: ``(S, 3)`` grasp-frame origins; rot: ``(S, 3, 3)`` rotations; width: ``(S,)`` finger openings.
-    spec: gripper geometry (default `mjcf.GripperSpec()`).
-    conservative: mark every voxel that may touch the gripper (centre within half a voxel diagonal of
-      it — a superset of the voxels it intersects), as a collision check needs; False: only voxels whose
-      centre lies inside.
-  """
-  spec = spec or mjcf.GripperSpec()
-  pos = np.asarray(pos, np.float64).reshape(-1, 3)
-  rot = np.asarray(rot, np.float64).reshape(-1, 3, 3)
-  width = np.broadcast_to(np.asarray(width, np.float64).reshape(-1), (len(pos),))
-  out = np.zeros(grid.shape, bool)
-  o, vs = np.asarray(grid.origin), grid.voxel_size
-  grow = 0.5 * math.sqrt(3.0) * vs if conservative else 0.0
-
-  def centres(i0, i1):
-    ax = [o[k] + (np.arange(i0[k], i1[k]) + 0.5) * vs for k in range(3)]
-    return np.stack(np.meshgrid(*ax, indexing="ij"), -1)
-
-  for s in range(len(pos)):
-    bc, br, bh, caps = gripper_primitives(spec, pos[s], rot[s], width[s])
-    for c, r, h in zip(bc, br, bh):
-      ext = np.abs(r) @ h + grow
-      i0, i1 = _index_range(grid, c - ext, c + ext)
-      if np.any(i1 <= i0):
-        continue
-      excess = np.maximum(np.abs((centres(i0, i1) - c) @ r) - h, 0.0)
-      inside = np.einsum("...k,...k->...", excess, excess) <= grow * grow + 1e-15
-      out[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]] |= inside
-    for p0, p1, rad in caps:
-      i0, i1 = _index_range(grid, np.minimum(p0, p1) - rad - grow, np.maximum(p0, p1) + rad + grow)
-      if np.any(i1 <= i0):
-        continue
-      x = centres(i0, i1)
-      d = p1 - p0
-      t = np.clip(((x - p0) @ d) / max(d @ d, 1e-12), 0.0, 1.0)
-      dist = np.linalg.norm(x - (p0 + t[..., None] * d), axis=-1)
-      out[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]] |= dist <= rad + grow
-  return out
-
-
 def _obb_aabb_overlap(c, r, h, lo, hi) -> np.ndarray:
   """Separating-axis test of oriented boxes (``c (S, 3)``, rotation columns ``r (S, 3, 3)``, halves
   ``h (S, 3)``) against one axis-aligned box ``[lo, hi]``; returns ``(S,)`` overlap flags."""

@@ -1,4 +1,6 @@
-"""Shared data types of the simulator: object classes, the object library, shelf and scene pytrees.
+"""Shared data types of the simulator: object classes, the object library and scene pytrees.
+
+The shelf (`ShelfSpec`) is the robot's workspace and lives in `msmem_jax.robot`; it is re-exported here.
 
 Every object is a convex polytope (a box, or a convex prism/hull with ≤ 64 vertices for round objects,
 since MJX-JAX has no cylinder–box/mesh contacts and `mjx.ray` misses cylinders). A polytope is stored
@@ -15,6 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from msmem_jax.robot.workspace import ShelfSpec
+
+__all__ = ["ObjectClass", "ObjectLibrary", "Scene", "ShelfSpec"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,26 +145,3 @@ class ObjectLibrary:
 
   def __eq__(self, other):
     return isinstance(other, ObjectLibrary) and self.classes == other.classes
-
-
-@dataclasses.dataclass(frozen=True)
-class ShelfSpec:
-  """The shelf compartment in the world frame (DESIGN.md §1): interior box and board thickness.
-
-  The floor's top is at ``interior_lower[2]``; walls sit outside the interior on the sides, the back
-  (+y) and above (the ceiling board); the front (y = interior_lower[1]) is open.
-  """
-
-  interior_lower: tuple[float, float, float] = (-0.39, 0.0, 0.0)
-  interior_upper: tuple[float, float, float] = (0.39, 0.40, 0.255)
-  thickness: float = 0.02
-
-  def boxes(self) -> tuple[np.ndarray, np.ndarray]:
-    """Floor, ceiling, left, right and back boards as ``(lower (5, 3), upper (5, 3))`` corners."""
-    lo, hi, t = np.asarray(self.interior_lower, float), np.asarray(self.interior_upper, float), self.thickness
-    b = [((lo[0] - t, lo[1], lo[2] - t), (hi[0] + t, hi[1] + t, lo[2])),
-         ((lo[0] - t, lo[1], hi[2]), (hi[0] + t, hi[1] + t, hi[2] + t)),
-         ((lo[0] - t, lo[1], lo[2]), (lo[0], hi[1] + t, hi[2])),
-         ((hi[0], lo[1], lo[2]), (hi[0] + t, hi[1] + t, hi[2])),
-         ((lo[0], hi[1], lo[2]), (hi[0], hi[1] + t, hi[2]))]
-    return np.array([x[0] for x in b]), np.array([x[1] for x in b])

@@ -12,7 +12,7 @@ import numpy as np
 from flax import struct
 
 from msmem_jax.geometry.camera import Intrinsics, camera_rays
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.workspace import ShelfSpec
 
 
 @struct.dataclass

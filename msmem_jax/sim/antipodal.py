@@ -50,7 +50,7 @@ import numpy as np
 import trimesh
 
 from msmem_jax.sim.library import class_mesh, default_library
-from msmem_jax.sim.mjcf import GripperSpec
+from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.sim.types import ObjectClass, ObjectLibrary
 
 __all__ = [
