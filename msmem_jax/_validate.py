@@ -93,3 +93,25 @@ def instance_or_default(name: str, value, cls):
     article = "an" if cls.__name__[:1].upper() in "AEIOU" else "a"
     raise ValueError(f"{name} must be {article} {cls.__name__} or None, got {type(value).__name__}")
   return value
+
+
+def check_fields(obj, positive=(), non_negative=(), sizes3=()) -> None:
+  """Validate a config dataclass's numeric fields; the ValueError names ``Type.field`` and the value.
+
+  Args:
+    obj: the dataclass instance.
+    positive: names of fields that must be > 0.
+    non_negative: names of fields that must be ≥ 0.
+    sizes3: names of fields that must be three positive sizes.
+  """
+  kind = type(obj).__name__
+  for name in positive:
+    if not float(getattr(obj, name)) > 0:
+      raise ValueError(f"{kind}.{name} must be positive, got {getattr(obj, name)!r}")
+  for name in non_negative:
+    if not float(getattr(obj, name)) >= 0:
+      raise ValueError(f"{kind}.{name} must be non-negative, got {getattr(obj, name)!r}")
+  for name in sizes3:
+    v = getattr(obj, name)
+    if len(v) != 3 or any(not x > 0 for x in v):
+      raise ValueError(f"{kind}.{name} must be three positive sizes, got {v!r}")

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from msmem_jax._validate import instance_or_default
+from msmem_jax._validate import check_fields, instance_or_default
 
 __all__ = ["GripperSpec", "GripperPoints", "forearm_pose", "gripper_extent", "gripper_extent_points",
            "gripper_points", "gripper_primitives", "grasp_rotation", "rasterize_gripper"]
@@ -54,13 +54,8 @@ class GripperSpec:
   forearm_length: float = 0.40
 
   def __post_init__(self):
-    for name in ("max_width", "wrist_radius", "wrist_length", "forearm_radius", "forearm_length"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"GripperSpec.{name} must be positive, got {getattr(self, name)!r}")
-    for name in ("pad_size", "finger_size", "palm_size"):
-      v = getattr(self, name)
-      if len(v) != 3 or any(not x > 0 for x in v):
-        raise ValueError(f"GripperSpec.{name} must be three positive sizes, got {v!r}")
+    check_fields(self, positive=("max_width", "wrist_radius", "wrist_length", "forearm_radius", "forearm_length"),
+                 sizes3=("pad_size", "finger_size", "palm_size"))
 
   @property
   def palm_z(self) -> tuple[float, float]:

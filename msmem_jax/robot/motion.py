@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from msmem_jax._validate import instance_or_default
+from msmem_jax._validate import check_fields, instance_or_default
 from msmem_jax.robot.gripper import GripperSpec, gripper_extent, grasp_rotation
 from msmem_jax.robot.workspace import ShelfSpec
 
@@ -81,13 +81,10 @@ class SkillConfig:
   move_threshold: float = 0.005
 
   def __post_init__(self):
-    for name in ("transit_speed", "push_speed", "approach_speed", "retract_speed", "close_time", "open_time"):
-      if not float(getattr(self, name)) > 0:
-        raise ValueError(f"SkillConfig.{name} must be positive, got {getattr(self, name)!r}")
-    for name in ("hold_time", "settle_time", "ceiling_clearance", "front_clearance", "pregrasp_distance",
-                 "open_margin", "lift_height", "retract_distance", "move_threshold"):
-      if not float(getattr(self, name)) >= 0:
-        raise ValueError(f"SkillConfig.{name} must be non-negative, got {getattr(self, name)!r}")
+    check_fields(self, positive=("transit_speed", "push_speed", "approach_speed", "retract_speed", "close_time",
+                                 "open_time"),
+                 non_negative=("hold_time", "settle_time", "ceiling_clearance", "front_clearance", "pregrasp_distance",
+                               "open_margin", "lift_height", "retract_distance", "move_threshold"))
     if self.push_approach not in ("above", "front"):
       raise ValueError(f"SkillConfig.push_approach must be 'above' or 'front', got {self.push_approach!r}")
     if int(self.record_every) < 1:

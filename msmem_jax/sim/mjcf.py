@@ -43,6 +43,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from msmem_jax._validate import check_fields
 from msmem_jax.robot.gripper import GripperSpec, forearm_pose, grasp_rotation
 from msmem_jax.sim.library import default_library, export_meshes
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
@@ -91,12 +92,8 @@ class GripperDrive:
   drive_timeconst: float = 0.01
 
   def __post_init__(self):
-    for name in ("finger_mass", "grip_force", "grip_kp", "pad_friction", "drive_timeconst"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"GripperDrive.{name} must be positive, got {getattr(self, name)!r}")
-    for name in ("finger_armature", "grip_kv", "finger_damping"):
-      if not getattr(self, name) >= 0:
-        raise ValueError(f"GripperDrive.{name} must be non-negative, got {getattr(self, name)!r}")
+    check_fields(self, positive=("finger_mass", "grip_force", "grip_kp", "pad_friction", "drive_timeconst"),
+                 non_negative=("finger_armature", "grip_kv", "finger_damping"))
 
   @property
   def slide_damping(self) -> float:
