@@ -277,6 +277,28 @@ def test_bad_arguments():
     mjcf.ModelConfig(timestep=0.0)
 
 
+def test_mjx_compat_reads_the_contact_buffer_layout():
+  """`mjx_compat` (the one reader of MJX internals): the condim layout covers MJX-JAX's contact buffer slot
+  for slot, the per-group slot counts are MuJoCo's ``max_contact_points`` caps, and the JAX backend has no
+  warp contact count."""
+  from mujoco import mjx
+  from msmem_jax.sim import mjx_compat
+
+  scene = make_scene([("sugar_box", -0.1, 0.2, 0.01), ("tomato_soup_can", 0.1, 0.2, 0.005)], capacity=2)
+  state = P.init_state(scene, config=mjcf.ModelConfig(gripper=None, noslip_iterations=0))
+  mx = P.mjx_model(state.world, impl="jax")
+  dims = mjx_compat.contact_condims(mx)
+  d = mjx.put_data(P.mjx_host_model(state.world), mujoco.MjData(P.mjx_host_model(state.world)), impl="jax")
+  contacts = mjx_compat.jax_contacts(d)
+  assert dims is not None and dims.shape == contacts.dist.shape and len(dims) > 0
+  assert set(np.unique(dims)) <= {1, 3, 4, 6}
+  cap = state.world.caps.max_contact_points
+  assert cap > 0
+  for c in np.unique(dims):  # one capped group per condim the model's geoms use
+    assert 0 < np.sum(dims == c) <= cap
+  assert mjx_compat.warp_contact_count(d) is None
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("impl", ["jax", pytest.param("warp", marks=pytest.mark.skipif(
     not P.warp_available(), reason="impl='warp' needs warp-lang (mujoco-mjx[warp])"))])

@@ -11,20 +11,19 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import TYPE_CHECKING, Callable, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from msmem_jax.data.grasp_config import GraspDataConfig
+from msmem_jax.grasp.collision import CollisionConfig
+from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.sim import antipodal as ap
 from msmem_jax.sim.library import default_library
-from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.sim.render import quat_to_mat
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
-
-if TYPE_CHECKING:  # pragma: no cover
-  from msmem_jax.data.grasp_data import GraspDataConfig
 
 __all__ = ["SHELF_INWARD", "SceneGrasps", "batch_ground_truth", "draw_candidates", "prefilter_collisions",
            "scene_ground_truth"]
@@ -196,12 +195,8 @@ def _default_collision_fn():
   return scene_grasp_collisions
 
 
-def _collision_config(config: "GraspDataConfig"):
+def _collision_config(config: GraspDataConfig):
   """The exact checker's config: the same pre-grasp path and opening as the sampler and the prefilter."""
-  try:
-    from msmem_jax.grasp.collision import CollisionConfig  # pylint: disable=import-outside-toplevel
-  except ImportError:  # pragma: no cover
-    return None
   return CollisionConfig(margin=config.collision_margin, approach_distance=config.antipodal.approach_distance,
                          open_margin=2.0 * config.antipodal.finger_clearance)
 
@@ -212,7 +207,7 @@ def _free_mask(result) -> np.ndarray:
 
 
 def _ground_truth_steps(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: np.random.Generator,
-                        config: "GraspDataConfig", library: ObjectLibrary, shelf: ShelfSpec):
+                        config: GraspDataConfig, library: ObjectLibrary, shelf: ShelfSpec):
   """`scene_ground_truth` as a generator: yields the exact checks it needs, receives their free masks.
 
   Yields ``(pos (C, 3), rot (C, 3, 3), width (C,))`` float32 batches of ``C = config.check_batch``
@@ -265,7 +260,7 @@ def _ground_truth_steps(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng:
 
 
 def scene_ground_truth(scene: Scene, table: Mapping[int, ap.ObjectGrasps], rng: np.random.Generator,
-                       config: "GraspDataConfig", library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
+                       config: GraspDataConfig, library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
                        collision_fn: CollisionFn | None = None) -> tuple[SceneGrasps, dict]:
   """Collision-free GT grasps of one scene (App. C step ii), at most ``config.num_gt[1]``.
 
@@ -316,7 +311,7 @@ def _sharded_checker(library: ObjectLibrary, shelf: ShelfSpec, spec: GripperSpec
 
 
 def batch_ground_truth(scenes: Sequence[Scene], table: Mapping[int, ap.ObjectGrasps],
-                       rngs: Sequence[np.random.Generator], config: "GraspDataConfig",
+                       rngs: Sequence[np.random.Generator], config: GraspDataConfig,
                        library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
                        collision_fn: CollisionFn | None = None, mesh=None,
                        width: int | None = None) -> list[tuple[SceneGrasps, dict]]:

@@ -38,7 +38,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 from msmem_jax.robot.gripper import forearm_pose
-from msmem_jax.sim import mjcf
+from msmem_jax.sim import mjcf, mjx_compat
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 
@@ -700,11 +700,8 @@ def make_mjx_step(mx, nstep: int):
 
 def _condim_groups(mx) -> tuple[tuple[int, int], ...]:
   """``(start, stop)`` of each condim group in the MJX-JAX contact buffer (empty for warp)."""
-  try:
-    from mujoco.mjx._src import collision_driver
-
-    dims = collision_driver.make_condim(mx)
-  except Exception:  # warp models have no static contact buffer
+  dims = mjx_compat.contact_condims(mx)
+  if dims is None:
     return ()
   out, start = [], 0
   for c in sorted(set(int(v) for v in dims)):
@@ -717,7 +714,7 @@ def _condim_groups(mx) -> tuple[tuple[int, int], ...]:
 def _active_counts(d, groups):
   if not groups:
     return jnp.zeros((0,), jnp.int32)
-  c = d._impl.contact  # pylint: disable=protected-access
+  c = mjx_compat.jax_contacts(d)
   act = c.dist < c.includemargin
   return jnp.stack([jnp.sum(act[a:b]).astype(jnp.int32) for a, b in groups])
 
@@ -772,7 +769,7 @@ def mjx_contact_overflow(world: SimWorld, mx, dx, peak) -> np.ndarray:
   groups = _condim_groups(mx)
   if groups:
     return np.any(np.asarray(peak) >= np.asarray([e - a for a, e in groups])[None], axis=-1)
-  nacon = getattr(getattr(dx, "_impl", None), "nacon", None)
+  nacon = mjx_compat.warp_contact_count(dx)
   if nacon is None:
     return np.zeros(b, bool)
   return np.broadcast_to(np.any(np.asarray(nacon) >= world.caps.nconmax * b), (b,)).copy()

@@ -45,6 +45,8 @@ from flax import struct
 
 from msmem_jax._validate import check_pose, check_shape, is_concrete
 from msmem_jax.geometry.camera import MEM_FAR, Intrinsics, ViewPool, camera_rays
+from msmem_jax.sim import render_pallas
+from msmem_jax.sim.raymath import AABB_PAD, box_entry, clip_by_plane, interval_hit, safe_inverse
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 from msmem_jax import _linalg as L
 
@@ -271,11 +273,6 @@ def scene_polytopes(scene: Scene, library: ObjectLibrary | None = None, shelf: S
 #: Casting methods of `CastConfig` (all give the same hits).
 METHODS = ("dense", "culled", "pallas", "auto")
 
-#: Bounding boxes are grown by this much (metres) before culling, so that rounding in the exact plane
-#: test can never put a hit in front of its box's entry distance.
-AABB_PAD = 1e-5
-
-
 def _slab_hits(planes, origin, dirs):
   """Hit distance of ``T`` rays with ``k`` polytopes: ``planes (k, P, 4)``, ``origin (3,)`` (shared) or
   ``(T, 3)``, ``dirs (T, 3)`` → ``(k, T)``, inf where missed.
@@ -293,49 +290,6 @@ def _slab_hits(planes, origin, dirs):
   for p in range(planes.shape[-2]):
     t_in, t_out = clip_by_plane(t_in, t_out, [planes[:, p, i:i + 1] for i in range(3)], planes[:, p, 3:4], o, u)
   return interval_hit(t_in, t_out)
-
-
-# The ray–polytope arithmetic below works on per-axis components (lists of three broadcastable arrays), so
-# the XLA methods here and the GPU kernel (`render_pallas`) run the same operations in the same order.
-def clip_by_plane(t_in, t_out, n, d, o, u):
-  """Clip the ray intervals ``[t_in, t_out]`` of rays ``o + t·u`` by the half-space ``n·x ≤ d``.
-
-  ``n``, ``o``, ``u``: per-axis components; ``t_in``/``t_out`` ``None`` start unconstrained. A front-facing
-  plane (n·u < 0) raises ``t_in`` to ``(d − n·o) / (n·u)``; any other plane lowers ``t_out`` to
-  ``(d − n·o) / |n·u|`` (``−inf`` for a parallel plane with the origin outside, ``+inf`` inside).
-  """
-  inf = math.inf  # Python scalars, not array constants: Triton's lowering (render_pallas) takes only these
-  num = d - (n[0] * o[0] + n[1] * o[1] + n[2] * o[2])
-  den = n[0] * u[0] + n[1] * u[1] + n[2] * u[2]
-  front = den < 0
-  ti = jnp.where(front, num / den, -inf)
-  to = jnp.where(front, inf, num / jnp.abs(den))
-  return (ti if t_in is None else jnp.maximum(t_in, ti)), (to if t_out is None else jnp.minimum(t_out, to))
-
-
-def interval_hit(t_in, t_out):
-  """Hit distance of clipped ray intervals: ``t_in``, or ``t_out`` for a ray starting inside; inf if missed."""
-  t_hit = jnp.where(t_in >= 0, t_in, t_out)  # a ray starting inside exits at t_out
-  return jnp.where((t_in <= t_out) & (t_out >= 0), t_hit, math.inf)
-
-
-def safe_inverse(u):
-  """``1 / u`` with components below 1e-30 in magnitude pushed to ±1e-30 (slab tests of axis-parallel rays)."""
-  tiny = 1e-30
-  return 1.0 / jnp.where(jnp.abs(u) < tiny, jnp.where(u < 0, -tiny, tiny), u)
-
-
-def box_entry(lower, upper, o, inv):
-  """Ray length ``≥ 0`` at which rays ``o + t·u`` (``inv`` = `safe_inverse` of ``u``) enter the boxes
-  ``[lower, upper]`` (per-axis components); inf where they miss."""
-  t0 = t1 = None
-  for i in range(3):
-    ta = (lower[i] - o[i]) * inv[i]
-    tb = (upper[i] - o[i]) * inv[i]
-    lo, hi = jnp.minimum(ta, tb), jnp.maximum(ta, tb)
-    t0 = lo if t0 is None else jnp.maximum(t0, lo)
-    t1 = hi if t1 is None else jnp.minimum(t1, hi)
-  return jnp.where((t0 <= t1) & (t1 >= 0), jnp.maximum(t0, 0.0), math.inf)
 
 
 def _box_entry(lower, upper, origin, dirs):
@@ -449,7 +403,6 @@ def _cast_tiles(polytopes, origins, dirs, t_max, config: CastConfig) -> Hits:
   if method != "pallas" and origins.ndim == 2 and origins.shape[0] != n:
     origins = jnp.repeat(origins, n // origins.shape[0], axis=0)
   if method == "pallas":
-    from msmem_jax.sim import render_pallas  # pylint: disable=import-outside-toplevel
 
     t, idx = render_pallas.nearest_hits(polytopes.planes, polytopes.lower, polytopes.upper, polytopes.valid,
                                         origins, dirs, t_max, interpret=jax.default_backend() != "gpu")

@@ -26,7 +26,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from msmem_jax.sim.render import AABB_PAD, box_entry, clip_by_plane, interval_hit, safe_inverse
+from msmem_jax.sim.raymath import AABB_PAD, box_entry, clip_by_plane, interval_hit, safe_inverse
 
 __all__ = ["plane_counts", "tile_order", "nearest_hits"]
 
@@ -48,7 +48,7 @@ def tile_order(lower, upper, valid, origins):
   """Nearest-first polytope order of each tile and the matching lower bounds on hit distance.
 
   Args:
-    lower, upper: ``(M, 3)`` bounding boxes (padded here by `render.AABB_PAD`).
+    lower, upper: ``(M, 3)`` bounding boxes (padded here by `raymath.AABB_PAD`).
     valid: ``(M,)`` bool.
     origins: ``(n, 3)`` one origin per tile, or ``(n, T, 3)`` per ray (the bound is then the minimum over
       the tile's rays).
