@@ -78,11 +78,11 @@ def reference_loop(cfg, belief, cands, pool, params):
 
   @jax.jit
   def one_push(s, e, sw):
-    return doig(belief, pred.push(belief, s, e, sw, grid), pool, grid, params.ig, params.doig).doig
+    return doig(belief, pred.push(None, belief, s, e, sw, grid), pool, grid, params.ig, params.doig).doig
 
   @jax.jit
   def one_grasp(c, sw):
-    return doig(belief, pred.grasp(belief, c, sw, grid), pool, grid, params.ig, params.doig).doig
+    return doig(belief, pred.grasp(None, belief, c, sw, grid), pool, grid, params.ig, params.doig).doig
 
   view = jax.jit(lambda b: vpp(b, pool, grid, params.ig).value)
   pc, gc = cands.pushes, cands.grasps

@@ -1,17 +1,23 @@
 """MMAS `decide`: hand-built beliefs with a known best skill, the exact CDC difference between DOIG and OIG,
-agreement with `info_gain.doig_batch` on explicitly predicted beliefs, MEM's screening, and bad input."""
+agreement with `info_gain.doig_batch` on explicitly predicted beliefs, MEM's screening, bad input, and the seam
+for weights: a Flax NNX predictor's parameters are traced arguments of the one compiled `decide`."""
 
 import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from msmem_jax.belief import Belief
 from msmem_jax.geometry import GridSpec, ViewPool
 from msmem_jax.info_gain import DOIGParams, IGParams, doig_batch, vpp
+from msmem_jax.models.seam import NNXPredictor, nnx_predictor
 from msmem_jax.planner import (GRASP, PUSH, VIEW, Candidates, DecideParams, GeometricPredictor, GraspCandidates,
                                decide, decide_jit, predict_grasps, predict_pushes)
+from msmem_jax.planner.mmas import trace_count
 from msmem_jax.push import PushCandidates
 
 GRID = GridSpec.from_bounds((-0.4, 0.0, 0.0), (0.4, 0.4, 0.26), 0.02)
@@ -160,3 +166,86 @@ def test_validation():
   small = GridSpec.from_bounds((-0.4, 0.0, 0.0), (0.4, 0.4, 0.26), 0.04)
   with pytest.raises(ValueError, match="grid shape"):
     decide(b, c, POOL, small)
+
+
+class EvidenceScaledPredictor(nnx.Module):
+  """A toy learned σ_p / σ_g: the geometric prediction with every voxel's occupied evidence e_α scaled by the
+  learned weight w (α ← 1 + w (α − 1); w = mean of the ``weight`` array, so ``weight`` can be made large)."""
+
+  def __init__(self, weight, shape=()):
+    self.weight = nnx.Param(jnp.broadcast_to(jnp.asarray(weight, jnp.float32), shape))
+    self.geometric = PRED  # a static attribute: part of the GraphDef
+
+  def _scaled(self, b: Belief) -> Belief:
+    w = jnp.mean(self.weight[...])
+    return Belief(b.occupancy.at[..., 0].set(1.0 + w * (b.occupancy[..., 0] - 1.0)), b.semantic)
+
+  def push(self, belief, start_xy, end_xy, swept, grid):
+    return self._scaled(self.geometric.push(None, belief, start_xy, end_xy, swept, grid))
+
+  def grasp(self, belief, center_xy, swept, grid):
+    return self._scaled(self.geometric.grasp(None, belief, center_xy, swept, grid))
+
+
+def test_nnx_predictor_weights_are_traced_and_decide_compiles_once(wall_decisions):
+  b, c, out = wall_decisions
+  p = DecideParams(doig=DOIGParams(certain_in="before"))
+  pred, one = nnx_predictor(EvidenceScaledPredictor(1.0))
+  pred_b, quarter = nnx_predictor(EvidenceScaledPredictor(0.25))
+  assert pred == pred_b and hash(pred) == hash(pred_b)  # one static part for every weight value
+  t0 = trace_count()
+  d1 = decide_jit(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=one)
+  d2 = decide_jit(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=quarter)
+  assert trace_count() - t0 == 1  # the second weights reuse the compiled program
+  # w = 1 is the geometric predictor: the same decision and scores
+  g = out["doig"]
+  for f in ("skill", "index", "next_view"):
+    assert int(getattr(d1, f)) == int(getattr(g, f))
+  for f in ("push_utility", "grasp_utility"):
+    np.testing.assert_allclose(np.asarray(getattr(d1, f)), np.asarray(getattr(g, f)), rtol=1e-5, atol=1e-5)
+  # each weight's scores are those of its own predictions, computed eagerly outside `decide`
+  pc, gc = c.pushes, c.grasps
+  for d, params in ((d1, one), (d2, quarter)):
+    ref_p = doig_batch(b, predict_pushes(pred, b, pc.start_xy, pc.end_xy, c.push_swept, GRID, params=params), POOL,
+                       GRID, IGParams(), p.doig, valid=pc.valid)
+    ref_g = doig_batch(b, predict_grasps(pred, b, gc.center_xy, gc.swept, GRID, params=params), POOL, GRID,
+                       IGParams(), p.doig, valid=gc.valid)
+    for got, ref, v in ((d.push, ref_p, np.asarray(pc.valid)), (d.grasp, ref_g, np.asarray(gc.valid))):
+      np.testing.assert_allclose(np.asarray(got.doig)[v], np.asarray(ref.doig)[v], rtol=1e-5, atol=1e-4)
+  # and the weights matter: less occupied evidence in the prediction, other scores
+  v = np.asarray(pc.valid)
+  assert np.max(np.abs(np.asarray(d1.push_utility)[v] - np.asarray(d2.push_utility)[v])) > 1e-2
+
+
+def _weights_in_program(text: str, ty: str) -> tuple[int, int]:
+  """(inputs of the lowered program's ``main`` of type ``ty``, constants of type ``ty``) in StableHLO text."""
+  lines = text.splitlines()
+  main = next(ln for ln in lines if "func.func public @main(" in ln).split(") -> ")[0]
+  consts = [ln for ln in lines if "stablehlo.constant" in ln and ln.rstrip().endswith(": " + ty)]
+  return main.count(ty), len(consts)
+
+
+def test_nnx_predictor_weights_are_inputs_of_the_program_not_constants():
+  b, c = _belief(True), _candidates()
+  p = DecideParams(doig=DOIGParams(certain_in="before"))
+  weight = jax.random.uniform(jax.random.key(0), (123, 7), minval=0.5, maxval=1.5)
+  pred, params = nnx_predictor(EvidenceScaledPredictor(weight, weight.shape))
+  ty = "tensor<123x7xf32>"
+  lowered = decide_jit.lower(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=params)
+  assert _weights_in_program(lowered.as_text(), ty) == (1, 0)
+  # the check can fail: the same weights closed over (static) are baked into the program as a constant
+  baked = jax.jit(functools.partial(decide, grid=GRID, predictor=pred, params=p, predictor_params=params))
+  assert _weights_in_program(baked.lower(b, c, POOL).as_text(), ty) == (0, 1)
+
+
+def test_nnx_seam_validation():
+  b, c = _belief(False), _candidates()
+  pred, _ = nnx_predictor(EvidenceScaledPredictor(1.0))
+  assert isinstance(pred, NNXPredictor)
+  pc = c.pushes
+  with pytest.raises(ValueError, match="predictor_params"):  # weights missing
+    pred.push(None, b, pc.start_xy[0], pc.end_xy[0], c.push_swept[0], GRID)
+  with pytest.raises(ValueError, match="no parameters"):  # weights for the geometric predictor
+    decide_jit(b, c, POOL, GRID, predictor_params={"w": jnp.ones(2)})
+  with pytest.raises(ValueError, match="nnx.Module"):
+    nnx_predictor(PRED)

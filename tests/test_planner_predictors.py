@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.ndimage
 
 from msmem_jax.belief import Belief, expected_occupancy, estimated_class
@@ -43,7 +44,7 @@ def test_grasp_removes_the_object_and_resets_its_shadow():
   b = _belief()
   swept = np.zeros(GRID.shape, bool)
   swept[11:13, 0:8, 2:4] = True  # fingers/forearm corridor from the front
-  post = GeometricPredictor().grasp(b, (0.12, 0.08), jnp.asarray(swept), GRID)
+  post = GeometricPredictor().grasp(None, b, (0.12, 0.08), jnp.asarray(swept), GRID)
   p = np.asarray(expected_occupancy(post))
   assert np.all(p[OBJ] < 0.1)  # the object is gone
   assert np.all(p[swept] < 0.1)
@@ -53,8 +54,8 @@ def test_grasp_removes_the_object_and_resets_its_shadow():
   # cells of the object become background with the cell's total evidence (23 = 20 + 3 × 1); the others keep
   # their class; with vacated="prior" they return to the prior Dirichlet
   np.testing.assert_allclose(np.asarray(post.semantic)[OBJ[:2]], np.broadcast_to([20.0, 1, 1, 1], (4, 4, K)))
-  prior = GeometricPredictor(GeometricPredictorConfig(vacated="prior")).grasp(b, (0.12, 0.08), jnp.asarray(swept),
-                                                                              GRID)
+  prior = GeometricPredictor(GeometricPredictorConfig(vacated="prior")).grasp(None, b, (0.12, 0.08),
+                                                                              jnp.asarray(swept), GRID)
   np.testing.assert_allclose(np.asarray(prior.semantic)[OBJ[:2]], 1.0)
   np.testing.assert_array_equal(np.asarray(prior.occupancy), np.asarray(post.occupancy))
   cls = np.asarray(estimated_class(post))
@@ -73,7 +74,7 @@ def test_push_moves_the_object_by_end_minus_contact():
   swept = np.zeros(GRID.shape, bool)
   swept[11:13, 0:12, 2:4] = True
   start, end = (0.12, 0.02), (0.12, 0.10)  # into the shelf; first contact at the object's front, y = 0.06
-  post = GeometricPredictor().push(b, start, end, jnp.asarray(swept), GRID)
+  post = GeometricPredictor().push(None, b, start, end, jnp.asarray(swept), GRID)
   p = np.asarray(expected_occupancy(post))
   # contact cell centre y = 0.065 (row 6) -> shift round((0.10 - 0.0650)/0.01) = 4 rows (sampling may hit 6.0x)
   new = (slice(10, 14), slice(10, 14), slice(0, 6))
@@ -91,7 +92,7 @@ def test_push_touching_nothing_only_frees_the_swept_voxels():
   b = _belief()
   swept = np.zeros(GRID.shape, bool)
   swept[25:27, 0:8, 2:4] = True
-  post = GeometricPredictor().push(b, (0.255, 0.01), (0.255, 0.07), jnp.asarray(swept), GRID)
+  post = GeometricPredictor().push(None, b, (0.255, 0.01), (0.255, 0.07), jnp.asarray(swept), GRID)
   changed = np.any(np.asarray(post.occupancy) != np.asarray(b.occupancy), -1)
   assert not np.any(changed & ~swept)
   np.testing.assert_array_equal(np.asarray(post.semantic), np.asarray(b.semantic))
@@ -107,7 +108,7 @@ def test_batched_predictions_equal_single_ones():
   ends = jnp.array([[0.12, 0.10], [0.255, 0.07]])
   batch = jax.jit(predict_pushes, static_argnames=("predictor", "grid"))(pred, b, starts, ends, jnp.asarray(sw), GRID)
   for k in range(2):
-    single = pred.push(b, starts[k], ends[k], jnp.asarray(sw[k]), GRID)
+    single = pred.push(None, b, starts[k], ends[k], jnp.asarray(sw[k]), GRID)
     np.testing.assert_array_equal(np.asarray(batch.occupancy[k]), np.asarray(single.occupancy))
   g = predict_grasps(pred, b, jnp.array([[0.12, 0.08], [0.255, 0.05]]), jnp.asarray(sw), GRID)
   assert g.occupancy.shape == (2,) + GRID.shape + (2,)
@@ -117,7 +118,7 @@ def test_objects_the_tool_sweeps_through_lose_their_certainty():
   b = _belief()
   swept = np.zeros(GRID.shape, bool)
   swept[11:13, 0:22, 2:4] = True  # a corridor through the object and on into the back wall
-  post = GeometricPredictor().grasp(b, (0.12, 0.08), jnp.asarray(swept), GRID)
+  post = GeometricPredictor().grasp(None, b, (0.12, 0.08), jnp.asarray(swept), GRID)
   occ = np.asarray(post.occupancy)
   # the wall's voxels off the corridor return to the prior, those on it become free; its cells are unknown
   wall = np.zeros(GRID.shape, bool)
@@ -132,7 +133,8 @@ def test_objects_the_tool_sweeps_through_lose_their_certainty():
   assert changed[BACK[:2]].all() and changed[OBJ[:2]].all()
   assert changed.sum() == 26 * 2 + 4 * 4
   # without `disturb` the wall keeps its evidence
-  keep = GeometricPredictor(GeometricPredictorConfig(disturb=False)).grasp(b, (0.12, 0.08), jnp.asarray(swept), GRID)
+  keep = GeometricPredictor(GeometricPredictorConfig(disturb=False)).grasp(None, b, (0.12, 0.08), jnp.asarray(swept),
+                                                                           GRID)
   np.testing.assert_array_equal(np.asarray(keep.semantic)[BACK[:2]], np.asarray(b.semantic)[BACK[:2]])
 
 
@@ -141,7 +143,20 @@ def test_a_push_onto_another_object_disturbs_it():
   swept = np.zeros(GRID.shape, bool)
   swept[11:13, 0:12, 2:4] = True
   # pushed 12 rows deep: the object's new footprint (rows 18..21) overlaps the back wall (rows 20, 21)
-  post = GeometricPredictor().push(b, (0.12, 0.02), (0.12, 0.18), jnp.asarray(swept), GRID)
+  post = GeometricPredictor().push(None, b, (0.12, 0.02), (0.12, 0.18), jnp.asarray(swept), GRID)
   sem = np.asarray(post.semantic)
   np.testing.assert_allclose(sem[2:10, 20:22], 1.0)  # the wall left of the object is unknown now
   assert np.all(np.asarray(estimated_class(post))[10:14, 18:22] == 2)  # the object's new cells
+
+
+def test_geometric_predictor_takes_empty_params_only():
+  b = _belief()
+  sw = jnp.zeros(GRID.shape, bool)
+  pred = GeometricPredictor()
+  a = pred.grasp(None, b, (0.12, 0.08), sw, GRID)
+  empty = pred.grasp((), b, (0.12, 0.08), sw, GRID)  # any empty pytree is "no parameters"
+  np.testing.assert_array_equal(np.asarray(empty.occupancy), np.asarray(a.occupancy))
+  with pytest.raises(ValueError, match="no parameters"):
+    pred.grasp({"w": jnp.ones(3)}, b, (0.12, 0.08), sw, GRID)
+  with pytest.raises(ValueError, match="no parameters"):
+    predict_pushes(pred, b, jnp.zeros((1, 2)), jnp.ones((1, 2)), sw[None], GRID, params=[jnp.ones(1)])

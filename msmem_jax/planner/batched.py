@@ -114,32 +114,35 @@ def _stages(cfg: EpisodeConfig, policy: str, mesh: Mesh, impl: str):
   observer = _Observer(cfg, library, shelf)
   wrap = functools.partial(jax.random.wrap_key_data, impl=impl)
 
-  def observe(belief, scene, pose, do):
-    return _select(do, observer(belief, scene, pose), belief)
+  # the predictor's and proposer's parameters (`pp`, `qp`) are shared by the batch (in_axes None), traced
+  def observe(belief, scene, pose, do, pp):
+    return _select(do, observer(belief, scene, pose, pp), belief)
 
-  def candidates(belief, buffer, k_push, k_grasp, do, fpp_pool):
-    fused, cands = E._step_candidates(belief, buffer, wrap(k_push), wrap(k_grasp), cfg, pol, shelf, fpp_pool)
+  def candidates(belief, buffer, k_push, k_grasp, do, fpp_pool, qp):
+    fused, cands = E._step_candidates(belief, buffer, wrap(k_push), wrap(k_grasp), cfg, pol, shelf, fpp_pool, qp)
     return _select(do, fused, buffer), cands  # a forced-view step leaves the buffer as it was
 
-  def decide(belief, cands, visited, allowed, pool):
-    return decide_jit(belief, cands, pool, grid, cfg.predictor, params, visited, allowed)
+  def decide(belief, cands, visited, allowed, pool, pp):
+    return decide_jit(belief, cands, pool, grid, cfg.predictor, params, visited, allowed, predictor_params=pp)
 
-  def manipulated(belief, cands, index, mode):
+  def manipulated(belief, cands, index, mode, pp):
     out = belief
     if pol.push and cands.pushes.capacity > 0:
       pc = cands.pushes
       i = jnp.minimum(index, pc.capacity - 1)
-      out = _select(mode == PUSH, cfg.predictor.push(belief, pc.start_xy[i], pc.end_xy[i], cands.push_swept[i],
+      out = _select(mode == PUSH, cfg.predictor.push(pp, belief, pc.start_xy[i], pc.end_xy[i], cands.push_swept[i],
                                                      grid), out)
     if pol.grasp and cands.grasps.capacity > 0:
       gc = cands.grasps
       i = jnp.minimum(index, gc.capacity - 1)
-      out = _select(mode == GRASP, cfg.predictor.grasp(belief, gc.center_xy[i], gc.swept[i], grid), out)
+      out = _select(mode == GRASP, cfg.predictor.grasp(pp, belief, gc.center_xy[i], gc.swept[i], grid), out)
     return out
 
   sv = functools.partial(D.sharded_vmap, mesh=mesh)
-  return dict(observe=sv(observe), candidates=sv(candidates, in_axes=(0, 0, 0, 0, 0, None)),
-              decide=sv(decide, in_axes=(0, 0, 0, 0, None)), manipulated=sv(manipulated))
+  return dict(observe=sv(observe, in_axes=(0, 0, 0, 0, None)),
+              candidates=sv(candidates, in_axes=(0, 0, 0, 0, 0, None, None)),
+              decide=sv(decide, in_axes=(0, 0, 0, 0, None, None)),
+              manipulated=sv(manipulated, in_axes=(0, 0, 0, 0, None)))
 
 
 # ------------------------------------------------------------------------------ host, per scene
@@ -180,7 +183,7 @@ def _stack(items):
 
 def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy: str = "ms-mem", steps: int = 40,
                  config: EpisodeConfig | None = None, mesh: Mesh | None = None,
-                 progress: bool = False) -> list[EpisodeResult]:
+                 progress: bool = False, predictor_params=None, proposer_params=None) -> list[EpisodeResult]:
   r"""Run one closed-loop episode per key, all in lockstep, the JAX work sharded over ``mesh`` (module docstring).
 
   Args:
@@ -194,6 +197,8 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
     mesh: a 1-D `jax.sharding.Mesh` whose axis the scene axis is sharded over (default
       `distributed.default_mesh()`: all local devices). The batch is padded to a multiple of its size.
     progress: show a tqdm progress bar over the steps.
+    predictor_params, proposer_params: the parameters of ``config.predictor`` and ``config.proposer`` (any
+      pytrees, replicated on every device and traced; None for the geometric ones), as in `run_episode`.
 
   Returns:
     A list of B `EpisodeResult`\ s in the order of ``keys`` (``compiles``: traces of `decide` during the
@@ -213,6 +218,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   stages = _stages(cfg, policy, mesh, str(jax.random.key_impl(key_list[0])))
   poses = np.asarray(pool.poses, np.float32)
   pool_r, fpp_r = D.replicate(pool, mesh), D.replicate(fpp_pool, mesh)
+  pp_r, qp_r = D.replicate(predictor_params, mesh), D.replicate(proposer_params, mesh)
 
   def place(tree):
     return D.shard_batch(tree, mesh).tree
@@ -241,7 +247,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   def observe(beliefs, do: np.ndarray, views: Sequence[int]):
     scenes = _stack([ln.scene for ln in lanes])
     pose = np.stack([poses[v] for v in views])
-    return stages["observe"](beliefs, place(scenes), place(pose), place(do))
+    return stages["observe"](beliefs, place(scenes), place(pose), place(do), pp_r)
 
   # ---- the initial observation of every scene (one batched call)
   beliefs = place(_stack([uniform_prior(grid, n_classes)] * n))
@@ -271,11 +277,12 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
     if deciding.any():
       k_push = np.stack([ln.push_keys[step - 1] for ln in lanes])
       k_grasp = np.stack([ln.grasp_keys[step - 1] for ln in lanes])
-      buffers, cands = stages["candidates"](beliefs, buffers, place(k_push), place(k_grasp), place(deciding), fpp_r)
+      buffers, cands = stages["candidates"](beliefs, buffers, place(k_push), place(k_grasp), place(deciding), fpp_r,
+                                            qp_r)
       jax.block_until_ready(cands)
       t1 = time.perf_counter()
       visited = np.stack([ln.visited for ln in lanes])
-      d = stages["decide"](beliefs, cands, place(visited), place(allowed), pool_r)
+      d = stages["decide"](beliefs, cands, place(visited), place(allowed), pool_r, pp_r)
       dec = D.unshard(d, n)
       t2 = time.perf_counter()
       tc, td = t1 - t0, t2 - t1
@@ -318,7 +325,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
         outcome[b] = (success, int(np.asarray(res.moved[0]).sum()), cdc, time.perf_counter() - t)
       if (mode != _NONE).any():
         index = np.where(manip, dec.index, 0).astype(np.int32)
-        beliefs = stages["manipulated"](beliefs, cands, place(index), place(mode))
+        beliefs = stages["manipulated"](beliefs, cands, place(index), place(mode), pp_r)
       for b in np.flatnonzero(manip):
         ln = lanes[b]
         ln.gt = ground_truth(ln.scene, grid, library, shelf)

@@ -23,7 +23,9 @@ Policies (`POLICIES`): ``ms-mem`` (views + pushes + grasps, DOIG), ``no-cdc`` (t
 grasps, DOIG). The VPP branch is active for all of them (§IV-A).
 
 The predictors here are the **geometric** ones (`predictors.GeometricPredictor`); a learned CNABU is
-another `Predictor` passed as ``config.predictor``.
+another `Predictor` passed as ``config.predictor`` (static) with its weights as
+``run_episode(..., predictor_params=...)`` (traced), and a learned grasp proposer likewise
+``config.proposer`` with ``proposer_params`` (`msmem_jax.models.seam`).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from msmem_jax.planner.mmas import (PUSH, SKILLS, VIEW, Candidates, DecideParams
                                     trace_count)
 from msmem_jax.grasp.proposer import ProposerConfig
 from msmem_jax.info_gain import DOIGParams
-from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig
+from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig, Predictor
 from msmem_jax.planner.ugs import GraspCandidates, UGSConfig, ugs_step_jit
 from msmem_jax.push.candidates import PushCandidates
 from msmem_jax.push.frontier import FrontierConfig, random_frontier_pushes_jit
@@ -120,7 +122,10 @@ class EpisodeConfig:
     grasp_capacity: fused-buffer capacity = number of grasp candidates.
     ugs: `UGSConfig`.
     decide: `DecideParams` (its skill switches and ``use_cdc`` are set from the policy).
-    predictor: σ_o/σ_p/σ_g (`GeometricPredictor` by default).
+    predictor: σ_o/σ_p/σ_g (`GeometricPredictor` by default); its weights, if any, are
+      ``run_episode``'s ``predictor_params``.
+    proposer: the UGS grasp proposer (`ugs.ugs_step`'s ``proposer``; None: the geometric one); its weights,
+      if any, are ``run_episode``'s ``proposer_params``.
     skill: the simulator's `SkillConfig`.
     settle_time: seconds the sampled scene settles before the episode.
     stop_after_drop: no manipulation after an object left the shelf (MEM).
@@ -139,7 +144,8 @@ class EpisodeConfig:
   grasp_capacity: int = 16
   ugs: UGSConfig = EPISODE_UGS
   decide: DecideParams = EPISODE_DECIDE
-  predictor: GeometricPredictor = EPISODE_PREDICTOR
+  predictor: Predictor = EPISODE_PREDICTOR
+  proposer: Callable | None = None
   skill: sk.SkillConfig = sk.SkillConfig()
   settle_time: float = 0.6
   stop_after_drop: bool = True
@@ -247,14 +253,15 @@ class _Observer:
     cfg = config
     pred = cfg.predictor
 
-    def fuse(belief, depth, labels, pose):
-      return pred.observe(belief, depth, labels, cfg.intrinsics, pose, cfg.grid, stride=cfg.obs_stride)
+    def fuse(belief, depth, labels, pose, params):
+      return pred.observe(params, belief, depth, labels, cfg.intrinsics, pose, cfg.grid, stride=cfg.obs_stride)
 
     self._fuse = jax.jit(fuse)
 
-  def __call__(self, belief: Belief, scene: Scene, pose) -> Belief:
+  def __call__(self, belief: Belief, scene: Scene, pose, params=None) -> Belief:
+    """The belief after rendering ``scene`` from ``pose``; ``params``: the predictor's parameters."""
     depth, labels = render(scene, self.cfg.intrinsics, pose, self.library, self.shelf, stride=self.cfg.obs_stride)
-    return self._fuse(belief, depth, labels, jnp.asarray(pose, jnp.float32))
+    return self._fuse(belief, depth, labels, jnp.asarray(pose, jnp.float32), params)
 
 
 def _metrics(belief: Belief, gt, n_classes: int):
@@ -290,9 +297,9 @@ def _check_run(policy, steps, config, scene_config) -> tuple[Policy, int, Episod
 
 
 def _step_candidates(belief: Belief, buffer: GraspBuffer, k_push, k_grasp, cfg: EpisodeConfig, pol: Policy,
-                     shelf: ShelfSpec, fpp_pool: ViewPool) -> tuple[GraspBuffer, Candidates]:
+                     shelf: ShelfSpec, fpp_pool: ViewPool, proposer_params=None) -> tuple[GraspBuffer, Candidates]:
   """One step's candidates: UPS/random pushes with swept volumes and UGS grasps (empty sets for the skills
-  the policy lacks), and the fused grasp buffer."""
+  the policy lacks; ``cfg.proposer`` with ``proposer_params``), and the fused grasp buffer."""
   grid = cfg.grid
   if pol.push:
     pushes = _push_candidates(belief, k_push, cfg, shelf)
@@ -301,7 +308,8 @@ def _step_candidates(belief: Belief, buffer: GraspBuffer, k_push, k_grasp, cfg: 
     pushes = PushCandidates.empty(_push_capacity(cfg))
     push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
   if pol.grasp:
-    buffer, grasps = ugs_step_jit(buffer, belief, fpp_pool, grid, k_grasp, cfg.ugs, shelf)
+    buffer, grasps = ugs_step_jit(buffer, belief, fpp_pool, grid, k_grasp, cfg.ugs, shelf, proposer=cfg.proposer,
+                                  proposer_params=proposer_params)
   else:
     grasps = GraspCandidates.empty(cfg.grasp_capacity, grid)
   return buffer, Candidates(pushes, push_swept, grasps)
@@ -333,7 +341,8 @@ def _pools_and_window(cfg: EpisodeConfig, steps: int):
 
 def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-mem", steps: int = 40,
                 config: EpisodeConfig | None = None, progress: bool = False, scene: Scene | None = None,
-                callback: Callable[[StepLog], None] | None = None) -> EpisodeResult:
+                callback: Callable[[StepLog], None] | None = None, predictor_params=None,
+                proposer_params=None) -> EpisodeResult:
   """Run one closed-loop episode (see the module docstring).
 
   Args:
@@ -346,6 +355,9 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
     progress: show a tqdm progress bar.
     scene: use this (unsettled) scene instead of sampling one.
     callback: called with every `StepLog` as it is produced.
+    predictor_params: the parameters of ``config.predictor`` (any pytree, traced: new weights do not
+      recompile); None for the `GeometricPredictor`.
+    proposer_params: the parameters of ``config.proposer``; None for the geometric proposer.
 
   Returns:
     An `EpisodeResult`.
@@ -372,7 +384,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
   gt_start = gt
   belief = uniform_prior(grid, n_classes)
   t = time.perf_counter()
-  belief = observe(belief, start_scene, pool.poses[cfg.initial_view])
+  belief = observe(belief, start_scene, pool.poses[cfg.initial_view], predictor_params)
   t_obs = time.perf_counter() - t
   belief_start = belief
   visited = np.zeros(pool.num_views, bool)
@@ -407,7 +419,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
     t0 = time.perf_counter()
     if forced_view is not None:
       pose = pool.poses[forced_view]
-      belief = observe(belief, scene_now, pose)
+      belief = observe(belief, scene_now, pose, predictor_params)
       visited[forced_view] = True
       t1 = time.perf_counter()
       log_step(scene_now, step, "view", forced_view, forced_view, to=t1 - t0)
@@ -416,18 +428,18 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
         bar.update(1)
         bar.set_postfix(occ=f"{log[-1].occupancy_miou:.3f}", sem=f"{log[-1].semantic_miou:.3f}", act="view")
       continue
-    buffer, cands = _step_candidates(belief, buffer, k_push, k_grasp, cfg, pol, shelf, fpp_pool)
+    buffer, cands = _step_candidates(belief, buffer, k_push, k_grasp, cfg, pol, shelf, fpp_pool, proposer_params)
     pushes, push_swept, grasps = cands.pushes, cands.push_swept, cands.grasps
     jax.block_until_ready(cands)
     t1 = time.perf_counter()
     d: Decision = decide_jit(belief, cands, pool, grid, cfg.predictor, params, jnp.asarray(visited),
-                             jnp.asarray(allowed))
+                             jnp.asarray(allowed), predictor_params=predictor_params)
     skill = int(d.skill)
     t2 = time.perf_counter()
     success, moved = True, 0
     if skill == VIEW:
       view = int(d.index)
-      belief = observe(belief, scene_now, pool.poses[view])
+      belief = observe(belief, scene_now, pool.poses[view], predictor_params)
       visited[view] = True
       t3 = time.perf_counter()
       cdc, t_exec, t_obs = 0.0, 0.0, t3 - t2
@@ -437,7 +449,8 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
         res = sk.execute_push(state, np.asarray(pushes.start_xy[i]), np.asarray(pushes.end_xy[i]),
                               float(pushes.height[i]), cfg.skill, warn=False)
         success = bool(res.success[0])
-        belief = cfg.predictor.push(belief, pushes.start_xy[i], pushes.end_xy[i], push_swept[i], grid)
+        belief = cfg.predictor.push(predictor_params, belief, pushes.start_xy[i], pushes.end_xy[i], push_swept[i],
+                                    grid)
         cdc = float(d.push.cdc[i])
       else:
         pose = GraspPose(grasps.pos[i], grasps.rot[i], grasps.width[i], jnp.asarray(False))
@@ -445,7 +458,7 @@ def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-
         success = bool(res.success[0])
         if success:
           grasped[int(res.held[0])] = True
-          belief = cfg.predictor.grasp(belief, grasps.center_xy[i], grasps.swept[i], grid)
+          belief = cfg.predictor.grasp(predictor_params, belief, grasps.center_xy[i], grasps.swept[i], grid)
         cdc = float(d.grasp.cdc[i])
       state = res.state
       moved = int(np.asarray(res.moved[0]).sum())

@@ -16,6 +16,10 @@ allowed this step; otherwise the best view. A manipulation's follow-up view is i
 Everything has static shapes: the candidate capacities, the grid and the view pool fix the compiled
 program, so an episode compiles `decide` once (``allow_manipulation`` is a traced flag). Predictions and
 their IG are evaluated in batches of ``batch_size`` candidates (`jax.lax.map`) to bound memory.
+
+The predictor is static and its parameters are traced (``predictor=``, ``predictor_params=``; see
+`predictors.Predictor` and `msmem_jax.models.seam`): a learned σ_p / σ_g with new weights reuses the
+compiled `decide_jit`, and its weights are arguments of the program, not constants baked into it.
 """
 
 from __future__ import annotations
@@ -182,7 +186,7 @@ def _score(before: Belief, predict, args, valid, pool: ViewPool, grid, params: D
 
 def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpec,
            predictor: Predictor = GeometricPredictor(), params: DecideParams = DecideParams(), visited=None,
-           allow_manipulation=True, roi=None) -> Decision:
+           allow_manipulation=True, roi=None, predictor_params=None) -> Decision:
   """Choose the next action of any skill (see the module docstring).
 
   Args:
@@ -190,11 +194,14 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
     candidates: `Candidates` (pushes with swept volumes, grasps); capacities are static.
     pool: the view candidates (`ViewPool`).
     grid: the belief's `GridSpec` (static).
-    predictor: σ_p / σ_g (static; the `GeometricPredictor` or a learned CNABU).
+    predictor: σ_p / σ_g (static; the `GeometricPredictor`, or e.g. `models.seam.nnx_predictor`'s for a
+      learned CNABU).
     params: `DecideParams` (static).
     visited: optional ``(V,)`` bool, views already observed (excluded from the view branch).
     allow_manipulation: traced bool; False forces a view (e.g. MEM's step window, after a drop).
     roi: optional ``(nx, ny)`` bool ROI of the semantic terms.
+    predictor_params: the predictor's parameters, any pytree (traced: new values do not recompile); None
+      (an empty pytree) for the `GeometricPredictor`.
 
   Returns:
     A `Decision`.
@@ -231,9 +238,10 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
     return scores, util, best, util[best], scores.best_view[best]
 
   push, push_u, ip, up, vp = branch(params.allow_push,
-                                    lambda a: predictor.push(belief, a[0], a[1], a[2], grid),
+                                    lambda a: predictor.push(predictor_params, belief, a[0], a[1], a[2], grid),
                                     (pc.start_xy, pc.end_xy, candidates.push_swept), pc.valid)
-  grasp, grasp_u, ig_, ug, vg = branch(params.allow_grasp, lambda a: predictor.grasp(belief, a[0], a[1], grid),
+  grasp, grasp_u, ig_, ug, vg = branch(params.allow_grasp,
+                                       lambda a: predictor.grasp(predictor_params, belief, a[0], a[1], grid),
                                        (gc.center_xy, gc.swept), gc.valid)
 
   grasp_better = ug > up
@@ -247,4 +255,5 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
                   v.best_follow_up.astype(jnp.int32), view_gains, push, push_u, grasp, grasp_u)
 
 
+#: `decide` jitted; ``grid``, ``predictor`` and ``params`` are static, ``predictor_params`` (like the belief) traced.
 decide_jit = jax.jit(decide, static_argnames=("grid", "predictor", "params"))

@@ -18,6 +18,14 @@ other object the tool sweeps through — or, for a push, the moved object lands 
 columns' voxels and cells return to the prior (it will be somewhere else, nobody knows where). With
 ``DOIGParams(certain_in="before")`` those cells count in the collateral-disturbance term of Eq. 7.
 All functions are pure and single-candidate; batch with `jax.vmap` (see `predict_pushes`, `predict_grasps`).
+
+**Static part, traced params.** A predictor is a hashable object (a static argument of the jitted planner)
+whose methods take its parameters first: ``predictor.push(params, belief, start_xy, end_xy, swept, grid)``.
+``params`` is any pytree and is traced, so a learned predictor's weights are arguments of the compiled
+program, not constants in it, and one compilation serves every checkpoint (`msmem_jax.models.seam`:
+`nnx_predictor` splits a Flax NNX module into such a pair). The `GeometricPredictor` has no parameters: its
+``params`` is an empty pytree (``None``, the default everywhere, or ``()``); its config stays static, since
+it fixes loop counts and sample sizes.
 """
 
 from __future__ import annotations
@@ -34,16 +42,27 @@ from msmem_jax.geometry.grid import GridSpec
 
 
 class Predictor(Protocol):
-  """σ_o, σ_p, σ_g: pure functions to a predicted belief (Eq. 3)."""
+  """σ_o, σ_p, σ_g: pure functions of traced ``params`` and a belief to a predicted belief (Eq. 3).
 
-  def observe(self, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec) -> Belief:
+  The object is the static part (hashable: a static argument of `mmas.decide_jit`); ``params`` (any pytree,
+  e.g. an `nnx.State`; empty for the `GeometricPredictor`) is traced.
+  """
+
+  def observe(self, params, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec) -> Belief:
     """σ_o: the belief after an observation."""
 
-  def push(self, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
+  def push(self, params, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
     """σ_p: the belief after a push from ``start_xy`` to ``end_xy`` whose tool sweeps ``swept``."""
 
-  def grasp(self, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
+  def grasp(self, params, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
     """σ_g: the belief after grasping (and removing) the object at ``center_xy``, sweeping ``swept``."""
+
+
+def _no_params(params, who: str):
+  """Raise unless ``params`` is an empty pytree (weights handed to a predictor that has none are a mistake)."""
+  if jax.tree.leaves(params):
+    raise ValueError(f"{who} has no parameters; got a params pytree with {len(jax.tree.leaves(params))} leaves "
+                     f"(pass None, or use the predictor those weights belong to)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,18 +178,24 @@ def _remove(belief: Belief, comp, swept, cfg: GeometricPredictorConfig):
 
 @dataclasses.dataclass(frozen=True)
 class GeometricPredictor:
-  """Rule-based σ_o / σ_p / σ_g (see the module docstring). Hashable: pass it as a static argument."""
+  """Rule-based σ_o / σ_p / σ_g (see the module docstring). Hashable: pass it as a static argument.
+
+  Its methods take the `Predictor` protocol's leading ``params``, which must be an empty pytree (``None``):
+  the rules have no weights, and their config is static.
+  """
 
   config: GeometricPredictorConfig = GeometricPredictorConfig()
 
-  def observe(self, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
+  def observe(self, params, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
               stride: int = 1) -> Belief:
+    _no_params(params, "GeometricPredictor")
     return integrate_observation(belief, depth, labels, intrinsics, pose, grid, self.config.observation, stride)
 
   def _iterations(self, grid: GridSpec) -> int:
     return max(1, int(round(self.config.max_object_size / grid.voxel_size)))
 
-  def push(self, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
+  def push(self, params, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
+    _no_params(params, "GeometricPredictor")
     cfg = self.config
     start = jnp.asarray(start_xy, jnp.float32)
     end = jnp.asarray(end_xy, jnp.float32)
@@ -196,7 +221,8 @@ class GeometricPredictor:
     semantic = jnp.where(moved_comp[..., None], moved_sem, removed.semantic)
     return Belief(occupancy, semantic)
 
-  def grasp(self, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
+  def grasp(self, params, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
+    _no_params(params, "GeometricPredictor")
     cfg = self.config
     i, j, ok = _cell(jnp.asarray(center_xy, jnp.float32), grid)
     foot = footprint(belief, cfg)
@@ -211,11 +237,18 @@ class GeometricPredictor:
     return removed
 
 
-def predict_pushes(predictor: GeometricPredictor, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
-  """σ_p for a batch of K pushes: ``start_xy``/``end_xy`` ``(K, 2)``, ``swept`` ``(K, nx, ny, nz)`` → stacked Belief."""
-  return jax.vmap(lambda a, b, s: predictor.push(belief, a, b, s, grid))(start_xy, end_xy, swept)
+def predict_pushes(predictor: Predictor, belief: Belief, start_xy, end_xy, swept, grid: GridSpec,
+                   params=None) -> Belief:
+  """σ_p for a batch of K pushes: ``start_xy``/``end_xy`` ``(K, 2)``, ``swept`` ``(K, nx, ny, nz)`` → stacked Belief.
+
+  ``params``: the predictor's parameters (shared by the batch; None for the `GeometricPredictor`).
+  """
+  return jax.vmap(lambda a, b, s: predictor.push(params, belief, a, b, s, grid))(start_xy, end_xy, swept)
 
 
-def predict_grasps(predictor: GeometricPredictor, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
-  """σ_g for a batch of K grasps: ``center_xy`` ``(K, 2)``, ``swept`` ``(K, nx, ny, nz)`` → stacked Belief."""
-  return jax.vmap(lambda c, s: predictor.grasp(belief, c, s, grid))(center_xy, swept)
+def predict_grasps(predictor: Predictor, belief: Belief, center_xy, swept, grid: GridSpec, params=None) -> Belief:
+  """σ_g for a batch of K grasps: ``center_xy`` ``(K, 2)``, ``swept`` ``(K, nx, ny, nz)`` → stacked Belief.
+
+  ``params``: the predictor's parameters (shared by the batch; None for the `GeometricPredictor`).
+  """
+  return jax.vmap(lambda c, s: predictor.grasp(params, belief, c, s, grid))(center_xy, swept)

@@ -5,8 +5,10 @@ One step, pure and jittable with static shapes:
 1. **Surface.** Frontier point projection of the current belief (`grasp.fpp`, Eq. 12) from a coarse view
    pool → ``fpp_points`` front-surface points with normals.
 2. **Hypotheses G'_t.** A grasp proposer on those points. Today the *geometric* antipodal proposer
-   (`grasp.proposer.geometric_grasp_proposals`, a named baseline); FE-vMF plugs in through the same
-   ``proposer`` callable (``(belief, grid, surface, key) → GraspBuffer``).
+   (`grasp.proposer.geometric_grasp_proposals`, a named baseline); FE-vMF plugs in through the
+   ``proposer`` argument: a static (hashable) callable ``(params, belief, grid, surface, key) → GraspBuffer``
+   whose ``params`` — ``proposer_params``, any pytree, e.g. a network's `nnx.State` — are traced, so new
+   weights reuse the compiled step (`msmem_jax.models.seam.nnx_proposer` makes the pair from an NNX module).
 3. **Fusion.** FE-UMGF (`grasp.fusion.fuse`, Eq. 15) into the persistent `GraspBuffer` G_t.
 4. **Executability.** Every fused grasp is re-checked against the *current* belief (gripper at the grasp and
    along its approach from outside the shelf, `grasp.collision.belief_grasp_collisions`) and must have
@@ -34,9 +36,9 @@ from msmem_jax.grasp.fusion import FusionConfig, GraspBuffer, fuse
 from msmem_jax.grasp.proposer import ProposerConfig, geometric_grasp_proposals
 from msmem_jax.grasp.representation import buffer_to_pose
 from msmem_jax.grasp.swept import grasp_swept_volume
-from msmem_jax.sim.mjcf import GripperSpec
-from msmem_jax.sim.skills import SkillConfig
-from msmem_jax.sim.types import ShelfSpec
+from msmem_jax.robot.gripper import GripperSpec
+from msmem_jax.robot.motion import SkillConfig
+from msmem_jax.robot.workspace import ShelfSpec
 
 __all__ = ["GraspCandidates", "UGSConfig", "ugs_step"]
 
@@ -130,7 +132,7 @@ def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, 
 
 def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec, key,
              config: UGSConfig = UGSConfig(), shelf: ShelfSpec = ShelfSpec(), spec: GripperSpec = GripperSpec(),
-             proposer: Callable | None = None) -> tuple[GraspBuffer, GraspCandidates]:
+             proposer: Callable | None = None, proposer_params=None) -> tuple[GraspBuffer, GraspCandidates]:
   """One UGS step: FPP → proposals G'_t → FE-UMGF → executable candidates (see the module docstring).
 
   Args:
@@ -141,10 +143,16 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
     key: PRNG key.
     config: `UGSConfig` (static).
     shelf, spec: the `ShelfSpec` and `GripperSpec` (static).
-    proposer: ``(belief, grid, surface, key) → GraspBuffer`` (static); default the geometric proposer.
+    proposer: ``(params, belief, grid, surface, key) → GraspBuffer`` (static, hashable); None: the geometric
+      proposer with ``config.proposer``.
+    proposer_params: the proposer's parameters, any pytree, passed as its ``params`` (traced: new values do
+      not recompile); None for the geometric proposer, which has none.
 
   Returns:
     ``(G_t, candidates)``.
+
+  Raises:
+    ValueError: wrong argument types; ``proposer_params`` with leaves but no ``proposer``.
   """
   if not isinstance(buffer, GraspBuffer):
     raise ValueError(f"buffer must be a GraspBuffer, got {type(buffer).__name__}")
@@ -152,15 +160,18 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
     raise ValueError(f"belief must be a Belief, got {type(belief).__name__}")
   if not isinstance(grid, GridSpec):
     raise ValueError(f"grid must be a GridSpec, got {type(grid).__name__}")
+  if proposer is None and jax.tree.leaves(proposer_params):
+    raise ValueError("proposer_params given without a proposer: the geometric proposer has no parameters")
   k_fpp, k_prop = jax.random.split(key)
   surface = frontier_point_projection(belief, pool, grid, k_fpp, n_points=config.fpp_points,
                                       threshold=config.fpp_threshold)
   if proposer is None:
     new = geometric_grasp_proposals(belief, grid, surface, k_prop, shelf, spec, config.proposer)
   else:
-    new = proposer(belief, grid, surface, k_prop)
+    new = proposer(proposer_params, belief, grid, surface, k_prop)
   fused = fuse(buffer, new, config.fusion)
   return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config)
 
 
+#: `ugs_step` jitted; ``grid``, ``config``, ``shelf``, ``spec`` and ``proposer`` are static, ``proposer_params`` traced.
 ugs_step_jit = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer"))

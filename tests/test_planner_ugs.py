@@ -1,0 +1,92 @@
+"""UGS `ugs_step` and its seam for weights: a Flax NNX grasp proposer is a static part plus traced parameters, so new
+weights reuse the compiled step and decide its proposals."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from msmem_jax.belief import Belief, uniform_prior
+from msmem_jax.geometry import ViewPool
+from msmem_jax.grasp.fusion import GraspBuffer
+from msmem_jax.grasp.proposer import geometric_grasp_proposals
+from msmem_jax.models.seam import NNXProposer, nnx_proposer
+from msmem_jax.planner import EpisodeConfig
+from msmem_jax.planner.ugs import ugs_step, ugs_step_jit
+from msmem_jax.sim.groundtruth import ground_truth
+from msmem_jax.sim.library import default_library
+from msmem_jax.testing.scenes import upright_scene
+
+TINY = EpisodeConfig.preset("tiny")
+GRID, UGS = TINY.grid, TINY.ugs
+POOL = ViewPool.default(stride=40)
+CAPACITY = 4
+WEIGHT_SHAPE = (11, 13)
+_TRACES = [0]
+
+
+class EvidenceScaledProposer(nnx.Module):
+  """A toy learned proposer: the geometric proposals with their affordance evidence e_α scaled by the learned
+  weight w (α ← 1 + w (α − 1); w = mean of an (11, 13) ``weight`` array, a shape found nowhere else in the step);
+  w = 1 is the geometric proposer, w = 0 proposes nothing fusable (E[q] ≤ ½)."""
+
+  def __init__(self, weight, config):
+    self.weight = nnx.Param(jnp.full(WEIGHT_SHAPE, weight, jnp.float32))
+    self.config = config  # static: part of the GraphDef
+
+  def __call__(self, belief, grid, surface, key):
+    _TRACES[0] += 1  # once per trace of the step that calls it
+    buf = geometric_grasp_proposals(belief, grid, surface, key, config=self.config)
+    return buf.replace(alpha=1.0 + jnp.mean(self.weight[...]) * (buf.alpha - 1.0))
+
+
+@pytest.fixture(scope="module")
+def belief():
+  scene = upright_scene([("sugar_box", 0.003, 0.2), ("tomato_soup_can", -0.2, 0.25), ("pudding_box", 0.2, 0.15)])
+  lib = default_library()
+  occ = np.asarray(ground_truth(scene, GRID, lib).occupancy)
+  ev = np.where(occ[..., None], [20.0, 1.0], [1.0, 20.0]).astype(np.float32)
+  return Belief(jnp.asarray(ev), jnp.ones(GRID.shape2d + (lib.n_classes,)))
+
+
+def _equal(a, b):
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_nnx_proposer_weights_are_traced_and_the_step_compiles_once(belief):
+  key = jax.random.key(4)
+  empty = GraspBuffer.empty(CAPACITY)
+  ref_buf, ref = ugs_step_jit(empty, belief, POOL, GRID, key, UGS)  # the geometric proposer
+  assert int(ref.valid.sum()) >= 1
+  prop, one = nnx_proposer(EvidenceScaledProposer(1.0, UGS.proposer))
+  prop_b, zero = nnx_proposer(EvidenceScaledProposer(0.0, UGS.proposer))
+  assert prop == prop_b and hash(prop) == hash(prop_b)
+  t0 = _TRACES[0]
+  buf1, c1 = ugs_step_jit(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=one)
+  buf0, c0 = ugs_step_jit(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=zero)
+  assert _TRACES[0] - t0 == 1  # the second weights reuse the compiled step
+  # the weights decide the proposals: w = 1 is the geometric proposer exactly; w = 0 fuses nothing
+  _equal((buf1, c1), (ref_buf, ref))
+  assert not bool(np.any(np.asarray(buf0.valid))) and not bool(np.any(np.asarray(c0.valid)))
+  # the weights are an input of the compiled step, not a constant baked into it
+  lines = ugs_step_jit.lower(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=one).as_text()
+  lines = lines.splitlines()
+  ty = "tensor<{}x{}xf32>".format(*WEIGHT_SHAPE)
+  main = next(ln for ln in lines if "func.func public @main(" in ln).split(") -> ")[0]
+  assert main.count(ty) == 1
+  assert not [ln for ln in lines if "stablehlo.constant" in ln and ln.rstrip().endswith(": " + ty)]
+
+
+def test_proposer_seam_validation(belief):
+  key = jax.random.key(0)
+  with pytest.raises(ValueError, match="without a proposer"):
+    ugs_step(GraspBuffer.empty(CAPACITY), uniform_prior(GRID, 3), POOL, GRID, key, UGS,
+             proposer_params={"w": jnp.ones(2)})
+  prop, _ = nnx_proposer(EvidenceScaledProposer(1.0, UGS.proposer))
+  assert isinstance(prop, NNXProposer)
+  with pytest.raises(ValueError, match="proposer_params"):
+    prop(None, belief, GRID, None, key)
+  with pytest.raises(ValueError, match="nnx.Module"):
+    nnx_proposer(geometric_grasp_proposals)
