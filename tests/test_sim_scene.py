@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from msmem_jax.sim import library as L
 from msmem_jax.sim import mjcf
 from msmem_jax.sim.scene import SceneConfig, fill_fraction, sample_scene
-from msmem_jax.sim.types import ObjectLibrary, ShelfSpec
+from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 
 ASSETS = os.path.join(os.path.dirname(os.path.dirname(__file__)), "assets")
 YCB = {  # YCB object set (Calli et al. 2015): bounding sizes in metres and masses in kg
@@ -118,6 +118,65 @@ def test_shelf_model_matches_spec():
   gm = mujoco.MjModel.from_xml_path(os.path.join(ASSETS, "gripper.xml"))
   assert gm.nmocap == 2 and gm.nu == 1
   assert gm.actuator_ctrlrange[0, 1] == pytest.approx(0.085)
+
+
+# The frozen reference models: XML written by the ElementTree generator of msmem_jax.sim.mjcf before it built
+# models with mujoco.MjSpec (tests/data/README.md); never regenerated from the current code.
+FROZEN = os.path.join(os.path.dirname(__file__), "data")
+FROZEN_CONFIGS = {
+    "frozen_scene_default.xml": {},
+    "frozen_scene_options.xml": dict(gripper=None, midphase_proxy=False, mjx_caps=False, sleep=True,
+                                     noslip_always=True, integrator="implicitfast", object_condim=4),
+}
+
+
+def _frozen_scene():
+  """Five slots: a box, a hull, an empty slot, a removed hull (class kept, ``valid`` False) and a tilted box."""
+  lib = L.default_library()
+  names = ["sugar_box", "tomato_soup_can", None, "mustard_bottle", "cracker_box"]
+  cls = np.array([0 if n is None else lib.by_name(n).class_id for n in names], np.int32)
+  pos = np.array([[-0.21, 0.13, 0.0875], [0.05, 0.2, 0.0505], [0, 0, 0], [0.17, 0.31, 0.0875],
+                  [-0.03, 0.33, 0.105]], np.float32)
+  rot = Rotation.from_rotvec([[0, 0, 0.3], [0, 0, -1.1], [0, 0, 0], [0, 0, 2.0], [0.02, -0.01, 0.7]])
+  quat = np.roll(rot.as_quat(), 1, axis=1).astype(np.float32)  # scipy (x, y, z, w) -> MuJoCo (w, x, y, z)
+  valid = np.array([True, True, False, False, True])
+  return Scene(class_id=cls, pos=pos, quat=quat, valid=valid)
+
+
+def _model_fields(m):
+  """Every numeric array and scalar of an ``MjModel`` and of its ``opt``, and the names of all elements."""
+  import mujoco
+
+  out = {}
+  for obj, prefix in ((m, ""), (m.opt, "opt.")):
+    for k in dir(obj):
+      v = getattr(obj, k) if not k.startswith("_") else None
+      if isinstance(v, np.ndarray) or (isinstance(v, (int, float)) and not isinstance(v, bool)):
+        out[prefix + k] = np.asarray(v)
+  out["names"] = np.frombuffer(m.names, np.uint8)
+  for kind, n in ((mujoco.mjtObj.mjOBJ_BODY, m.nbody), (mujoco.mjtObj.mjOBJ_GEOM, m.ngeom),
+                  (mujoco.mjtObj.mjOBJ_JOINT, m.njnt), (mujoco.mjtObj.mjOBJ_MESH, m.nmesh),
+                  (mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu), (mujoco.mjtObj.mjOBJ_EQUALITY, m.neq),
+                  (mujoco.mjtObj.mjOBJ_NUMERIC, m.nnumeric), (mujoco.mjtObj.mjOBJ_MATERIAL, m.nmat)):
+    out[f"names.{kind.name}"] = np.array([mujoco.mj_id2name(m, kind, i) or "" for i in range(n)])
+  return out
+
+
+@pytest.mark.parametrize("frozen", sorted(FROZEN_CONFIGS))
+def test_build_model_matches_frozen_xml(frozen):
+  """`build_model` (MjSpec) compiles the same model, field by field and bit for bit, as frozen XML."""
+  import mujoco
+
+  with open(os.path.join(FROZEN, frozen)) as f:
+    ref = _model_fields(mujoco.MjModel.from_xml_string(f.read()))
+  model, layout = mjcf.build_model(_frozen_scene(), config=mjcf.ModelConfig(**FROZEN_CONFIGS[frozen]))
+  got = _model_fields(model)
+  assert sorted(got) == sorted(ref)
+  differ = [k for k in ref if ref[k].shape != got[k].shape
+            or not np.array_equal(ref[k], got[k], equal_nan=ref[k].dtype.kind == "f")]
+  assert not differ, f"fields differing from tests/data/{frozen}: {differ}"
+  assert layout.body.tolist()[2] == -1 and min(layout.body[[0, 1, 3, 4]]) > 0  # empty slot 2 has no body
+  assert layout.has_gripper == ("gripper" not in FROZEN_CONFIGS[frozen])
 
 
 # ------------------------------------------------------------------------------------ scenes

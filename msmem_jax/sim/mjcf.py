@@ -1,9 +1,14 @@
-"""MJCF generation: shelf compartment, objects and the kinematic 2F-85-like gripper, all from specs.
+"""The simulator's MuJoCo model: shelf compartment, objects and the kinematic 2F-85-like gripper, all from specs.
 
-Nothing here is a hand-written XML literal: the shelf comes from `ShelfSpec`, the objects from the
-`ObjectLibrary`, the gripper from its geometry (`msmem_jax.robot.GripperSpec`) and how it is driven
-(`GripperDrive`), the physics options and contact capacities from
-`ModelConfig` and the scene. The shipped files under ``assets/`` are written by::
+Models are built with MuJoCo's model-editing API (`mujoco.MjSpec`, `scene_spec`) and compiled from it
+(`build_model`): the shelf comes from `ShelfSpec`, the objects from the `ObjectLibrary`, the gripper from its
+geometry (`msmem_jax.robot.GripperSpec`) and how it is driven (`GripperDrive`), the physics options and
+contact capacities from `ModelConfig` and the scene. Numbers enter the spec rounded to 9 significant
+digits (`_g9`), as the XML text this module wrote before MjSpec carried them, so compiled models stay bit
+for bit what they were (a test compiles frozen XML of that generator). The MJCF text (`scene_mjcf`,
+`shelf_mjcf`, `gripper_mjcf`) is `mujoco.MjSpec.to_xml`, whose numbers have MuJoCo's 6 significant digits:
+for inspection and the shipped files, not for reloading in place of `build_model`. The shipped files
+under ``assets/`` are written by::
 
   python -m msmem_jax.sim.mjcf --export assets
 
@@ -37,7 +42,6 @@ import argparse
 import dataclasses
 import itertools
 import os
-import xml.etree.ElementTree as ET
 from typing import Sequence
 
 import mujoco
@@ -259,42 +263,87 @@ def contact_caps(n_objects: int, config: ModelConfig) -> ContactCaps:
   return ContactCaps(nconmax=nconmax, njmax=njmax, max_contact_points=mcp, max_geom_pairs=mgp)
 
 
-# ---------------------------------------------------------------------------------- MJCF build
-def _fmt(v) -> str:
-  return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+# ---------------------------------------------------------------------------------- MjSpec build
+_INTEGRATOR = {"Euler": mujoco.mjtIntegrator.mjINT_EULER, "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+               "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT, "RK4": mujoco.mjtIntegrator.mjINT_RK4}
+_SOLVER = {"Newton": mujoco.mjtSolver.mjSOL_NEWTON, "CG": mujoco.mjtSolver.mjSOL_CG, "PGS": mujoco.mjtSolver.mjSOL_PGS}
+_CONE = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+_BOX, _MESH = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_MESH
+_SPHERE, _CAPSULE = mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE
 
 
-def _root(model_name: str, config: ModelConfig, caps: ContactCaps | None) -> ET.Element:
-  root = ET.Element("mujoco", model=model_name)
-  ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-  opt = ET.SubElement(root, "option", timestep=f"{config.timestep:.9g}", integrator=config.integrator,
-                      solver=config.solver, iterations=str(config.iterations),
-                      ls_iterations=str(config.ls_iterations), cone=config.cone,
-                      impratio=f"{config.impratio:.9g}",
-                      noslip_iterations=str(config.noslip_iterations if config.noslip_always else 0))
-  flags = dict(eulerdamp="disable")  # Euler damping factors M + hD each step (and slows the solver)
+def _g9(v) -> list[float]:
+  """``v`` flattened, each number rounded to 9 significant digits.
+
+  The models were first written as XML text with ``%.9g`` numbers; rounding the same way keeps the
+  compiled models bit-identical to those: float32 scene poses and mesh vertices, say, reach MuJoCo as
+  the same float64 values as from that text.
+  """
+  return [float(f"{float(x):.9g}") for x in np.ravel(v)]
+
+
+def _new_spec(model_name: str, config: ModelConfig, caps: ContactCaps | None) -> mujoco.MjSpec:
+  """An empty model: compiler settings, physics options, contact capacities, the ``dummy`` material."""
+  spec = mujoco.MjSpec()
+  spec.modelname = model_name
+  spec.compiler.degree = False  # angles in radians
+  spec.compiler.autolimits = True
+  opt = spec.option
+  opt.timestep = _g9(config.timestep)[0]
+  opt.integrator = _INTEGRATOR[config.integrator]
+  opt.solver = _SOLVER[config.solver]
+  opt.iterations = int(config.iterations)
+  opt.ls_iterations = int(config.ls_iterations)
+  opt.cone = _CONE[config.cone]
+  opt.impratio = _g9(config.impratio)[0]
+  opt.noslip_iterations = int(config.noslip_iterations) if config.noslip_always else 0
+  # Euler damping factors M + hD each step (and slows the solver).
+  opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
   if not (config.islands or config.sleep):  # MuJoCo puts whole islands to sleep: sleep needs them
-    flags["island"] = "disable"
+    opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_ISLAND
   if config.sleep:
-    flags["sleep"] = "enable"
-  ET.SubElement(opt, "flag", **flags)
+    opt.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
   if caps is not None:
-    ET.SubElement(root, "size", nconmax=str(caps.nconmax), njmax=str(caps.njmax))
+    spec.nconmax = int(caps.nconmax)
+    spec.njmax = int(caps.njmax)
     if caps.max_contact_points > 0:
-      custom = ET.SubElement(root, "custom")
-      ET.SubElement(custom, "numeric", name="max_contact_points", data=str(caps.max_contact_points))
-      ET.SubElement(custom, "numeric", name="max_geom_pairs", data=str(caps.max_geom_pairs))
-  asset = ET.SubElement(root, "asset")
-  ET.SubElement(asset, "material", name="dummy")  # mjx.ray crashes on models without any material
-  return root
+      spec.add_numeric(name="max_contact_points", data=[float(caps.max_contact_points)])
+      spec.add_numeric(name="max_geom_pairs", data=[float(caps.max_geom_pairs)])
+  spec.add_material(name="dummy")  # mjx.ray crashes on models without any material
+  return spec
 
 
-def _add_shelf(world: ET.Element, shelf: ShelfSpec, friction: float = 0.5) -> None:
+def _add_shelf(spec: mujoco.MjSpec, shelf: ShelfSpec, friction: float = 0.5) -> None:
   lo, hi = shelf.boxes()
   for name, a, b in zip(SHELF_BOARDS, lo, hi):
-    ET.SubElement(world, "geom", name=name, type="box", pos=_fmt(0.5 * (a + b)), size=_fmt(0.5 * (b - a)),
-                  friction=f"{friction:.9g}", contype=str(CONTACT_BITS_SHELF),
-                  conaffinity=str(CONTACT_BITS_SHELF), rgba="0.8 0.75 0.65 1", material="dummy")
+    spec.worldbody.add_geom(name=name, type=_BOX, pos=_g9(0.5 * (a + b)), size=_g9(0.5 * (b - a)),
+                            friction=[*_g9(friction), 0.005, 0.0001], contype=CONTACT_BITS_SHELF,
+                            conaffinity=CONTACT_BITS_SHELF, rgba=[0.8, 0.75, 0.65, 1.0], material="dummy")
+
+
+def _add_objects(spec: mujoco.MjSpec, cls: np.ndarray, pos: np.ndarray, quat: np.ndarray,
+                 library: ObjectLibrary, config: ModelConfig) -> None:
+  """Meshes of the classes in use, and one free body ``obj{i}`` per slot with ``class_id > 0``."""
+  for cid in sorted({int(c) for c in cls if c > 0}):
+    obj = library.classes[cid - 1]
+    if obj.kind != "box":
+      spec.add_mesh(name=f"mesh_{obj.name}", uservert=_g9(obj.vertices))
+  for i, cid in enumerate(cls):
+    if cid <= 0:
+      continue
+    obj = library.classes[int(cid) - 1]
+    body = spec.worldbody.add_body(name=f"obj{i}", pos=_g9(pos[i]), quat=_g9(quat[i]))
+    body.add_freejoint(name=f"obj{i}")
+    geom = body.add_geom(name=f"obj{i}", mass=_g9(obj.mass)[0], friction=[*_g9(obj.friction), 0.005, 0.0001],
+                         rgba=_g9(obj.rgba), contype=CONTACT_BITS_OBJECT, conaffinity=CONTACT_BITS_OBJECT,
+                         condim=int(config.object_condim), material="dummy")
+    if obj.kind == "box":
+      geom.type, geom.size = _BOX, _g9(obj.half_extents)
+    else:
+      geom.type, geom.meshname = _MESH, f"mesh_{obj.name}"
+    if config.midphase_proxy:  # see ModelConfig.midphase_proxy: massless, never collides, never seen by rays
+      body.add_geom(name=f"obj{i}_midphase", type=_SPHERE, size=[MIDPHASE_PROXY_RADIUS, 0.0, 0.0], mass=0.0,
+                    contype=0, conaffinity=0, group=5, rgba=[0.0, 0.0, 0.0, 0.0])
 
 
 def gripper_park_pose(shelf: ShelfSpec, config: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -306,59 +355,56 @@ def gripper_park_pose(shelf: ShelfSpec, config: ModelConfig) -> tuple[np.ndarray
   return pos, rot
 
 
-def _add_gripper(root: ET.Element, world: ET.Element, spec: GripperSpec, drive: GripperDrive, pos, rot) -> None:
-  bits = dict(contype=str(CONTACT_BITS_GRIPPER), conaffinity=str(CONTACT_BITS_GRIPPER))
-  quat = _fmt(mat_to_quat(rot))
+def _add_gripper(spec: mujoco.MjSpec, gripper: GripperSpec, drive: GripperDrive, pos, rot) -> None:
+  bits = dict(contype=CONTACT_BITS_GRIPPER, conaffinity=CONTACT_BITS_GRIPPER)
+  pos9, quat = _g9(pos), _g9(mat_to_quat(rot))
+  world = spec.worldbody
   # The kinematic driver: a geometry-free mocap body. The gripper itself is a free, gravity-compensated
   # body welded to it, so that it has velocities and its contacts carry friction (a mocap body's
   # contacts would push but never drag or lift anything).
-  ET.SubElement(world, "body", name="gripper_target", mocap="true", pos=_fmt(pos), quat=quat)
-  body = ET.SubElement(world, "body", name="gripper", pos=_fmt(pos), quat=quat, gravcomp="1")
-  ET.SubElement(body, "freejoint", name="gripper")
-  palm_c, palm_h = spec.palm_box()
-  ET.SubElement(body, "geom", name="palm", type="box", pos=_fmt(palm_c), size=_fmt(palm_h), rgba="0.2 0.2 0.2 1",
-                mass="0.5", **bits)
-  p0, p1, r = spec.wrist_capsule()
-  ET.SubElement(body, "geom", name="wrist", type="capsule", fromto=_fmt(np.r_[p0, p1]), size=f"{r:.9g}",
-                rgba="0.5 0.5 0.55 1", mass="0.5", **bits)
-  half = 0.5 * spec.max_width
+  world.add_body(name="gripper_target", mocap=True, pos=pos9, quat=quat)
+  body = world.add_body(name="gripper", pos=pos9, quat=quat, gravcomp=1.0)
+  body.add_freejoint(name="gripper")
+  palm_c, palm_h = gripper.palm_box()
+  body.add_geom(name="palm", type=_BOX, pos=_g9(palm_c), size=_g9(palm_h), rgba=[0.2, 0.2, 0.2, 1.0], mass=0.5,
+                **bits)
+  p0, p1, r = gripper.wrist_capsule()
+  body.add_geom(name="wrist", type=_CAPSULE, fromto=_g9(np.r_[p0, p1]), size=[*_g9(r), 0.0, 0.0],
+                rgba=[0.5, 0.5, 0.55, 1.0], mass=0.5, **bits)
+  half = _g9(0.5 * gripper.max_width)[0]
   for side, sign in (("left", -1.0), ("right", 1.0)):
-    fb = ET.SubElement(body, "body", name=f"finger_{side}", gravcomp="1")
+    fb = body.add_body(name=f"finger_{side}", gravcomp=1.0)
     # The grip's velocity gain is joint damping split over both slides rather than the actuator's kv on
     # the driven one: under explicit damping that halves the largest damping a single slide carries.
-    ET.SubElement(fb, "joint", name=f"finger_{side}", type="slide", axis=_fmt([sign, 0, 0]),
-                  range=f"0 {half:.9g}", damping=f"{drive.slide_damping:.9g}",
-                  armature=f"{drive.finger_armature:.9g}")
-    for gname, c, h in spec.finger_boxes():
-      c = c * np.array([sign, 1.0, 1.0])
-      attrs = dict(bits)
+    fb.add_joint(name=f"finger_{side}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[sign, 0.0, 0.0], range=[0.0, half],
+                 damping=_g9(drive.slide_damping)[0], armature=_g9(drive.finger_armature)[0])
+    for gname, c, h in gripper.finger_boxes():
+      geom = fb.add_geom(name=f"{gname}_{side}", type=_BOX, pos=_g9(c * np.array([sign, 1.0, 1.0])), size=_g9(h),
+                         mass=_g9(0.5 * drive.finger_mass)[0], rgba=[0.1, 0.1, 0.1, 1.0], **bits)
       if gname == "pad":
-        attrs.update(friction=f"{drive.pad_friction:.9g} {drive.pad_torsion:.9g} 0.0001", condim="4")
-      ET.SubElement(fb, "geom", name=f"{gname}_{side}", type="box", pos=_fmt(c), size=_fmt(h),
-                    mass=f"{0.5 * drive.finger_mass:.9g}", rgba="0.1 0.1 0.1 1", **attrs)
-  fa = ET.SubElement(world, "body", name="forearm", mocap="true", pos=_fmt(forearm_pose(spec, pos, rot)))
-  ET.SubElement(fa, "geom", name="forearm", type="capsule",
-                fromto=_fmt([0, 0, 0, 0, -spec.forearm_length, 0]), size=f"{spec.forearm_radius:.9g}",
-                rgba="0.6 0.6 0.65 1", mass="1", **bits)
-  contact = ET.SubElement(root, "contact")
+        geom.friction, geom.condim = [*_g9([drive.pad_friction, drive.pad_torsion]), 0.0001], 4
+  fa = world.add_body(name="forearm", mocap=True, pos=_g9(forearm_pose(gripper, pos, rot)))
+  fa.add_geom(name="forearm", type=_CAPSULE, fromto=_g9([0, 0, 0, 0, -gripper.forearm_length, 0]),
+              size=[*_g9(gripper.forearm_radius), 0.0, 0.0], rgba=[0.6, 0.6, 0.65, 1.0], mass=1.0, **bits)
   for b1, b2 in (("finger_left", "finger_right"), ("forearm", "gripper"), ("forearm", "finger_left"),
                  ("forearm", "finger_right")):
-    ET.SubElement(contact, "exclude", body1=b1, body2=b2)
-  eq = ET.SubElement(root, "equality")
-  ET.SubElement(eq, "weld", name="gripper_drive", body1="gripper", body2="gripper_target",
-                relpose="0 0 0 1 0 0 0", solref=f"{drive.drive_timeconst:.9g} 1")
-  ET.SubElement(eq, "joint", joint1="finger_right", joint2="finger_left", polycoef="0 1 0 0 0",
-                solref="0.01 1")
-  act = ET.SubElement(root, "actuator")
-  ET.SubElement(act, "position", name="grip", joint="finger_left", gear=f"{GRIP_GEAR:.9g}",
-                kp=f"{drive.grip_kp:.9g}", ctrlrange=f"0 {spec.max_width:.9g}",
-                forcerange=f"{-drive.grip_force:.9g} {drive.grip_force:.9g}")
+    spec.add_exclude(bodyname1=b1, bodyname2=b2)
+  weld = spec.add_equality(name="gripper_drive", type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
+                           name1="gripper", name2="gripper_target", solref=[*_g9(drive.drive_timeconst), 1.0])
+  weld.data[:10] = [0.0] * 6 + [1.0, 0.0, 0.0, 0.0]  # anchor 0, relpose the identity (not the initial offset)
+  coupling = spec.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1="finger_right", name2="finger_left",
+                               solref=[0.01, 1.0])
+  coupling.data[:5] = [0.0, 1.0, 0.0, 0.0, 0.0]  # polycoef: q_right = q_left
+  grip = spec.add_actuator(name="grip", trntype=mujoco.mjtTrn.mjTRN_JOINT, target="finger_left",
+                           gear=[GRIP_GEAR, 0.0, 0.0, 0.0, 0.0, 0.0], ctrlrange=[0.0, _g9(gripper.max_width)[0]],
+                           forcerange=_g9([-drive.grip_force, drive.grip_force]))
+  grip.set_to_position(kp=_g9(drive.grip_kp)[0])
 
 
-def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
+def scene_spec(scene: Scene | None = None, library: ObjectLibrary | None = None,
                shelf: ShelfSpec | None = None, config: ModelConfig | None = None,
-               model_name: str = "msmem_shelf") -> str:
-  """The MJCF text of a shelf world: shelf boards, the scene's objects and (optionally) the gripper.
+               model_name: str = "msmem_shelf") -> mujoco.MjSpec:
+  """The `mujoco.MjSpec` of a shelf world: shelf boards, the scene's objects and (optionally) the gripper.
 
   Args:
     scene: objects to add (an unbatched `Scene`); slots with ``class_id > 0`` get a free body ``obj{i}``
@@ -366,46 +412,37 @@ def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
     library: the object library (default: `default_library()`).
     shelf: the compartment (default: `ShelfSpec()`).
     config: options and capacities (default: `ModelConfig()`).
-    model_name: the ``<mujoco model>`` name.
+    model_name: the model name.
 
   Returns:
-    MJCF XML as a string (self-contained; meshes are inline vertex lists).
+    An uncompiled spec (meshes are inline vertex lists); `build_model` compiles it, `scene_mjcf` writes it.
   """
   library = library or default_library()
   shelf = shelf or ShelfSpec()
   config = config or ModelConfig()
   cls, pos, quat = _scene_arrays(scene, library)
-  caps = contact_caps(int(np.sum(cls > 0)), config)
-  root = _root(model_name, config, caps)
-  asset = root.find("asset")
-  used = sorted({int(c) for c in cls if c > 0})
-  for cid in used:
-    obj = library.classes[cid - 1]
-    if obj.kind != "box":
-      ET.SubElement(asset, "mesh", name=f"mesh_{obj.name}", vertex=_fmt(obj.vertices))
-  world = ET.SubElement(root, "worldbody")
-  _add_shelf(world, shelf)
-  for i, cid in enumerate(cls):
-    if cid <= 0:
-      continue
-    obj = library.classes[int(cid) - 1]
-    body = ET.SubElement(world, "body", name=f"obj{i}", pos=_fmt(pos[i]), quat=_fmt(quat[i]))
-    ET.SubElement(body, "freejoint", name=f"obj{i}")
-    geom = dict(name=f"obj{i}", mass=f"{obj.mass:.9g}", friction=f"{obj.friction:.9g} 0.005 0.0001",
-                rgba=_fmt(obj.rgba), contype=str(CONTACT_BITS_OBJECT), conaffinity=str(CONTACT_BITS_OBJECT),
-                condim=str(config.object_condim), material="dummy")
-    if obj.kind == "box":
-      ET.SubElement(body, "geom", type="box", size=_fmt(obj.half_extents), **geom)
-    else:
-      ET.SubElement(body, "geom", type="mesh", mesh=f"mesh_{obj.name}", **geom)
-    if config.midphase_proxy:  # see ModelConfig.midphase_proxy: massless, never collides, never seen by rays
-      ET.SubElement(body, "geom", name=f"obj{i}_midphase", type="sphere", size=_fmt(MIDPHASE_PROXY_RADIUS),
-                    mass="0", contype="0", conaffinity="0", group="5", rgba="0 0 0 0")
+  spec = _new_spec(model_name, config, contact_caps(int(np.sum(cls > 0)), config))
+  _add_shelf(spec, shelf)
+  _add_objects(spec, cls, pos, quat, library, config)
   if config.gripper is not None:
     p, r = gripper_park_pose(shelf, config)
-    _add_gripper(root, world, config.gripper, config.drive, p, r)
-  ET.indent(root, space="  ")
-  return ET.tostring(root, encoding="unicode") + "\n"
+    _add_gripper(spec, config.gripper, config.drive, p, r)
+  return spec
+
+
+def scene_mjcf(scene: Scene | None = None, library: ObjectLibrary | None = None,
+               shelf: ShelfSpec | None = None, config: ModelConfig | None = None,
+               model_name: str = "msmem_shelf") -> str:
+  """The MJCF text (`mujoco.MjSpec.to_xml`) of `scene_spec`: shelf boards, objects and optionally the gripper.
+
+  Args:
+    scene, library, shelf, config, model_name: as for `scene_spec`.
+
+  Returns:
+    MJCF XML as a string (self-contained; meshes are inline vertex lists). Its numbers have MuJoCo's 6
+    significant digits: `build_model` compiles `scene_spec` itself, not this text.
+  """
+  return scene_spec(scene, library, shelf, config, model_name).to_xml()
 
 
 def _scene_arrays(scene: Scene | None, library: ObjectLibrary):
@@ -424,12 +461,10 @@ def gripper_mjcf(config: ModelConfig | None = None, shelf: ShelfSpec | None = No
   config = config or ModelConfig()
   if config.gripper is None:
     raise ValueError("config.gripper must be a GripperSpec for gripper_mjcf")
-  root = _root("msmem_gripper", config, None)
-  world = ET.SubElement(root, "worldbody")
+  spec = _new_spec("msmem_gripper", config, None)
   p, r = gripper_park_pose(shelf or ShelfSpec(), config)
-  _add_gripper(root, world, config.gripper, config.drive, p, r)
-  ET.indent(root, space="  ")
-  return ET.tostring(root, encoding="unicode") + "\n"
+  _add_gripper(spec, config.gripper, config.drive, p, r)
+  return spec.to_xml()
 
 
 def shelf_mjcf(shelf: ShelfSpec | None = None, config: ModelConfig | None = None) -> str:
@@ -478,7 +513,7 @@ class ModelLayout:
 
 
 def model_layout(model: mujoco.MjModel, capacity: int) -> ModelLayout:
-  """The `ModelLayout` of a model built by `scene_mjcf` for a scene of ``capacity`` slots."""
+  """The `ModelLayout` of a model built by `scene_spec` for a scene of ``capacity`` slots."""
   def nid(kind, name):
     return mujoco.mj_name2id(model, kind, name)
 
@@ -508,8 +543,8 @@ def model_layout(model: mujoco.MjModel, capacity: int) -> ModelLayout:
 def build_model(scene: Scene | None = None, library: ObjectLibrary | None = None,
                 shelf: ShelfSpec | None = None, config: ModelConfig | None = None
                 ) -> tuple[mujoco.MjModel, ModelLayout]:
-  """Compile the MJCF of `scene_mjcf` into an ``MjModel`` and read its `ModelLayout`."""
-  model = mujoco.MjModel.from_xml_string(scene_mjcf(scene, library, shelf, config))
+  """Compile `scene_spec` into an ``MjModel`` and read its `ModelLayout`."""
+  model = scene_spec(scene, library, shelf, config).compile()
   capacity = 0 if scene is None else int(np.asarray(scene.class_id).shape[0])
   return model, model_layout(model, capacity)
 
