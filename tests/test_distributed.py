@@ -18,6 +18,8 @@ import sys
 import numpy as np
 import pytest
 
+import hang_guard  # tests/: waits for the child, never for a duration
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "experiments", "generate_grasp_data.py")
 CACHE = os.environ.get("MSMEM_JAX_CACHE", os.path.join(ROOT, ".jax_cache"))
@@ -44,9 +46,9 @@ def _env(devices: int, **extra) -> dict:
   return env
 
 
-def _run_case(case: str, path: str, timeout: float = 240) -> None:
-  proc = subprocess.run([sys.executable, os.path.abspath(__file__), case, path], cwd=ROOT, env=_env(FAKE_DEVICES),
-                        capture_output=True, text=True, timeout=timeout)
+def _run_case(case: str, path: str) -> None:
+  proc = hang_guard.run([sys.executable, os.path.abspath(__file__), case, path], cwd=ROOT, env=_env(FAKE_DEVICES),
+                        capture_output=True, text=True)
   assert proc.returncode == 0, f"case {case!r} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
 
 
@@ -248,15 +250,7 @@ def test_two_processes_write_each_shard_once(tmp_path, reference):
   procs = [subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(2, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
                                      JAX_PROCESS_ID=str(p))) for p in range(2)]
-  outs = []
-  try:
-    for p in procs:
-      outs.append(p.communicate(timeout=240))
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
-        p.wait()
+  outs = hang_guard.communicate_all(procs)
   for p, (so, se) in zip(procs, outs):
     assert p.returncode == 0, f"{so[-2000:]}\n{se[-6000:]}"
   lines = [json.loads(so.strip().splitlines()[-1]) for so, _ in outs]
