@@ -65,16 +65,26 @@ def assert_swept_covers(swept, points, grid=GRID):
   assert swept.sum() < 4 * occupied.sum()
 
 
+# Sideways start offsets of the push below (world 0 is the unperturbed push). A round can rolls off the flat
+# fingertips to either side and how far is chaotic: measured on 2026-12-18 over 76 pushes (start offsets of
+# 0.1-5 mm along x and y, both signs, Euler and implicitfast), the can went 10.2-11.8 cm forward and 0.0-3.0 cm
+# sideways, sideways / forward <= 0.28; the 2 cm sideways bound this test had held at the default start only.
+# These offsets include ones that drift the most (-0.5 mm: 2.9 cm, -1 mm: 2.6 cm sideways).
+PUSH_OFFSETS = (0.0, 1e-4, -5e-4, 1e-3, -1e-3)
+
+
 def test_push_moves_target_and_not_far_object():
   state = settled([("tomato_soup_can", 0.1, 0.22), ("sugar_box", -0.25, 0.2)])
   start, end, h = (0.1, 0.12), (0.1, 0.30), 0.05
-  r = S.execute_push(state, start, end, h, grid=GRID)
-  p0, p1 = state.object_pos()[0], r.state.object_pos()[0]
-  assert p1[0, 1] - p0[0, 1] > 0.04  # the can went into the shelf with the tool
-  assert abs(p1[0, 0] - p0[0, 0]) < 0.02
-  assert np.linalg.norm(p1[1] - p0[1]) < 2e-3  # the far box stayed put
-  assert r.success[0] and r.moved[0, 0] and not r.moved[0, 1] and not r.shelf_hit[0]
-  assert r.held[0] == -1 and r.state.valid[0, :2].all()
+  dx = np.array([[d, 0.0] for d in PUSH_OFFSETS])
+  r = S.execute_push(state, np.asarray(start) + dx, np.asarray(end) + dx, h, grid=GRID)
+  p0, p1 = state.object_pos()[0], r.state.object_pos()
+  forward, sideways = p1[:, 0, 1] - p0[0, 1], np.abs(p1[:, 0, 0] - p0[0, 0])
+  assert np.all(forward > 0.04), forward  # from every start the can went into the shelf with the tool ...
+  assert np.all(sideways < 0.35 * forward), (sideways, forward)  # ... mainly along the push
+  assert np.all(np.linalg.norm(p1[:, 1] - p0[1], axis=-1) < 2e-3)  # the far box stayed put
+  assert r.success.all() and r.moved[:, 0].all() and not r.moved[:, 1].any() and not r.shelf_hit.any()
+  assert np.all(r.held == -1) and r.state.valid[:, :2].all()
   # the swept volume covers the gripper along its path (MuJoCo geometry at the recorded states) ...
   assert_swept_covers(r.swept[0], gripper_points_from_mujoco(r, state.world))
   # ... contains the fingertip segment at push height, and stays away from the far side of the shelf
