@@ -26,38 +26,35 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import jax  # noqa: E402
 
 from experiments.bench_info_gain import device_name  # noqa: E402
-from msmem_jax.belief import uniform_prior  # noqa: E402
-from msmem_jax.geometry import ViewPool  # noqa: E402
-from msmem_jax.grasp.fusion import GraspBuffer  # noqa: E402
+from msmem_jax import configs  # noqa: E402
 from msmem_jax.info_gain import doig, vpp  # noqa: E402
-from msmem_jax.planner.episode import EpisodeConfig, _Observer  # noqa: E402
-from msmem_jax.planner.mmas import Candidates, decide_jit  # noqa: E402
-from msmem_jax.planner.ugs import ugs_step_jit  # noqa: E402
-from msmem_jax.push.swept import push_swept_volumes_for_jit  # noqa: E402
-from msmem_jax.push.ups import ups_pushes_jit  # noqa: E402
+from msmem_jax.planner import agent as A  # noqa: E402
+from msmem_jax.planner.mmas import decide  # noqa: E402
 from msmem_jax.sim import physics as phys  # noqa: E402
 from msmem_jax.sim.library import default_library  # noqa: E402
-from msmem_jax.sim.scene import SceneConfig, sample_scene  # noqa: E402
-from msmem_jax.sim.types import ShelfSpec  # noqa: E402
+from msmem_jax.sim.render import render  # noqa: E402
+from msmem_jax.sim.scene import sample_scene  # noqa: E402
+
+decide_jit = jax.jit(decide, static_argnames=("grid", "predictor", "params"))
 
 
 def setup(preset: str, seed: int, views=(245, 240, 250)):
-  cfg = EpisodeConfig.preset(preset)
-  lib, shelf = default_library(), ShelfSpec()
-  scene = sample_scene(jax.random.key(seed), SceneConfig(), lib, shelf)
-  state, _ = phys.settle(phys.init_state(scene, lib, shelf), cfg.settle_time)
+  """A settled scene of the preset observed from ``views``, and the agent's candidates for it."""
+  chosen = configs.get(preset)
+  cfg, lib = chosen.episode, default_library()
+  scene = sample_scene(jax.random.key(seed), chosen.scene, lib, cfg.shelf)
+  state, _ = phys.settle(phys.init_state(scene, lib, cfg.shelf), cfg.settle_time)
   sc = state.scene(0)
-  pool = ViewPool.default(stride=cfg.ig_stride, intrinsics=cfg.intrinsics)
-  obs = _Observer(cfg, lib, shelf)
-  belief = uniform_prior(cfg.grid, lib.n_classes)
+  acfg, pools, params = cfg.agent("ms-mem", lib.n_classes), cfg.pools(), A.AgentParams()
+  agent = A.init_state(acfg, pools.views.num_views)
+  update = jax.jit(A.update, static_argnames=("config", "observe", "manipulate"))
   for v in views:
-    belief = obs(belief, sc, pool.poses[v])
-  pushes = ups_pushes_jit(belief, cfg.grid, jax.random.key(1), cfg.ups, shelf)
-  swept = push_swept_volumes_for_jit(pushes, cfg.grid, shelf, None, cfg.skill)
-  fpp_pool = ViewPool.create(pool.poses, cfg.intrinsics, cfg.fpp_stride)
-  _, grasps = ugs_step_jit(GraspBuffer.empty(cfg.grasp_capacity), belief, fpp_pool, cfg.grid, jax.random.key(2),
-                           cfg.ugs, shelf)
-  return cfg, belief, Candidates(pushes, swept, grasps), pool
+    pose = pools.views.poses[v]
+    depth, labels = render(sc, cfg.intrinsics, pose, lib, cfg.shelf, stride=cfg.obs_stride)
+    agent = update(agent, A.view_action(v, acfg), A.Observation(depth, labels, pose, False), params, acfg,
+                   manipulate=False)
+  _, cands = jax.jit(A.propose, static_argnames=("config",))(agent, jax.random.key(1), params, acfg, pools)
+  return cfg, agent.belief, cands, pools.views
 
 
 def timed(fn, repeats: int):

@@ -35,7 +35,7 @@ def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out:
   """Run the grid of episodes; returns ``{policy: [per-episode dict of metric arrays]}``."""
   import jax
 
-  from msmem_jax.planner.episode import run_episode
+  from msmem_jax.eval.episodes import run_episode
 
   done: dict[tuple[str, int], dict] = {}
   path = os.path.join(out, "episodes.jsonl") if out else None
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
   if args.scenes < 1 or args.steps < 1:
     ap.error("--scenes and --steps must be positive")
   policies = tuple(p for p in args.policies.split(",") if p)
-  from msmem_jax.planner.episode import POLICIES, EpisodeConfig
+  from msmem_jax.eval.episodes import POLICIES
 
   bad = [p for p in policies if p not in POLICIES]
   if bad:
@@ -121,13 +121,11 @@ def main(argv=None) -> int:
   if args.cache:
     jax.config.update("jax_compilation_cache_dir", args.cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  from msmem_jax.sim.scene import SceneConfig
+  from msmem_jax import configs
 
-  from msmem_jax.planner.episode import TINY_SCENE
-
-  config = EpisodeConfig.preset("tiny" if args.tiny else args.preset)
+  config = configs.get("tiny" if args.tiny else args.preset).episode
   scene_kind = args.scene or ("sparse" if args.tiny else "default")
-  scene_config = TINY_SCENE if scene_kind == "sparse" else SceneConfig()
+  scene_config = configs.get("tiny" if scene_kind == "sparse" else "small").scene
   if args.first_manipulation is not None:
     config = dataclasses.replace(config, manipulation_steps=(args.first_manipulation, config.manipulation_steps[1]))
   t0 = time.time()
@@ -137,7 +135,7 @@ def main(argv=None) -> int:
   print("\n" + md)
   print(f"{len(policies) * args.scenes} episodes in {time.time() - t0:.1f} s on {jax.default_backend()}")
   if args.out:
-    from msmem_jax.planner import figures
+    from msmem_jax.eval import figures
 
     with open(os.path.join(args.out, "table1.md"), "w") as f:
       f.write(md)

@@ -13,7 +13,6 @@ MuJoCo or the rest of msmem_jax; the command functions import them.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -38,14 +37,12 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   import jax
   import numpy as np
 
-  from msmem_jax.planner import figures
-  from msmem_jax.planner.episode import EpisodeConfig, run_episode
-  from msmem_jax.sim.scene import SceneConfig
+  from msmem_jax import configs
+  from msmem_jax.eval import figures
+  from msmem_jax.eval.episodes import run_episode
 
-  from msmem_jax.planner.episode import TINY_SCENE
-
-  config = EpisodeConfig.preset(preset)
-  scene_cfg = dataclasses.replace(TINY_SCENE if preset == "tiny" else SceneConfig(), hard=hard)
+  chosen = configs.get(preset, scene=dict(hard=hard))
+  config, scene_cfg = chosen.episode, chosen.scene
   results, rows = [], []
   t0 = time.time()
   if out:

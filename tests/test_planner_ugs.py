@@ -12,18 +12,19 @@ from msmem_jax.geometry import ViewPool
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.proposer import geometric_grasp_proposals
 from msmem_jax.models.seam import NNXProposer, nnx_proposer
-from msmem_jax.planner import EpisodeConfig
-from msmem_jax.planner.ugs import ugs_step, ugs_step_jit
+from msmem_jax import configs
+from msmem_jax.planner.ugs import ugs_step
 from msmem_jax.sim.groundtruth import ground_truth
 from msmem_jax.sim.library import default_library
 from msmem_jax.testing.scenes import upright_scene
 
-TINY = EpisodeConfig.preset("tiny")
+TINY = configs.get("tiny").episode
 GRID, UGS = TINY.grid, TINY.ugs
 POOL = ViewPool.default(stride=40)
 CAPACITY = 4
 WEIGHT_SHAPE = (11, 13)
 _TRACES = [0]
+_ugs_step = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer"))
 
 
 class EvidenceScaledProposer(nnx.Module):
@@ -58,20 +59,20 @@ def _equal(a, b):
 def test_nnx_proposer_weights_are_traced_and_the_step_compiles_once(belief):
   key = jax.random.key(4)
   empty = GraspBuffer.empty(CAPACITY)
-  ref_buf, ref = ugs_step_jit(empty, belief, POOL, GRID, key, UGS)  # the geometric proposer
+  ref_buf, ref = _ugs_step(empty, belief, POOL, GRID, key, UGS)  # the geometric proposer
   assert int(ref.valid.sum()) >= 1
   prop, one = nnx_proposer(EvidenceScaledProposer(1.0, UGS.proposer))
   prop_b, zero = nnx_proposer(EvidenceScaledProposer(0.0, UGS.proposer))
   assert prop == prop_b and hash(prop) == hash(prop_b)
   t0 = _TRACES[0]
-  buf1, c1 = ugs_step_jit(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=one)
-  buf0, c0 = ugs_step_jit(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=zero)
+  buf1, c1 = _ugs_step(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=one)
+  buf0, c0 = _ugs_step(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=zero)
   assert _TRACES[0] - t0 == 1  # the second weights reuse the compiled step
   # the weights decide the proposals: w = 1 is the geometric proposer exactly; w = 0 fuses nothing
   _equal((buf1, c1), (ref_buf, ref))
   assert not bool(np.any(np.asarray(buf0.valid))) and not bool(np.any(np.asarray(c0.valid)))
   # the weights are an input of the compiled step, not a constant baked into it
-  lines = ugs_step_jit.lower(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=one).as_text()
+  lines = _ugs_step.lower(empty, belief, POOL, GRID, key, UGS, proposer=prop, proposer_params=one).as_text()
   lines = lines.splitlines()
   ty = "tensor<{}x{}xf32>".format(*WEIGHT_SHAPE)
   main = next(ln for ln in lines if "func.func public @main(" in ln).split(") -> ")[0]

@@ -15,6 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from msmem_jax._validate import check_finite_vector
+from msmem_jax.robot.workspace import ShelfSpec
+
+#: Voxel sizes (metres) of the named grids (`GridSpec.preset`); their bounds come from the workspace.
+GRID_PRESETS: dict[str, float] = {"tiny": 0.02, "small": 0.01, "paper": 0.005}
+#: Grid bounds are rounded outwards to multiples of this (metres), so every preset shares one box.
+GRID_SNAP = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,17 +71,29 @@ class GridSpec:
     return cls(tuple(lo.tolist()), float(voxel_size), shape)
 
   @classmethod
-  def preset(cls, name: str) -> "GridSpec":
-    """A named grid over the default shelf compartment: ``"small"`` (1 cm) or ``"paper"`` (5 mm).
+  def for_workspace(cls, shelf, voxel_size: float, snap: float = GRID_SNAP) -> "GridSpec":
+    """The grid of ``voxel_size`` voxels over a shelf compartment (`msmem_jax.robot.ShelfSpec`).
 
-    Both cover x ∈ [−0.40, 0.40], y ∈ [0, 0.40], z ∈ [0, 0.26] (the 0.78 × 0.40 × 0.255 m interior and
-    the inner faces of its walls).
+    The box is the interior, widened on each side wall by half the board thickness (so the wall faces the
+    cameras see are on the grid), then rounded outwards to multiples of ``snap`` metres. For the default
+    0.78 × 0.40 × 0.255 m compartment that is x ∈ [−0.40, 0.40], y ∈ [0, 0.40], z ∈ [0, 0.26].
     """
+    pad = np.array([0.5 * float(shelf.thickness), 0.0, 0.0])
+    lo = np.asarray(shelf.interior_lower, np.float64) - pad
+    hi = np.asarray(shelf.interior_upper, np.float64) + pad
+    lo = np.floor(lo / snap + 1e-9) * snap
+    hi = np.ceil(hi / snap - 1e-9) * snap
+    return cls.from_bounds(np.round(lo, 9), np.round(hi, 9), voxel_size)
+
+  @classmethod
+  def preset(cls, name: str, shelf=None) -> "GridSpec":
+    """A named resolution over a shelf compartment (default: the default `ShelfSpec`): ``"tiny"`` (2 cm),
+    ``"small"`` (1 cm) or ``"paper"`` (5 mm), via `for_workspace`."""
     try:
-      lower, upper, vs = GRID_PRESETS[name]
+      vs = GRID_PRESETS[name]
     except KeyError:
       raise ValueError(f"unknown grid preset {name!r}; choose one of {sorted(GRID_PRESETS)}") from None
-    return cls.from_bounds(lower, upper, vs)
+    return cls.for_workspace(ShelfSpec() if shelf is None else shelf, vs)
 
   # ------------------------------------------------------------------------------- properties
   @property
@@ -151,8 +169,4 @@ class GridSpec:
     return f"GridSpec(origin=({o}), voxel_size={self.voxel_size:.4g}, shape={self.shape})"
 
 
-#: Named grids: (lower corner, upper corner, voxel size), metres in the shelf frame (DESIGN.md §1).
-GRID_PRESETS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
-    "small": ((-0.40, 0.0, 0.0), (0.40, 0.40, 0.26), 0.01),
-    "paper": ((-0.40, 0.0, 0.0), (0.40, 0.40, 0.26), 0.005),
-}
+

@@ -1,6 +1,6 @@
-"""MS-MEM planning: belief predictors (σ_o, σ_p, σ_g), UGS grasp candidates, MMAS `decide`, closed-loop episodes.
+"""MS-MEM planning: belief predictors (σ_o, σ_p, σ_g), UGS grasp candidates, MMAS `decide` and the pure agent step.
 
-Importing this package loads MuJoCo (the episode runner drives the simulator)."""
+Simulator-free: closed-loop episodes against the simulator are `msmem_jax.eval.episodes`."""
 
 from msmem_jax.planner.predictors import GeometricPredictor
 from msmem_jax.planner.predictors import GeometricPredictorConfig
@@ -20,8 +20,12 @@ from msmem_jax.planner.mmas import decide_jit
 from msmem_jax.planner.ugs import GraspCandidates
 from msmem_jax.planner.ugs import UGSConfig
 from msmem_jax.planner.ugs import ugs_step
-from msmem_jax.planner.episode import POLICIES
-from msmem_jax.planner.episode import EpisodeConfig
-from msmem_jax.planner.episode import EpisodeResult
-from msmem_jax.planner.episode import run_episode
-from msmem_jax.planner.batched import run_episodes
+from msmem_jax.planner.agent import POLICIES
+from msmem_jax.planner.agent import Action
+from msmem_jax.planner.agent import AgentConfig
+from msmem_jax.planner.agent import AgentParams
+from msmem_jax.planner.agent import AgentState
+from msmem_jax.planner.agent import Observation
+from msmem_jax.planner.agent import Policy
+from msmem_jax.planner.agent import Pools
+from msmem_jax.planner.agent import agent_step

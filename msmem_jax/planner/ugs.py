@@ -96,7 +96,6 @@ class UGSConfig:
     fusion: `FusionConfig` of FE-UMGF.
     collision: `CollisionConfig` of the executability check against the belief.
     min_affordance: executable grasps need E[q] ≥ this.
-    skill: the simulator's `SkillConfig` (the swept volume follows its grasp path).
   """
 
   fpp_points: int = 2048
@@ -105,26 +104,24 @@ class UGSConfig:
   fusion: FusionConfig = FusionConfig()
   collision: CollisionConfig = CollisionConfig(pairs_per_grasp=None)
   min_affordance: float = 0.5
-  skill: SkillConfig = SkillConfig()
 
   def __post_init__(self):
     if isinstance(self.fpp_points, bool) or int(self.fpp_points) != self.fpp_points or self.fpp_points < 1:
       raise ValueError(f"UGSConfig.fpp_points must be a positive integer, got {self.fpp_points!r}")
     if not 0.0 <= float(self.min_affordance) <= 1.0:
       raise ValueError(f"UGSConfig.min_affordance must lie in [0, 1], got {self.min_affordance!r}")
-    for name, cls in (("proposer", ProposerConfig), ("fusion", FusionConfig), ("collision", CollisionConfig),
-                      ("skill", SkillConfig)):
+    for name, cls in (("proposer", ProposerConfig), ("fusion", FusionConfig), ("collision", CollisionConfig)):
       if not isinstance(getattr(self, name), cls):
         raise ValueError(f"UGSConfig.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
 
 
-def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, shelf: ShelfSpec,
-                           spec: GripperSpec, config: UGSConfig) -> GraspCandidates:
+def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, shelf: ShelfSpec, spec: GripperSpec,
+                           config: UGSConfig, skill: SkillConfig = SkillConfig()) -> GraspCandidates:
   """Steps 4–5: executability against ``belief`` and swept volumes of a fused buffer's grasps."""
   pose = buffer_to_pose(buffer, spec=spec)
   col = belief_grasp_collisions(belief, grid, pose.pos, pose.rot, pose.width, shelf, spec, config.collision)
   valid = buffer.valid & col.free & (buffer.affordance >= config.min_affordance)
-  swept = grasp_swept_volume(grid, pose.pos, pose.rot, pose.width, shelf=shelf, spec=spec, skill=config.skill)
+  swept = grasp_swept_volume(grid, pose.pos, pose.rot, pose.width, shelf=shelf, spec=spec, skill=skill)
   swept = swept & valid[:, None, None, None]
   return GraspCandidates(pose.pos, pose.rot, pose.approach, pose.baseline, pose.width, pose.pos[:, :2],
                          buffer.affordance, buffer.uncertainty, valid, swept)
@@ -132,7 +129,8 @@ def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, 
 
 def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec, key,
              config: UGSConfig = UGSConfig(), shelf: ShelfSpec = ShelfSpec(), spec: GripperSpec = GripperSpec(),
-             proposer: Callable | None = None, proposer_params=None) -> tuple[GraspBuffer, GraspCandidates]:
+             proposer: Callable | None = None, proposer_params=None,
+             skill: SkillConfig = SkillConfig()) -> tuple[GraspBuffer, GraspCandidates]:
   """One UGS step: FPP → proposals G'_t → FE-UMGF → executable candidates (see the module docstring).
 
   Args:
@@ -147,6 +145,7 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
       proposer with ``config.proposer``.
     proposer_params: the proposer's parameters, any pytree, passed as its ``params`` (traced: new values do
       not recompile); None for the geometric proposer, which has none.
+    skill: the robot's `SkillConfig` (static): the swept volumes follow its grasp path.
 
   Returns:
     ``(G_t, candidates)``.
@@ -170,8 +169,8 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
   else:
     new = proposer(proposer_params, belief, grid, surface, k_prop)
   fused = fuse(buffer, new, config.fusion)
-  return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config)
+  return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config, skill)
 
 
 #: `ugs_step` jitted; ``grid``, ``config``, ``shelf``, ``spec`` and ``proposer`` are static, ``proposer_params`` traced.
-ugs_step_jit = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer"))
+ugs_step_jit = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer", "skill"))

@@ -17,5 +17,3 @@ from msmem_jax.sim.skills import Grasp, SkillConfig, SkillResult, execute_grasp,
 from msmem_jax.sim.render import (CastConfig, Hits, Polytopes, cast_ray, cast_rays, render_rays, render_views,
                                   render_worlds, scene_polytopes)
 from msmem_jax.sim.groundtruth import GroundTruth, GroundTruthConfig, column_fill, ground_truth, ground_truth_batch
-from msmem_jax.sim.metrics import (DropConfig, OccupancyIoU, SemanticIoU, beta_ece, dirichlet_ece, dropped_objects,
-                                   expected_calibration_error, object_displacement, occupancy_iou, semantic_iou)

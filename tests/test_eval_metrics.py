@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msmem_jax.sim import metrics as M
+from msmem_jax.eval import metrics as M
 from msmem_jax.sim.types import Scene, ShelfSpec
 
 

@@ -1,0 +1,12 @@
+"""Evaluation: closed-loop episodes that join the agent (`msmem_jax.planner`) and the simulator (`msmem_jax.sim`),
+their metrics (IoU, displacement, drops, calibration) and figures.
+
+Importing this package loads MuJoCo.
+"""
+
+from msmem_jax.eval.episodes import POLICIES
+from msmem_jax.eval.episodes import EpisodeConfig
+from msmem_jax.eval.episodes import EpisodeResult
+from msmem_jax.eval.episodes import StepLog
+from msmem_jax.eval.episodes import run_episode
+from msmem_jax.eval.episodes import run_episodes

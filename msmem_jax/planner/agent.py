@@ -1,0 +1,312 @@
+r"""The agent: pure, jittable functions from what the robot sensed to what it does next. No simulator.
+
+A closed loop alternates the agent and the world. The world is the simulator in `msmem_jax.eval.episodes`, or a
+real robot and camera. Each step the agent does three things:
+
+1. `propose`: push candidates (UPS, or MEM's random frontier sampler) with their swept volumes, and grasp
+   candidates (`ugs.ugs_step`: FPP, proposer, FE-UMGF fusion into the grasp buffer, executability, swept
+   volumes). A skill the policy lacks gets an empty, fixed-size set.
+2. `choose`: one MMAS `decide` over views, pushes and grasps. The result is an `Action`: the skill, the
+   candidate's parameters for the robot, the follow-up view and the scores. When a follow-up view is
+   pending (the best view v* after a manipulation, MEM), the action is that view whatever was proposed, and
+   the grasp buffer keeps its previous value.
+3. `update`: the world has executed the action and reports an `Observation`. For a view it is a depth and
+   label image, which σ_o fuses; the view is then marked visited. For a push, σ_p always predicts the new
+   belief. For a grasp, σ_g predicts it only if the grasp succeeded: the robot feels an empty gripper.
+   After any manipulation the visited views are cleared and v* becomes the pending follow-up.
+
+`agent_step(state, observation, action, key, allowed, params, config, pools)` is ``update`` followed by
+``propose`` and ``choose``. Every function is single-agent: batch with `jax.vmap`, which the episode runner
+does over scenes. All shapes are static (candidate capacities, grid, view pool), so each function compiles
+once per `AgentConfig`. ``config`` is static; ``params`` (`AgentParams`: the predictor's and proposer's
+weights) are traced (`msmem_jax.models.seam`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from msmem_jax.belief import Belief, uniform_prior
+from msmem_jax.geometry.camera import Intrinsics, ViewPool
+from msmem_jax.geometry.grid import GridSpec
+from msmem_jax.grasp.fusion import GraspBuffer
+from msmem_jax.planner.mmas import GRASP, PUSH, VIEW, Candidates, DecideParams, Decision, decide
+from msmem_jax.planner.predictors import GeometricPredictor, Predictor
+from msmem_jax.planner.ugs import GraspCandidates, UGSConfig, ugs_step
+from msmem_jax.push.candidates import PushCandidates
+from msmem_jax.push.frontier import FrontierConfig, random_frontier_pushes
+from msmem_jax.push.swept import push_swept_volumes_for
+from msmem_jax.push.ups import UPSConfig, ups_pushes
+from msmem_jax.robot.gripper import GripperSpec
+from msmem_jax.robot.motion import SkillConfig
+from msmem_jax.robot.workspace import ShelfSpec
+
+__all__ = ["POLICIES", "Action", "AgentConfig", "AgentParams", "AgentState", "Observation", "Policy", "Pools",
+           "agent_step", "choose", "init_state", "propose", "update", "view_action"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+  """Which skills a policy has and how manipulations are scored (DOIG with the CDC term, or OIG)."""
+
+  name: str
+  push: bool
+  grasp: bool
+  cdc: bool
+
+
+#: MS-MEM §IV-A: ``ms-mem`` (views, pushes and grasps, DOIG), ``no-cdc`` (the same with OIG), ``push-only``
+#: (views and pushes with OIG: vanilla MEM) and ``grasp-only`` (views and grasps, DOIG).
+POLICIES: dict[str, Policy] = {
+    "ms-mem": Policy("ms-mem", push=True, grasp=True, cdc=True),
+    "no-cdc": Policy("no-cdc", push=True, grasp=True, cdc=False),
+    "push-only": Policy("push-only", push=True, grasp=False, cdc=False),
+    "grasp-only": Policy("grasp-only", push=False, grasp=True, cdc=True),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+  """Everything the agent needs besides its state and weights (hashable: a static argument).
+
+  Attributes:
+    policy: the `Policy`.
+    grid: the belief's `GridSpec`.
+    intrinsics: the camera's `Intrinsics` (images fused by σ_o).
+    obs_stride: pixel stride of the observation images.
+    push_sampler: ``"ups"`` or ``"random"`` (MEM's frontier sampler); ups, frontier: their configs.
+    grasp_capacity: the grasp buffer's capacity (= grasp candidates).
+    ugs: `UGSConfig`.
+    decide: `DecideParams`. Its skill switches and ``use_cdc`` come from ``policy`` (`decide_params`).
+    predictor: σ_o / σ_p / σ_g (static part). proposer: the UGS grasp proposer (static part; None: geometric).
+    n_classes: semantic classes of the belief, background included.
+    shelf, gripper, skill: the robot (workspace, gripper geometry, motions). The planner's swept volumes and
+      collision paths follow them, and so does the robot that executes the actions.
+  """
+
+  policy: Policy = POLICIES["ms-mem"]
+  grid: GridSpec = GridSpec.preset("small")
+  intrinsics: Intrinsics = Intrinsics.mem()
+  obs_stride: int = 4
+  push_sampler: str = "ups"
+  ups: UPSConfig = UPSConfig()
+  frontier: FrontierConfig = FrontierConfig()
+  grasp_capacity: int = 16
+  ugs: UGSConfig = UGSConfig()
+  decide: DecideParams = DecideParams()
+  predictor: Predictor = GeometricPredictor()
+  proposer: Callable | None = None
+  n_classes: int = 15
+  shelf: ShelfSpec = ShelfSpec()
+  gripper: GripperSpec = GripperSpec()
+  skill: SkillConfig = SkillConfig()
+
+  def __post_init__(self):
+    if not isinstance(self.policy, Policy):
+      raise ValueError(f"AgentConfig.policy must be a Policy, got {type(self.policy).__name__}")
+    if self.push_sampler not in ("ups", "random"):
+      raise ValueError(f"AgentConfig.push_sampler must be 'ups' or 'random', got {self.push_sampler!r}")
+    if not isinstance(self.grid, GridSpec):
+      raise ValueError(f"AgentConfig.grid must be a GridSpec, got {type(self.grid).__name__}")
+
+  @property
+  def decide_params(self) -> DecideParams:
+    """``decide`` with the policy's skill switches and scoring."""
+    p = self.policy
+    return dataclasses.replace(self.decide, allow_push=p.push, allow_grasp=p.grasp, use_cdc=p.cdc)
+
+  @property
+  def push_capacity(self) -> int:
+    return self.ups.capacity if self.push_sampler == "ups" else self.frontier.n_points
+
+
+class AgentParams(NamedTuple):
+  """The traced weights: the predictor's and the proposer's (any pytrees; None for the geometric ones)."""
+
+  predictor: object = None
+  proposer: object = None
+
+
+class Pools(NamedTuple):
+  """The view pools the agent scores (IG, VPP) and finds the front surface with (FPP)."""
+
+  views: ViewPool
+  fpp: ViewPool
+
+
+@struct.dataclass
+class AgentState:
+  """What the agent carries from step to step.
+
+  Attributes:
+    belief: the belief Φ_t.
+    buffer: the fused grasp buffer G_t (FE-UMGF).
+    visited: ``(V,)`` bool, the pool views observed since the last manipulation.
+    forced_view: ``()`` int32, the pending follow-up view v* (−1: none).
+  """
+
+  belief: Belief
+  buffer: GraspBuffer
+  visited: jax.Array
+  forced_view: jax.Array
+
+
+@struct.dataclass
+class Observation:
+  """What the world reports after an action.
+
+  Attributes:
+    depth: ``(H, W)`` depth image (metres along the optical axis; ≤ 0 or non-finite: no return) of a view.
+    labels: ``(H, W)`` int32 class image.
+    pose: ``(4, 4)`` camera-to-world pose (OpenCV convention).
+    success: for a grasp: the object was held and removed (σ_g applies only then).
+  """
+
+  depth: jax.Array
+  labels: jax.Array
+  pose: jax.Array
+  success: jax.Array
+
+
+@struct.dataclass
+class Action:
+  """What the agent does next.
+
+  Attributes:
+    skill: ``()`` int32: `mmas.VIEW`, `mmas.PUSH` or `mmas.GRASP`.
+    index: ``()`` int32: the view, push or grasp index.
+    view: ``()`` int32: the view to observe (VIEW) or the follow-up view v* (manipulations).
+    forced: ``()`` bool: a pending follow-up view, not a decision.
+    push_start_xy, push_end_xy: ``(2,)``; push_height: ``()``: the push segment (fingertip centre).
+    grasp_pos: ``(3,)``; grasp_rot: ``(3, 3)``; grasp_width: ``()``: the grasp pose.
+    center_xy: ``(2,)`` the grasp centre's x, y (σ_g); swept: ``(nx, ny, nz)`` the tool's swept volume.
+  """
+
+  skill: jax.Array
+  index: jax.Array
+  view: jax.Array
+  forced: jax.Array
+  push_start_xy: jax.Array
+  push_end_xy: jax.Array
+  push_height: jax.Array
+  grasp_pos: jax.Array
+  grasp_rot: jax.Array
+  grasp_width: jax.Array
+  center_xy: jax.Array
+  swept: jax.Array
+
+
+def init_state(config: AgentConfig, num_views: int) -> AgentState:
+  """The prior belief, an empty grasp buffer, no view visited, nothing pending."""
+  return AgentState(uniform_prior(config.grid, config.n_classes), GraspBuffer.empty(config.grasp_capacity),
+                    jnp.zeros((num_views,), bool), jnp.asarray(-1, jnp.int32))
+
+
+def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, pools: Pools):
+  """Step 1: this step's `Candidates` and the state with the fused grasp buffer."""
+  k_push, k_grasp = jax.random.split(key)
+  pol, grid, buffer = config.policy, config.grid, state.buffer
+  if pol.push:
+    if config.push_sampler == "ups":
+      pushes = ups_pushes(state.belief, grid, k_push, config.ups, config.shelf)
+    else:
+      pushes = random_frontier_pushes(state.belief, grid, k_push, config.frontier, config.shelf)
+    push_swept = push_swept_volumes_for(pushes, grid, config.shelf, config.gripper, config.skill)
+  else:
+    pushes = PushCandidates.empty(config.push_capacity)
+    push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
+  if pol.grasp:
+    buffer, grasps = ugs_step(buffer, state.belief, pools.fpp, grid, k_grasp, config.ugs, config.shelf,
+                              config.gripper, proposer=config.proposer, proposer_params=params.proposer,
+                              skill=config.skill)
+  else:
+    grasps = GraspCandidates.empty(config.grasp_capacity, grid)
+  # a pending follow-up view keeps the buffer as it was (the step is not a decision)
+  pending = state.forced_view >= 0
+  buffer = jax.tree.map(lambda old, new: jnp.where(pending, old, new), state.buffer, buffer)
+  return state.replace(buffer=buffer), Candidates(pushes, push_swept, grasps)
+
+
+def choose(state: AgentState, candidates: Candidates, allowed, params: AgentParams, config: AgentConfig,
+           pools: Pools) -> tuple[Action, Decision]:
+  """Step 2: the `Action` (and the full `Decision` with its scores) for this step's candidates.
+
+  ``allowed``: traced bool; False forces a view (MEM's manipulation window, no manipulation after a drop).
+  """
+  pending = state.forced_view >= 0
+  d = decide(state.belief, candidates, pools.views, config.grid, config.predictor, config.decide_params,
+             state.visited, jnp.asarray(allowed, bool) & ~pending, predictor_params=params.predictor)
+  return _action(d, candidates, state.forced_view), d
+
+
+def view_action(view, config: AgentConfig, forced=False) -> Action:
+  """Observing pool view ``view`` as an `Action` (the initial view; a pending follow-up view when no agent of
+  a batch decides this step, so that no candidates are needed)."""
+  z2, z0 = jnp.zeros((2,), jnp.float32), jnp.zeros((), jnp.float32)
+  view = jnp.asarray(view, jnp.int32)
+  return Action(jnp.asarray(VIEW, jnp.int32), view, view, jnp.asarray(forced, bool), z2, z2, z0,
+                jnp.zeros((3,), jnp.float32), jnp.eye(3, dtype=jnp.float32), z0, z2, jnp.zeros(config.grid.shape, bool))
+
+
+def _action(d: Decision, cands: Candidates, forced_view) -> Action:
+  pc, gc = cands.pushes, cands.grasps
+  pending = forced_view >= 0
+  skill = jnp.where(pending, VIEW, d.skill).astype(jnp.int32)
+  index = jnp.where(pending, forced_view, d.index).astype(jnp.int32)
+  view = jnp.where(pending, forced_view, d.next_view).astype(jnp.int32)
+  ip = jnp.clip(d.index, 0, max(pc.capacity - 1, 0))
+  ig = jnp.clip(d.index, 0, max(gc.capacity - 1, 0))
+
+  def pick(x, i, n):
+    return x[i] if n else jnp.zeros(x.shape[1:], x.dtype)
+
+  swept_p = pick(cands.push_swept, ip, pc.capacity)
+  swept_g = pick(gc.swept, ig, gc.capacity)
+  swept = jnp.where(skill == PUSH, swept_p, jnp.where(skill == GRASP, swept_g, False))
+  return Action(skill, index, view, pending, pick(pc.start_xy, ip, pc.capacity), pick(pc.end_xy, ip, pc.capacity),
+                pick(pc.height, ip, pc.capacity), pick(gc.pos, ig, gc.capacity), pick(gc.rot, ig, gc.capacity),
+                pick(gc.width, ig, gc.capacity), pick(gc.center_xy, ig, gc.capacity), swept)
+
+
+def update(state: AgentState, action: Action, observation: Observation, params: AgentParams, config: AgentConfig,
+           observe: bool = True, manipulate: bool = True) -> AgentState:
+  """Step 3: the state after the world executed ``action`` and reported ``observation`` (module docstring).
+
+  ``observe`` / ``manipulate`` (static) leave out the σ_o or the σ_p / σ_g branch when the caller knows that
+  no agent of a batch needs it (under `jax.vmap` both branches would be computed).
+  """
+  grid, pred = config.grid, config.predictor
+  is_view = action.skill == VIEW
+  belief = state.belief
+  visited = state.visited
+  if observe:
+    seen = pred.observe(params.predictor, belief, observation.depth, observation.labels, config.intrinsics,
+                        observation.pose, grid, stride=config.obs_stride)
+    belief = jax.tree.map(lambda n, o: jnp.where(is_view, n, o), seen, belief)
+    visited = jnp.where(is_view, visited.at[jnp.clip(action.view, 0, visited.shape[0] - 1)].set(True), visited)
+  if manipulate:
+    if config.policy.push:
+      pushed = pred.push(params.predictor, state.belief, action.push_start_xy, action.push_end_xy, action.swept, grid)
+      belief = jax.tree.map(lambda n, o: jnp.where(action.skill == PUSH, n, o), pushed, belief)
+    if config.policy.grasp:
+      grasped = pred.grasp(params.predictor, state.belief, action.center_xy, action.swept, grid)
+      ok = (action.skill == GRASP) & jnp.asarray(observation.success, bool)
+      belief = jax.tree.map(lambda n, o: jnp.where(ok, n, o), grasped, belief)
+  manip = ~is_view
+  visited = jnp.where(manip, jnp.zeros_like(visited), visited)
+  forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)
+  return state.replace(belief=belief, visited=visited, forced_view=forced)
+
+
+def agent_step(state: AgentState, observation: Observation, action: Action, key, allowed, params: AgentParams,
+               config: AgentConfig, pools: Pools) -> tuple[AgentState, Action, Decision]:
+  """`update` with the world's report on ``action``, then `propose` and `choose` the next action."""
+  state = update(state, action, observation, params, config)
+  state, cands = propose(state, key, params, config, pools)
+  nxt, d = choose(state, cands, allowed, params, config, pools)
+  return state, nxt, d
