@@ -3,8 +3,10 @@ r"""The seam for weights: a learned module enters the jitted planner as a static
 The planner's jitted programs take a belief predictor (σ_o / σ_p / σ_g, `planner.predictors.Predictor`) and a
 grasp proposer (`planner.ugs.ugs_step`) as **static** arguments, and their parameters as **traced** ones::
 
+  decide_jit = jax.jit(mmas.decide, static_argnames=("grid", "predictor", "params"))
+  ugs_jit = jax.jit(ugs.ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer", "skill"))
   decide_jit(belief, candidates, pool, grid, predictor=pred, predictor_params=params, ...)
-  ugs_step_jit(buffer, belief, pool, grid, key, proposer=prop, proposer_params=params, ...)
+  ugs_jit(buffer, belief, pool, grid, key, proposer=prop, proposer_params=params, ...)
 
 A Flax NNX module is split the NNX way, ``graphdef, state = nnx.split(module)``: the `nnx.GraphDef` (the
 module's structure and its static attributes; hashable, equal for every instance of one architecture) is the
@@ -17,7 +19,7 @@ architecture, and the weights are arguments of that program, not constants copie
   d = decide_jit(belief, cands, pool, grid, predictor=pred, predictor_params=other_params)  # no recompilation
 
   prop, params = nnx_proposer(fe_vmf)          # an nnx.Module: (belief, grid, surface, key) → GraspBuffer
-  buffer, grasps = ugs_step_jit(buffer, belief, pool, grid, key, proposer=prop, proposer_params=params)
+  buffer, grasps = ugs_jit(buffer, belief, pool, grid, key, proposer=prop, proposer_params=params)
 
 The module is rebuilt from ``params`` at every call and used read-only: whatever it writes to its variables
 inside the planner (batch statistics, RNG counters) is discarded. Put it in evaluation mode before splitting

@@ -16,7 +16,6 @@ from msmem_jax.planner.mmas import Candidates
 from msmem_jax.planner.mmas import DecideParams
 from msmem_jax.planner.mmas import Decision
 from msmem_jax.planner.mmas import decide
-from msmem_jax.planner.mmas import decide_jit
 from msmem_jax.planner.ugs import GraspCandidates
 from msmem_jax.planner.ugs import UGSConfig
 from msmem_jax.planner.ugs import ugs_step

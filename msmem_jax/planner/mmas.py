@@ -19,7 +19,7 @@ their IG are evaluated in batches of ``batch_size`` candidates (`jax.lax.map`) t
 
 The predictor is static and its parameters are traced (``predictor=``, ``predictor_params=``; see
 `predictors.Predictor` and `msmem_jax.models.seam`): a learned σ_p / σ_g with new weights reuses the
-compiled `decide_jit`, and its weights are arguments of the program, not constants baked into it.
+compiled ``jax.jit(decide, static_argnames=("grid", "predictor", "params"))``, and its weights are arguments of the program, not constants baked into it.
 """
 
 from __future__ import annotations
@@ -40,8 +40,7 @@ from msmem_jax.planner.predictors import GeometricPredictor, Predictor
 from msmem_jax.planner.ugs import GraspCandidates
 from msmem_jax.push.candidates import PushCandidates
 
-__all__ = ["VIEW", "PUSH", "GRASP", "SKILLS", "Candidates", "DecideParams", "Decision", "decide", "decide_jit",
-           "trace_count"]
+__all__ = ["VIEW", "PUSH", "GRASP", "SKILLS", "Candidates", "DecideParams", "Decision", "decide", "trace_count"]
 
 VIEW, PUSH, GRASP = 0, 1, 2
 SKILLS = ("view", "push", "grasp")
@@ -253,7 +252,3 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
   value = jnp.where(manip, um, v.value)
   return Decision(skill, index, next_view, value, v.value, v.best_view.astype(jnp.int32),
                   v.best_follow_up.astype(jnp.int32), view_gains, push, push_u, grasp, grasp_u)
-
-
-#: `decide` jitted; ``grid``, ``predictor`` and ``params`` are static, ``predictor_params`` (like the belief) traced.
-decide_jit = jax.jit(decide, static_argnames=("grid", "predictor", "params"))

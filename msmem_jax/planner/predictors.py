@@ -44,7 +44,7 @@ from msmem_jax.geometry.grid import GridSpec
 class Predictor(Protocol):
   """σ_o, σ_p, σ_g: pure functions of traced ``params`` and a belief to a predicted belief (Eq. 3).
 
-  The object is the static part (hashable: a static argument of `mmas.decide_jit`); ``params`` (any pytree,
+  The object is the static part (hashable: a static argument of a jitted `mmas.decide`); ``params`` (any pytree,
   e.g. an `nnx.State`; empty for the `GeometricPredictor`) is traced.
   """
 

@@ -170,7 +170,3 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
     new = proposer(proposer_params, belief, grid, surface, k_prop)
   fused = fuse(buffer, new, config.fusion)
   return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config, skill)
-
-
-#: `ugs_step` jitted; ``grid``, ``config``, ``shelf``, ``spec`` and ``proposer`` are static, ``proposer_params`` traced.
-ugs_step_jit = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer", "skill"))

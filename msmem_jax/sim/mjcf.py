@@ -132,10 +132,10 @@ class ModelConfig:
     integrator: MuJoCo integrator name (``"Euler"``, ``"implicitfast"``, ``"implicit"``, ``"RK4"``). The
       default is semi-implicit Euler with MuJoCo's implicit Euler damping off: the only damped joints
       are the two finger slides, whose gains are sized to be stable explicitly
-      (`GripperDrive.explicit_stability`, checked here), and on the dense 27-object scene a step costs
-      ≈ 100 µs instead of ≈ 120 µs under ``"implicitfast"`` (whose implicit damping adds a factorization
-      to the advance and slows the constraint solve). Free bodies carry no damping, so for the objects
-      both integrators take the same step.
+      (`GripperDrive.explicit_stability`, checked here), and a step is cheaper than under ``"implicitfast"``,
+      whose implicit damping adds a factorization to the advance and slows the constraint solve
+      (BENCHMARKS.md, "Shelf physics"). Free bodies carry no damping, so for the objects both integrators
+      take the same step.
     solver: ``"Newton"`` or ``"CG"``.
     iterations, ls_iterations: solver / line-search iterations (MJX-JAX cost grows with them).
     cone: ``"pyramidal"`` or ``"elliptic"``. Elliptic cones need many more Newton iterations than the
@@ -145,7 +145,7 @@ class ModelConfig:
     impratio: frictional-to-normal impedance ratio (elliptic cones).
     noslip_iterations: C MuJoCo NoSlip post-solver iterations while the gripper holds an object: without
       them a grasped object slowly slips out of the soft-contact grip. NoSlip costs about as much as the
-      rest of the constraint solve (≈ 75 µs of 225 µs per step on the dense 27-object scene), so by default
+      rest of the constraint solve (BENCHMARKS.md, "Shelf physics"), so by default
       (``noslip_always=False``) the compiled model runs without it and `physics.rollout` switches to
       `physics.SimWorld.noslip_model` only for the steps it is asked to (`skills.execute_grasp`: from the
       start of the finger closing to the end of the retraction). MJX has no NoSlip solver;
@@ -153,15 +153,15 @@ class ModelConfig:
     noslip_always: compile ``noslip_iterations`` into the model, so every step (settling, pushes, the idle
       scene) runs NoSlip — the behaviour before NoSlip was limited to grasps.
     islands: MuJoCo's constraint islands (MuJoCo's default: on). Off, the Newton solver handles
-      all constraints as one sparse problem, which on the dense shelf scene (27 one-body islands) costs
-      ≈ 33 µs per step instead of ≈ 51 µs for the same equations (results differ by round-off only); MJX
-      has no islands either.
+      all constraints as one sparse problem, which on the dense shelf scene (27 one-body islands) is faster
+      for the same equations (results differ by round-off only; BENCHMARKS.md, "Shelf physics"); MJX has no
+      islands either.
     sleep: MuJoCo's sleeping (``mjENBL_SLEEP``, C only; MJX has none): bodies at rest for a few steps are
       frozen and skipped by collision, solver and integration until something awake touches them. Off by
-      default: it changes what a step of an idle scene costs (a settled scene "steps" ≈ 9× faster, which
+      default: it changes what a step of an idle scene costs (a settled scene "steps" much faster, which
       says nothing about stepping physics), the physics (sleeping bodies do not creep) and C and MJX
-      no longer step the same model. On a dense-scene push it cuts the wall time ≈ 2.5× with final
-      object positions as close to the non-sleeping run as a 1 µm perturbation of the start. MuJoCo
+      no longer step the same model. On a dense-scene push it cuts the wall time, with final object
+      positions as close to the non-sleeping run as a 1 µm perturbation of the start. MuJoCo
       puts whole constraint islands to sleep, so ``sleep=True`` keeps islands on whatever ``islands``
       says. Every `mujoco.rollout` call (and so every chunk of `physics.rollout`, see
       `physics.ROLLOUT_CHUNK_BYTES`, and every NoSlip switch) starts each world with all bodies awake.
@@ -170,7 +170,7 @@ class ModelConfig:
       through its midphase, which tests the geoms' oriented bounding boxes before the convex solver. With
       one geom per body only the bounding spheres are compared, and those of tall neighbours a few cm apart
       always overlap: on the dense shelf scene 21 such near-miss mesh pairs ran GJK every step. Bit-identical
-      trajectories; collision 51 → 44 µs per step there.
+      trajectories, cheaper collision (BENCHMARKS.md, "Shelf physics").
     gripper: the gripper's geometry (`msmem_jax.robot.GripperSpec`), or None for a model without one.
     drive: how the simulator drives it (`GripperDrive`: finger masses, servo gains, pad friction).
     contacts_per_object: contact slots per object body: sets ``nconmax`` (C and MJX-Warp) and MJX-JAX's

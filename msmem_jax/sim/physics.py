@@ -582,8 +582,8 @@ def warp_available() -> bool:
 
 def resolve_impl(impl: str) -> str:
   """The MJX implementation ``impl`` stands for: ``"auto"`` is ``"warp"`` on a GPU when warp-lang is
-  installed (MJX-Warp: 393 k world-steps/s on 1024 shelf worlds on an H100; MJX-JAX: 12 k), else ``"jax"``;
-  ``"jax"`` and ``"warp"`` are returned unchanged."""
+  installed (much faster there on shelf worlds; BENCHMARKS.md, "Shelf physics"), else ``"jax"``; ``"jax"`` and
+  ``"warp"`` are returned unchanged."""
   if impl == "auto":
     return "warp" if jax.default_backend() == "gpu" and warp_available() else "jax"
   return impl

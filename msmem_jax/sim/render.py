@@ -103,15 +103,15 @@ class CastConfig:
   """How rays are cast (hashable, so it can be a static argument). All methods give the same hits.
 
   Attributes:
-    method: ``"auto"`` (default) — ``"pallas"`` on a GPU, ``"dense"`` elsewhere (on an H100 the kernel
-      casts 300 views × 640×480 in 11 ms, 13× faster than ``"culled"`` and 17× faster than ``"dense"``;
-      it computes in float32 whatever the input dtype). ``"dense"`` — every (ray, polytope) pair gets the full half-space test: M·P plane
-      tests per ray in one branch-free fused kernel. ``"culled"`` — per tile of rays, each ray is first
+    method: ``"auto"`` (default) — ``"pallas"`` on a GPU (the fastest there; BENCHMARKS.md, "Depth + class rendering"), ``"dense"``
+      elsewhere; everything computes in float32 whatever the input dtype. ``"dense"`` — every (ray, polytope)
+      pair gets the full half-space test: M·P plane tests per ray in one branch-free fused kernel. ``"culled"`` — per tile of rays, each ray is first
       intersected with every polytope's world-frame bounding box (3 slabs; a lower bound on the hit
       distance); polytopes are then tested exactly ``group_size`` at a time, nearest box first, in a
       `jax.lax.while_loop` that stops once every ray's best hit lies before all untested boxes (1–3
       rounds for most tiles of a shelf view). Under ``vmap`` the loop runs as many rounds as the worst
-      tile of a chunk needs, and on XLA:CPU it measured 4–9× slower than ``"dense"``;
+      tile of a chunk needs. It is kept for GPUs without the Triton kernel: there it beats ``"dense"`` on
+      single-world batches and loses on CPUs and many-world batches (BENCHMARKS.md, "Depth + class rendering");
       `experiments/bench_camera.py --methods dense,culled,pallas` times them on the device at hand.
       ``"pallas"`` — one fused GPU kernel program per tile (`msmem_jax.sim.render_pallas`): the tile's
       polytopes nearest-first, each skipped unless some ray enters its box before its best hit, stopping
