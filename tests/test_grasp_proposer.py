@@ -29,6 +29,8 @@ GRID = GridSpec.preset("small")
 SPEC = RB.GripperSpec()
 CFG = PR.ProposerConfig(capacity=32, num_contacts=128, num_partners=512)
 N_POINTS = 1024
+_propose = jax.jit(PR.geometric_grasp_proposals, static_argnames=("grid", "shelf", "spec", "config"))
+_belief_collisions = jax.jit(C.belief_grasp_collisions, static_argnames=("grid", "shelf", "spec", "config"))
 
 
 make_scene = upright_scene
@@ -65,7 +67,7 @@ SUGAR = LIB.by_name("sugar_box")
 def test_isolated_box_proposals_and_execution():
   scene = make_scene([("sugar_box", 0.003, 0.2)])
   belief, occ = gt_belief(scene)
-  buf = PR.geometric_grasp_proposals(belief, GRID, surface_points(belief, occ), jax.random.key(0), config=CFG)
+  buf = _propose(belief, GRID, surface_points(belief, occ), jax.random.key(0), config=CFG)
   v = np.asarray(buf.valid)
   assert buf.capacity == CFG.capacity and v.sum() >= 16
   b = np.asarray(buf.mu_b)[v]
@@ -92,14 +94,14 @@ def test_isolated_box_proposals_and_execution():
   assert np.all(np.asarray(buf.alpha)[~v] == 1.0) and np.all(np.asarray(buf.beta)[~v] == 1.0)
   # collision-free in the belief (re-checked), and mostly in the true scene (the belief is voxel-accurate)
   pose = R.buffer_to_pose(buf)
-  res_b = C.belief_grasp_collisions(belief, GRID, pose.pos, pose.rot, pose.width)
+  res_b = _belief_collisions(belief, GRID, pose.pos, pose.rot, pose.width)
   assert np.all(np.asarray(res_b.free)[v])
   res_s = SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width)
   assert np.asarray(res_s.free)[v].mean() >= 0.7
   # the best scene-free proposal lifts the box out of the shelf
   best = int(np.nonzero(v & np.asarray(res_s.free))[0][0])
   state, _ = P.settle(P.init_state(scene), 0.3)
-  g = R.pose_to_sim_grasp(jax.tree.map(lambda x: x[best], pose))
+  g = jax.tree.map(lambda x: x[best], pose)
   r = S.execute_grasp(state, g)
   assert r.success[0] and r.held[0] == 0
 
@@ -109,7 +111,7 @@ def test_collision_filter_rejects_grasps_into_the_wall():
   for x, expect in ((x_wall, False), (0.1, True)):
     scene = make_scene([("sugar_box", x, 0.2)])
     belief, occ = gt_belief(scene)
-    buf = PR.geometric_grasp_proposals(belief, GRID, surface_points(belief, occ), jax.random.key(1), config=CFG)
+    buf = _propose(belief, GRID, surface_points(belief, occ), jax.random.key(1), config=CFG)
     assert bool(np.any(buf.valid)) == expect
 
 
@@ -122,8 +124,8 @@ def test_evidence_follows_observation():
   part = full.replace(occupancy=jnp.where(jnp.asarray(x > 0.003)[..., None], once, full.occupancy))
   pts = surface_points(full, occ)
   key = jax.random.key(2)
-  b_full = PR.geometric_grasp_proposals(full, GRID, pts, key, config=CFG)
-  b_part = PR.geometric_grasp_proposals(part, GRID, pts, key, config=CFG)
+  b_full = _propose(full, GRID, pts, key, config=CFG)
+  b_part = _propose(part, GRID, pts, key, config=CFG)
   vf, vp = np.asarray(b_full.valid), np.asarray(b_part.valid)
   assert vf.sum() >= 8 and vp.sum() >= 8
   # the rule by hand for a fully observed q = 1 grasp: α = 1 + s_e, β = 1 + s_u · 2/21 (evidence 20 + 1)
@@ -136,7 +138,7 @@ def test_evidence_follows_observation():
   assert np.mean(np.asarray(b_part.kappa_b)[vp]) < np.mean(np.asarray(b_full.kappa_b)[vf])
   # nothing observed: the proposals carry only uncertainty evidence, E[q] < 0.5, so fusion ignores them
   prior = uniform_prior(GRID, LIB.n_classes)
-  b_none = PR.geometric_grasp_proposals(prior, GRID, pts, key, config=CFG)
+  b_none = _propose(prior, GRID, pts, key, config=CFG)
   vn = np.asarray(b_none.valid)
   assert vn.sum() >= 8 and np.all(np.asarray(b_none.affordance)[vn] < 0.5)
   assert not bool(np.any(fuse(GraspBuffer.empty(16), b_none).valid))

@@ -1,5 +1,5 @@
-"""Contact grasps ↔ gripper poses: hand-computed poses, round trips on random inputs, conversions to the
-simulator's `Grasp` and from a `GraspBuffer`, and one executed grasp (C MuJoCo) built from contacts."""
+"""Contact grasps ↔ gripper poses: hand-computed poses, round trips on random inputs, the robot's validated
+`GraspPose` constructor, conversions from a `GraspBuffer`, and one executed grasp (C MuJoCo) built from contacts."""
 
 import jax
 import jax.numpy as jnp
@@ -95,23 +95,20 @@ def test_round_trip_random_batched():
                              atol=1e-6)
 
 
-def test_sim_grasp_conversion():
+def test_pose_from_contacts_equals_the_validated_constructor():
   rng = np.random.default_rng(1)
   c = rng.uniform(-0.2, 0.2, (5, 3))
   b, a = random_unit(rng, (5,)), random_unit(rng, (5,))
   w = rng.uniform(0.01, 0.08, 5)
   g = R.ContactGrasp.create(c, b, a, w)
   pose = g.to_pose(depth=0.005)
-  sg = R.contact_to_sim_grasp(g, depth=0.005)
-  # the simulator's own constructor from the same frame gives the same grasp
-  ref = S.Grasp.create(np.asarray(pose.pos), np.asarray(pose.approach), np.asarray(pose.baseline), np.asarray(w))
-  for f in ("center", "approach", "baseline", "width"):
-    np.testing.assert_allclose(getattr(sg, f), getattr(ref, f), atol=1e-6)
-  np.testing.assert_allclose(sg.rotation(), pose.rot, atol=1e-6)
-  back = R.sim_grasp_to_contact(sg, depth=0.005)
+  # the robot's validated constructor from the same frame gives the same pose
+  ref = RB.GraspPose.create(np.asarray(pose.pos), np.asarray(pose.approach), np.asarray(pose.baseline), np.asarray(w))
+  for f in ("pos", "rot", "width"):
+    np.testing.assert_allclose(getattr(pose, f), getattr(ref, f), atol=1e-6)
+  assert not np.asarray(ref.clipped).any()
+  back = R.pose_to_contact(ref.pos, ref.rot, ref.width, depth=0.005)
   np.testing.assert_allclose(back.contact, c, atol=1e-6)
-  p2 = R.sim_grasp_to_pose(sg)
-  np.testing.assert_allclose(p2.pos, pose.pos, atol=1e-6)
 
 
 def test_grasp_buffer_conversion_uses_projected_approach():
@@ -165,5 +162,5 @@ def test_contact_grasp_executes_in_the_simulator():
   c1 = np.array([p[0] - he[0], p[1] - he[1] + 0.02, p[2] + 0.02])
   c2 = c1 + np.array([2 * he[0], 0, 0])
   g = R.ContactGrasp.create(c1, c2 - c1, (0, 1.0, 0), np.linalg.norm(c2 - c1))
-  r = S.execute_grasp(state, R.contact_to_sim_grasp(g))
+  r = S.execute_grasp(state, g.to_pose())
   assert r.success[0] and r.held[0] == 0

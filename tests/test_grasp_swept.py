@@ -2,6 +2,7 @@
 distances against brute-force sampling, the volume against the simulator's rasteriser on a densely sampled path,
 and against the swept volume `execute_grasp` reports (C MuJoCo, measured finger widths)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ LIB = default_library()
 GRID = GridSpec.preset("small")
 SPEC = RB.GripperSpec()
 SKILL = S.SkillConfig()
+_swept_volume = jax.jit(W.grasp_swept_volume, static_argnames=("grid", "shelf", "spec", "skill", "conservative"))
 
 
 def dedupe(points):
@@ -110,7 +112,7 @@ def test_volume_matches_rasterised_dense_path(conservative):
   a = np.array([[0.0, 1.0, 0.0], [0.4, 1.0, -0.5]])
   b = np.array([[1.0, 0, 0], rng.normal(size=3)])
   pose = R.contact_to_pose(c, b, a, np.array([0.05, 0.03]))
-  vol = np.asarray(W.grasp_swept_volume(GRID, pose.pos, pose.rot, pose.width, conservative=conservative))
+  vol = np.asarray(_swept_volume(GRID, pose.pos, pose.rot, pose.width, conservative=conservative))
   k = W.grasp_keyframes_batch(pose.pos, pose.rot, pose.width)
   for i in range(2):
     pos, wid = dense_path(k, i)
@@ -135,10 +137,10 @@ def test_volume_matches_executed_grasps():
   grasps = R.ContactGrasp.create(cs, np.array([1.0, 0, 0]), np.array([[0, 1.0, 0], [0, 1.0, -0.4], [0.3, 1.0, 0]]),
                                  np.array([2 * he[0], 0.066, 0.06]))
   pose = grasps.to_pose()
-  r = S.execute_grasp(state, R.pose_to_sim_grasp(pose), grid=GRID)
+  r = S.execute_grasp(state, pose, grid=GRID)
   assert r.success.all()
   sim = r.swept
-  ours = np.asarray(W.grasp_swept_volume(GRID, pose.pos, pose.rot, pose.width))
+  ours = np.asarray(_swept_volume(GRID, pose.pos, pose.rot, pose.width))
   coverage = (ours & sim).sum((1, 2, 3)) / sim.sum((1, 2, 3))
   ratio = ours.sum((1, 2, 3)) / sim.sum((1, 2, 3))
   assert np.all(coverage >= 0.99), coverage
@@ -146,7 +148,7 @@ def test_volume_matches_executed_grasps():
   # with the finger opening the simulator measured once it closed, the agreement is (nearly) exact
   widths = S._finger_width(state.world, r.trajectory)
   closed = widths[:, widths.shape[1] // 2:].min(1)
-  ours_m = np.asarray(W.grasp_swept_volume(GRID, pose.pos, pose.rot, pose.width, final_width=closed))
+  ours_m = np.asarray(_swept_volume(GRID, pose.pos, pose.rot, pose.width, final_width=closed))
   coverage_m = (ours_m & sim).sum((1, 2, 3)) / sim.sum((1, 2, 3))
   assert np.all(coverage_m >= 0.999), coverage_m
   assert np.all(ours_m.sum((1, 2, 3)) <= 1.03 * sim.sum((1, 2, 3)))

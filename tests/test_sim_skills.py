@@ -128,7 +128,7 @@ def test_grasp_lifts_and_removes_isolated_box():
   p0 = state.object_pos()[0]
   # approach into the shelf (+y), close across the 38 mm side (x), pads 2 cm deep on the front face
   center = (p0[0, 0], p0[0, 1] - he[1] + 0.022, p0[0, 2] + 0.02)
-  g = S.Grasp.create(center, (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), 0.06)
+  g = RB.GraspPose.create(center, (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), 0.06)
   r = S.execute_grasp(state, g, grid=GRID)
   assert r.success[0] and r.held[0] == 0
   assert not r.state.valid[0, 0] and r.state.valid[0, 1]
@@ -163,7 +163,7 @@ def test_grasp_batch_hit_and_miss():
   state = settled([("tomato_soup_can", 0.0, 0.2)])
   can = LIB.by_name("tomato_soup_can")
   z = can.half_extents[2]
-  g = S.Grasp.create(np.array([[0.0, 0.2 - 0.012, z], [0.25, 0.2, z]]), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), 0.08)
+  g = RB.GraspPose.create(np.array([[0.0, 0.2 - 0.012, z], [0.25, 0.2, z]]), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), 0.08)
   r = S.execute_grasp(state, g, nthread=2)
   np.testing.assert_array_equal(r.success, [True, False])
   np.testing.assert_array_equal(r.held, [0, -1])
@@ -172,17 +172,17 @@ def test_grasp_batch_hit_and_miss():
 
 def test_grasp_validation():
   with pytest.raises(ValueError, match="width"):
-    S.Grasp.create((0, 0.2, 0.1), (0, 1, 0), (1, 0, 0), 0.1)
+    RB.GraspPose.create((0, 0.2, 0.1), (0, 1, 0), (1, 0, 0), 0.1)
   with pytest.raises(ValueError, match="parallel"):
-    S.Grasp.create((0, 0.2, 0.1), (0, 1, 0), (0, 2, 0), 0.05)
+    RB.GraspPose.create((0, 0.2, 0.1), (0, 1, 0), (0, 2, 0), 0.05)
   with pytest.raises(ValueError, match="approach"):
-    S.Grasp.create((0, 0.2, 0.1), (0, 0, 0), (1, 0, 0), 0.05)
+    RB.GraspPose.create((0, 0.2, 0.1), (0, 0, 0), (1, 0, 0), 0.05)
   with pytest.raises(ValueError, match="center"):
-    S.Grasp.create((0, 0.2), (0, 1, 0), (1, 0, 0), 0.05)
-  g = S.Grasp.create((0, 0.2, 0.1), (0, 2, 0), (1, 1, 0), 0.05)
+    RB.GraspPose.create((0, 0.2), (0, 1, 0), (1, 0, 0), 0.05)
+  g = RB.GraspPose.create((0, 0.2, 0.1), (0, 2, 0), (1, 1, 0), 0.05)
   np.testing.assert_allclose(np.asarray(g.approach), [0, 1, 0], atol=1e-6)
   np.testing.assert_allclose(np.asarray(g.baseline), [1, 0, 0], atol=1e-6)  # orthogonalised
-  rot = np.asarray(g.rotation())
+  rot = np.asarray(g.rot)
   np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-6)
   state = P.init_state(make_scene([("sugar_box", 0.0, 0.2)]), config=mjcf.ModelConfig(gripper=None))
   with pytest.raises(ValueError, match="gripper"):

@@ -60,7 +60,6 @@ from msmem_jax.eval.metrics import dropped_objects, object_displacement, occupan
 from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.proposer import ProposerConfig
-from msmem_jax.grasp.representation import GraspPose, pose_to_sim_grasp
 from msmem_jax.info_gain import DOIGParams
 from msmem_jax.planner import agent as A
 from msmem_jax.planner.mmas import GRASP, PUSH, SKILLS, VIEW, DecideParams, trace_count
@@ -69,7 +68,7 @@ from msmem_jax.planner.ugs import UGSConfig
 from msmem_jax.push.frontier import FrontierConfig
 from msmem_jax.push.ups import UPSConfig
 from msmem_jax.robot.gripper import GripperSpec
-from msmem_jax.robot.motion import SkillConfig
+from msmem_jax.robot.motion import GraspPose, SkillConfig
 from msmem_jax.robot.workspace import ShelfSpec
 from msmem_jax.sim import physics as phys
 from msmem_jax.sim import skills as sk
@@ -495,7 +494,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
         cdc = float(dec.push.cdc[b, i])
       else:
         pose = GraspPose(jnp.asarray(act[6][b]), jnp.asarray(act[7][b]), jnp.asarray(act[8][b]), jnp.asarray(False))
-        res = sk.execute_grasp(w.state, pose_to_sim_grasp(pose), cfg.skill, warn=False)
+        res = sk.execute_grasp(w.state, pose, cfg.skill, warn=False)
         if bool(res.success[0]):
           w.grasped[int(res.held[0])] = True
         cdc = float(dec.grasp.cdc[b, i])

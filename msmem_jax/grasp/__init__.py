@@ -25,6 +25,5 @@ from msmem_jax.grasp.representation import GraspPose
 from msmem_jax.grasp.representation import buffer_to_pose
 from msmem_jax.grasp.representation import contact_to_pose
 from msmem_jax.grasp.representation import pose_to_contact
-from msmem_jax.grasp.representation import pose_to_sim_grasp
 from msmem_jax.grasp.swept import grasp_keyframes_batch
 from msmem_jax.grasp.swept import grasp_swept_volume

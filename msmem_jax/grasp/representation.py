@@ -7,7 +7,7 @@ sampler and the data generator, is fixed:
 
 * second contact: c' = c + w·b;
 * grasp-frame rotation R = [b, a × b, a] (columns: x = closing direction, z = approach towards the
-  fingertips, as `msmem_jax.sim.mjcf.GripperSpec` and `msmem_jax.sim.skills.Grasp` use);
+  fingertips, as `msmem_jax.robot.GripperSpec` and `msmem_jax.robot.GraspPose` use);
 * grasp-frame origin (between the finger pads) t = c + (w/2)·b + d·a with the contact depth d
   (default 0: the contact sits at the pads' centre height; d > 0 moves the gripper further along a, so
   the contact sits nearer the palm);
@@ -17,9 +17,9 @@ sampler and the data generator, is fixed:
   reports where that happened (the pose then puts the first finger at c with the clipped opening).
 
 Everything is pure ``jax.numpy`` and broadcasts over any leading axes; nothing here is jitted itself
-(compose with ``jax.jit``/``jax.vmap``). Conversions cover `msmem_jax.sim.skills.Grasp` (the simulator's
-input: its ``center`` is the grasp-frame origin t) and `msmem_jax.grasp.fusion.GraspBuffer` (whose
-approach is the Eq. 9 projection of its μ_â onto μ_b⊥).
+(compose with ``jax.jit``/``jax.vmap``). Poses are `msmem_jax.robot.GraspPose`, the one pose type the planner
+proposes and the robot (or the simulator's `execute_grasp`) executes; conversions also cover
+`msmem_jax.grasp.fusion.GraspBuffer` (whose approach is the Eq. 9 projection of its μ_â onto μ_b⊥).
 """
 
 from __future__ import annotations
@@ -33,12 +33,11 @@ from msmem_jax import evidential
 from msmem_jax._validate import instance_or_default, is_concrete
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.robot.gripper import GripperSpec
-from msmem_jax.robot.motion import Grasp
+from msmem_jax.robot.motion import GraspPose
 
 __all__ = [
     "ContactGrasp", "GraspPose", "buffer_to_contact", "buffer_to_pose", "contact_to_buffer", "contact_to_pose",
-    "contact_to_sim_grasp", "grasp_rotation", "orthonormalize", "pose_to_contact", "pose_to_sim_grasp",
-    "sim_grasp_to_contact", "sim_grasp_to_pose",
+    "grasp_rotation", "orthonormalize", "pose_to_contact",
 ]
 
 
@@ -96,31 +95,6 @@ class ContactGrasp:
   def to_pose(self, depth=0.0, spec: GripperSpec | None = None) -> "GraspPose":
     """`contact_to_pose` of these grasps."""
     return contact_to_pose(self.contact, self.baseline, self.approach, self.width, depth=depth, spec=spec)
-
-
-@struct.dataclass
-class GraspPose:
-  """Gripper poses: grasp-frame origin, rotation and opening, with any leading batch shape ``L``.
-
-  Attributes:
-    pos: ``L + (3,)`` grasp-frame origin t (between the finger pads, world metres).
-    rot: ``L + (3, 3)`` rotation [b, a × b, a] (columns).
-    width: ``L`` opening, within ``[0, max_width]``.
-    clipped: ``L`` bool, the requested width lay outside ``[0, max_width]`` and was clipped.
-  """
-
-  pos: jax.Array
-  rot: jax.Array
-  width: jax.Array
-  clipped: jax.Array
-
-  @property
-  def baseline(self) -> jax.Array:
-    return self.rot[..., :, 0]
-
-  @property
-  def approach(self) -> jax.Array:
-    return self.rot[..., :, 2]
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -210,31 +184,6 @@ def pose_to_contact(pos, rot, width, depth=0.0, affordance=1.0) -> ContactGrasp:
   lead = jnp.broadcast_shapes(c.shape[:-1], jnp.shape(affordance))
   bc = lambda x, tail=(): jnp.broadcast_to(jnp.asarray(x, t.dtype), lead + tail)  # noqa: E731
   return ContactGrasp(bc(c, (3,)), bc(b, (3,)), bc(a, (3,)), bc(w), bc(affordance))
-
-
-def pose_to_sim_grasp(pose: GraspPose) -> Grasp:
-  """The simulator's `Grasp` (``center`` = grasp-frame origin) of poses (any leading shape)."""
-  return Grasp(jnp.asarray(pose.pos, jnp.float32), jnp.asarray(pose.approach, jnp.float32),
-               jnp.asarray(pose.baseline, jnp.float32), jnp.asarray(pose.width, jnp.float32))
-
-
-def sim_grasp_to_pose(grasp: Grasp, spec: GripperSpec | None = None) -> GraspPose:
-  """`GraspPose` of a simulator `Grasp` (its baseline is orthogonalised against the approach there)."""
-  spec = _resolve_spec(spec)
-  rot = grasp.rotation()
-  w_in = jnp.asarray(grasp.width)
-  w = jnp.clip(w_in, 0.0, spec.max_width)
-  return GraspPose(jnp.asarray(grasp.center), rot, w, w != w_in)
-
-
-def contact_to_sim_grasp(grasps: ContactGrasp, depth=0.0, spec: GripperSpec | None = None) -> Grasp:
-  """Simulator `Grasp` of contact grasps (width clipped to the stroke)."""
-  return pose_to_sim_grasp(grasps.to_pose(depth, spec))
-
-
-def sim_grasp_to_contact(grasp: Grasp, depth=0.0, affordance=1.0) -> ContactGrasp:
-  """Contact grasps of a simulator `Grasp`."""
-  return pose_to_contact(grasp.center, grasp.rotation(), grasp.width, depth, affordance)
 
 
 def buffer_to_contact(buffer: GraspBuffer) -> ContactGrasp:

@@ -48,7 +48,7 @@ class GraspCandidates:
   """G grasp candidates (padded; rows with ``valid == False`` are never chosen).
 
   Attributes:
-    pos: ``(G, 3)`` grasp-frame origins (the simulator's `Grasp.center`, midway between the pads).
+    pos: ``(G, 3)`` grasp-frame origins (`robot.GraspPose.pos`, midway between the pads).
     rot: ``(G, 3, 3)`` rotations [b, a × b, a]; approach: ``(G, 3)`` a; baseline: ``(G, 3)`` b.
     width: ``(G,)`` opening before closing (metres).
     center_xy: ``(G, 2)`` world x, y of the grasp centre (σ_g removes the object under it).

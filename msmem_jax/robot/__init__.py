@@ -14,8 +14,8 @@ from msmem_jax.robot.gripper import gripper_points
 from msmem_jax.robot.gripper import gripper_primitives
 from msmem_jax.robot.gripper import rasterize_gripper
 from msmem_jax.robot.motion import MAX_SAMPLE_SPACING
-from msmem_jax.robot.motion import Grasp
 from msmem_jax.robot.motion import GraspKeyframes
+from msmem_jax.robot.motion import GraspPose
 from msmem_jax.robot.motion import SkillConfig
 from msmem_jax.robot.motion import grasp_keyframes
 from msmem_jax.robot.motion import push_rotation

@@ -32,7 +32,7 @@ from msmem_jax._validate import check_fields, instance_or_default
 from msmem_jax.robot.gripper import GripperSpec, gripper_extent, grasp_rotation
 from msmem_jax.robot.workspace import ShelfSpec
 
-__all__ = ["MAX_SAMPLE_SPACING", "Grasp", "GraspKeyframes", "SkillConfig", "grasp_keyframes", "push_rotation", "push_segment_speeds",
+__all__ = ["MAX_SAMPLE_SPACING", "GraspKeyframes", "GraspPose", "SkillConfig", "grasp_keyframes", "push_rotation", "push_segment_speeds",
            "push_waypoints"]
 
 #: Swept volumes of executed paths sample them at most ``½ min(voxel, MAX_SAMPLE_SPACING)`` apart (metres).
@@ -92,24 +92,35 @@ class SkillConfig:
 
 
 @struct.dataclass
-class Grasp:
-  """A parallel-jaw grasp pose as a robot executes it (unbatched ``(3,)`` fields or batched ``(B, 3)``).
+class GraspPose:
+  """A parallel-jaw grasp as the robot executes it: grasp-frame origin, rotation and opening, with any leading
+  batch shape ``L``. The planner's grasp candidates and the simulator's `execute_grasp` share this type.
 
   Attributes:
-    center: world point midway between the finger pads at closure (metres): the grasp-frame origin.
-    approach: unit vector ``a``; the gripper moves along +a into the object (fingertips point along a).
-    baseline: unit vector ``b`` ⟂ a, the closing direction (finger to finger).
-    width: opening before closing (metres, ≤ the gripper stroke, 0.085 for the 2F-85).
+    pos: ``L + (3,)`` grasp-frame origin (metres): the point midway between the finger pads at closure.
+    rot: ``L + (3, 3)`` rotation ``[b, a × b, a]`` (columns): ``a`` the approach (the gripper moves along +a into
+      the object, the fingertips point along it), ``b`` ⟂ a the closing direction (finger to finger).
+    width: ``L`` opening before closing (metres, within ``[0, max_width]``).
+    clipped: ``L`` bool, the requested width lay outside ``[0, max_width]`` and was clipped.
   """
 
-  center: jax.Array
-  approach: jax.Array
-  baseline: jax.Array
+  pos: jax.Array
+  rot: jax.Array
   width: jax.Array
+  clipped: jax.Array
+
+  @property
+  def baseline(self) -> jax.Array:
+    return self.rot[..., :, 0]
+
+  @property
+  def approach(self) -> jax.Array:
+    return self.rot[..., :, 2]
 
   @classmethod
-  def create(cls, center, approach, baseline, width, max_width: float = 0.085) -> "Grasp":
-    """Validated grasp(s): ``approach`` normalised, ``baseline`` orthogonalised and normalised.
+  def create(cls, center, approach, baseline, width, max_width: float = 0.085) -> "GraspPose":
+    """Validated pose(s) from raw vectors (unbatched ``(3,)`` or batched ``(B, 3)``): ``approach`` normalised,
+    ``baseline`` orthogonalised against it and normalised (`grasp_rotation`).
 
     Raises:
       ValueError: wrong shapes, non-finite values, zero/parallel directions, or ``width`` outside
@@ -136,16 +147,11 @@ class Grasp:
     if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > max_width + 1e-9):
       raise ValueError(f"width must lie in [0, {max_width}] m, got {w.tolist()}")
     rots = np.stack([grasp_rotation(a[i], bl[i]) for i in range(b)])
-    out = cls(jnp.asarray(c2, jnp.float32), jnp.asarray(rots[:, :, 2], jnp.float32),
-              jnp.asarray(rots[:, :, 0], jnp.float32), jnp.asarray(w, jnp.float32))
+    out = cls(jnp.asarray(c2, jnp.float32), jnp.asarray(rots, jnp.float32), jnp.asarray(w, jnp.float32),
+              jnp.zeros((b,), bool))
     if c.ndim == 1:
       out = jax.tree.map(lambda x: x[0], out)
     return out
-
-  def rotation(self) -> jax.Array:
-    """Grasp-frame rotation(s) ``[b, a × b, a]`` ``(..., 3, 3)`` (columns)."""
-    a, b = self.approach, self.baseline
-    return jnp.stack([b, jnp.cross(a, b), a], axis=-1)
 
 
 def _resolve(shelf, gripper, skill):

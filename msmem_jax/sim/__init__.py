@@ -11,7 +11,7 @@ from msmem_jax.sim.mjcf import (GripperDrive, GripperSpec, ModelConfig, build_mo
 from msmem_jax.sim.physics import (MjxReport, PhysicsReport, PhysicsWarning, SimState, SimWorld, check_state,
                                    init_state, make_world, mjx_rollout, remove_fallen, rollout, scene_from_data, settle,
                                    state_from_scene, warp_available)
-from msmem_jax.sim.skills import Grasp, SkillConfig, SkillResult, execute_grasp, execute_push, rasterize_gripper
+from msmem_jax.sim.skills import GraspPose, SkillConfig, SkillResult, execute_grasp, execute_push, rasterize_gripper
 # `render` (one camera image) stays in its module, `msmem_jax.sim.render.render`: re-exporting it here
 # would shadow the submodule of the same name.
 from msmem_jax.sim.render import (CastConfig, Hits, Polytopes, cast_ray, cast_rays, render_rays, render_views,

@@ -40,14 +40,14 @@ import numpy as np
 
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.robot.gripper import GripperSpec, gripper_primitives, rasterize_gripper
-from msmem_jax.robot.motion import (MAX_SAMPLE_SPACING, Grasp, SkillConfig, grasp_keyframes, push_rotation,
+from msmem_jax.robot.motion import (MAX_SAMPLE_SPACING, GraspPose, SkillConfig, grasp_keyframes, push_rotation,
                                     push_segment_speeds, push_waypoints)
 from msmem_jax.sim import mjcf
 from msmem_jax.sim import physics as phys
 from msmem_jax.sim.physics import SimState
 
-# `Grasp`, `SkillConfig` and `rasterize_gripper` are the robot's (`msmem_jax.robot`), re-exported for callers here.
-__all__ = ["Grasp", "SkillConfig", "SkillResult", "execute_grasp", "execute_push", "rasterize_gripper"]
+# `GraspPose`, `SkillConfig` and `rasterize_gripper` are the robot's (`msmem_jax.robot`), re-exported for callers here.
+__all__ = ["GraspPose", "SkillConfig", "SkillResult", "execute_grasp", "execute_push", "rasterize_gripper"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,13 +341,13 @@ def execute_push(state: SimState, start_xy, end_xy, height, config: SkillConfig 
   return SkillResult(after, success, held, moved, hit, swept, report, rec, rec_t)
 
 
-def execute_grasp(state: SimState, grasp: Grasp, config: SkillConfig | None = None,
+def execute_grasp(state: SimState, grasp: GraspPose, config: SkillConfig | None = None,
                   grid: GridSpec | None = None, nthread: int | None = None, warn: bool = True) -> SkillResult:
   """Execute grasp(s): approach along ``a``, close along ``b``, lift, retract out of the shelf (−y).
 
   Args:
     state: B worlds (or one, broadcast to the grasp batch); needs a gripper.
-    grasp: a `Grasp` (``(3,)`` fields or batched ``(B, 3)``; build it with `Grasp.create`).
+    grasp: a `robot.GraspPose` (unbatched or batched ``(B, ...)``; from raw vectors: `GraspPose.create`).
     config: speeds and thresholds.
     grid: voxel grid of the swept volume (None: not computed).
     nthread: C MuJoCo threads.
@@ -360,8 +360,8 @@ def execute_grasp(state: SimState, grasp: Grasp, config: SkillConfig | None = No
   cfg = config or SkillConfig()
   _require_gripper(state)
   spec = state.world.config.gripper
-  c = np.asarray(grasp.center, np.float64).reshape(-1, 3)
-  rot = np.asarray(grasp.rotation(), np.float64).reshape(-1, 3, 3)
+  c = np.asarray(grasp.pos, np.float64).reshape(-1, 3)
+  rot = np.asarray(grasp.rot, np.float64).reshape(-1, 3, 3)
   width = np.asarray(grasp.width, np.float64).reshape(-1)
   if not (len(c) == len(rot) == len(width)):
     raise ValueError(f"grasp fields must share a batch size, got center {c.shape}, width {width.shape}")
