@@ -16,6 +16,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "msmem_jax"
 AGENT_MODULES = ("msmem_jax", "msmem_jax.belief", "msmem_jax.info_gain", "msmem_jax.evidential", "msmem_jax.geometry",
                  "msmem_jax.robot", "msmem_jax.grasp", "msmem_jax.push", "msmem_jax.planner",
                  "msmem_jax.planner.mmas", "msmem_jax.planner.ugs", "msmem_jax.planner.predictors", "msmem_jax.models",
+                 "msmem_jax.train",
                  "msmem_jax.testing.synthetic")
 SIMULATOR_LIBRARIES = ("mujoco", "trimesh")
 WORLD_SIDE = ("msmem_jax.sim", "msmem_jax.data", "msmem_jax.eval", "msmem_jax.configs")
@@ -68,7 +69,8 @@ def test_no_private_names_cross_modules():
   assert not offences, "private names used across modules:\n" + "\n".join(offences)
 
 
-@pytest.mark.parametrize("layer", ["robot", "grasp", "push", "models", "planner", "belief", "info_gain", "geometry"])
+@pytest.mark.parametrize("layer", ["robot", "grasp", "push", "models", "train", "planner", "belief", "info_gain",
+                                   "geometry"])
 def test_agent_packages_never_import_the_simulator(layer):
   """Statically, at any depth (function-level imports too): agent packages name no ``msmem_jax.sim``,
   ``msmem_jax.data``, ``msmem_jax.eval``, ``msmem_jax.configs``, mujoco or trimesh import."""
