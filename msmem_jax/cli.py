@@ -4,7 +4,7 @@ msmem run runs closed-loop MS-MEM episodes on the CPU path (C MuJoCo shelf, ray-
 belief predictors, UPS pushes, UGS grasps from the geometric proposer, one jitted MMAS decide per step),
 prints a per-step progress bar and a final metrics table, and writes summary.json, steps.jsonl and
 PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to --out.
-msmem generate grasps runs the FE-vMF training-data job.
+msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
 
 Only the standard library is imported at module level: argument parsing (and --help) never loads JAX,
 MuJoCo or the rest of msmem_jax; the command functions import them.
@@ -94,7 +94,8 @@ def _parser() -> argparse.ArgumentParser:
       epilog="examples:\n"
              "  msmem run                                   # one MS-MEM episode, small preset, CPU\n"
              "  msmem run --policy push-only --scenes 5 --steps 40\n"
-             "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)")
+             "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)\n"
+             "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth")
   sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)", formatter_class=fmt,
                      description="Run seeded closed-loop episodes; print the final metrics and write summary.json,\n"
@@ -115,10 +116,20 @@ def _parser() -> argparse.ArgumentParser:
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   r.add_argument("--quiet", action="store_true", help="no progress bar or tables")
   g = sub.add_parser("generate", help="data-generation jobs (sharded, atomic, resumable)", formatter_class=fmt,
-                     description="Data-generation jobs. Options of a job: msmem generate grasps --help")
-  g.add_argument("dataset", choices=("grasps",), help="grasps: the FE-vMF training data (MS-MEM App. C)")
-  g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps --help)")
+                     description="Data-generation jobs. Options of a job: msmem generate grasps --help, "
+                                 "msmem generate maps --help")
+  g.add_argument("dataset", choices=("grasps", "maps"),
+                 help="grasps: the FE-vMF training data (MS-MEM App. C); maps: the sigma_o training data (view "
+                      "sequences with ground truth, MEM)")
+  g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps|maps --help)")
   return parser
+
+
+def _preset(name: str):
+  """``configs.get(name)``, imported only when a job needs it."""
+  from msmem_jax import configs
+
+  return configs.get(name)
 
 
 def main(argv=None) -> int:
@@ -130,6 +141,10 @@ def main(argv=None) -> int:
     from msmem_jax.data.generate_cli import main as generate_grasps
 
     return generate_grasps(list(argv[2:]))
+  if len(argv) >= 2 and argv[0] == "generate" and argv[1] == "maps":
+    from msmem_jax.data.map_cli import main as generate_maps
+
+    return generate_maps(list(argv[2:]), _preset)
   args = parser.parse_args(argv)
   if args.command == "run":
     _configure_jax(args.cache)
