@@ -10,3 +10,9 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.models.seam import NNXProposer
 from msmem_jax.models.seam import nnx_predictor
 from msmem_jax.models.seam import nnx_proposer
+from msmem_jax.models.cnabu import CNABUConfig
+from msmem_jax.models.cnabu import LearnedPredictor
+from msmem_jax.models.cnabu import ObservationCNABU
+from msmem_jax.models.cnabu import learned_predictor
+from msmem_jax.models.observation import EncodingConfig
+from msmem_jax.models.observation import encode_observation

@@ -1,0 +1,451 @@
+r"""The observation CNABU σ_o (mem_reference §2.1–2.3): a 2-D U-Net with height as channels, in Flax NNX.
+
+**Inputs** (MEM's mode ``3D_semantic_augmented_all_inputs``), per top-down cell ``(i, j)``:
+
+* the previous Beta evidence ``(nx, ny, nz, 2)`` → ``2·nz`` channels,
+* the view's occupied and free masks ``(nx, ny, nz)`` → ``nz`` + ``nz`` channels (`models.observation`),
+* the previous Dirichlet ``(nx, ny, C)`` → ``C`` channels,
+* the view's top-down class one-hot ``(nx, ny, C + 1)`` (the last channel: not observed) → ``C + 1`` channels;
+
+``4·nz + 2·C + 1`` channels in all (MEM: 4·102 + 2·15 + 1 = 439). **Height as channels**: a 3-D array
+``(nx, ny, nz, k)`` becomes ``(nx, ny, nz·k)`` with channel ``z·k + c`` = ``[..., z, c]`` (`pack_heights`; the
+occupancy head's ``2·nz`` channels go back through `unpack_heights`, its inverse). So ``[..., 2z]`` is α (occupied)
+and ``[..., 2z + 1]`` β (free) at height ``z``: the project's order, the reverse of MEM's (even = β).
+
+**Normalisation** (MEM's, `normalize_evidence`): evidence is clipped to ``[1, max_alpha]`` and mapped affinely to
+``[−1, 1]``; the masks ``{0, 1}`` → ``{−1, 1}``; the one-hot stays raw.
+
+**Network.** A plain 2-D U-Net (`UNet2D`) over ``(nx, ny)``, not MEM's ImageNet ResNet-18 encoder (there are no
+such weights here): per level two 3×3 conv–norm–activation layers, 2×2 max-pool down, bilinear ×2 up with the
+skip concatenated, a 1×1 head. Level 0 runs at full resolution (the role of MEM's full-resolution branch).
+``(nx, ny)`` is zero-padded internally to a multiple of the downsampling factor ``2^(levels − 1)`` (split evenly
+between the two sides) and cropped back, so every grid shape works (MEM's 120 × 200 crop is not assumed).
+
+**Normalisation layers.** ``"layer"`` (default): LayerNorm over the channels of each cell. It has no batch
+statistics (no train / eval mode: the module is used read-only inside the planner, `models.seam`) and does not
+mix cells, so the padding and the batch do not change a cell's statistics. ``"group"``: GroupNorm (statistics
+over the padded map too). ``"none"``. BatchNorm (MEM) is not offered: recurrent batch-of-one rollouts and the
+padded cells would make its statistics a poor fit.
+
+**Outputs.** Beta evidence per voxel ``(nx, ny, nz, 2)`` and a Dirichlet per cell ``(nx, ny, C)``, each
+``g(x) + 1 + ε`` (so every evidence ≥ 1 + ε). ``g`` is ``softplus`` by default: MEM's ReLU (``"relu"``) has no
+gradient for a negative pre-activation, which at initialisation is half of the outputs; softplus is smooth,
+positive, and ≈ ReLU for large ``x``. The network outputs the new belief, not an increment (MEM's recursive use:
+the output is the next view's previous map).
+
+**Semantic head.** ``"unet"`` (MEM, the paper preset): a second U-Net whose input is the *predicted* occupancy's
+p_occ and normalised total evidence α + β at height slice ``semantic_slice`` (MEM: slice 15 at 5 mm, ≈ 5 cm above
+the shelf floor), the normalised previous Dirichlet and the one-hot (``2 + 2·C + 1`` channels).
+``"shared"`` (tiny / small): the trunk's 1×1 head emits the ``C`` semantic channels beside the ``2·nz`` occupancy
+ones — one U-Net, about half the cost.
+
+**In the planner.** `LearnedPredictor` is the `planner.predictors.Predictor`: the module's `nnx.GraphDef` is its
+static part and its `nnx.State` the traced ``params`` (`models.seam`), so one compiled program serves every
+checkpoint. Its σ_o is the network; σ_p / σ_g delegate to the `GeometricPredictor` until the learned push and grasp
+CNABUs exist (a later issue). No trained weights exist yet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from msmem_jax.belief import Belief
+from msmem_jax.geometry.camera import Intrinsics
+from msmem_jax.geometry.grid import GRID_PRESETS, GridSpec
+from msmem_jax.models.observation import EncodingConfig, encode_observation
+from msmem_jax.models.seam import NNXPredictor
+from msmem_jax.planner.predictors import GeometricPredictor
+
+__all__ = [
+    "CNABUConfig", "CNABU_PRESETS", "ConvBlock", "LearnedPredictor", "ObservationCNABU", "UNet2D", "count_params",
+    "learned_predictor", "normalize_evidence", "pack_heights", "unpack_heights"
+]
+
+ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu, "silu": jax.nn.silu}
+EVIDENCE_ACTIVATIONS = {"softplus": jax.nn.softplus, "relu": jax.nn.relu}
+NORMS = ("layer", "group", "none")
+SEMANTIC_HEADS = ("shared", "unet")
+
+#: Network sizes of the named presets (the grid's nz and the semantic slice come from the grid).
+CNABU_PRESETS: dict[str, dict] = {
+    "tiny": dict(widths=(16, 32, 64), semantic_head="shared"),
+    "small": dict(widths=(24, 48, 96), semantic_head="shared"),
+    "paper": dict(widths=(64, 128, 256, 512), semantic_head="unet"),
+}
+
+
+def _positive_int(name, v):
+  if isinstance(v, bool) or not float(v).is_integer() or int(v) < 1:
+    raise ValueError(f"CNABUConfig.{name} must be a positive integer, got {v!r}")
+  return int(v)
+
+
+@dataclasses.dataclass(frozen=True)
+class CNABUConfig:
+  """The observation CNABU's architecture (hashable: it is part of the module's static `nnx.GraphDef`).
+
+  Attributes:
+    nz: height bins of the grid (height as channels fixes the input width).
+    n_classes: ``C``, semantic classes with background (MEM: 15).
+    widths: channels per U-Net level, full resolution first; ``len(widths) − 1`` poolings.
+    semantic_head: ``"shared"`` (trunk head) or ``"unet"`` (MEM's second U-Net; module docstring).
+    semantic_widths: the second U-Net's widths (``None``: ``widths``).
+    semantic_slice: height index whose predicted p_occ and α + β feed the second U-Net (`for_grid` sets it
+      from a height in metres).
+    max_alpha: evidence clip of the input normalisation (MEM: 50).
+    epsilon: evidence floor above 1 (MEM: 0.001).
+    evidence_activation: ``"softplus"`` or ``"relu"`` (MEM); evidence = g(x) + 1 + ε.
+    activation: hidden activation, ``"relu"``, ``"gelu"`` or ``"silu"``.
+    norm: ``"layer"``, ``"group"`` or ``"none"`` (module docstring).
+    norm_groups: GroupNorm's groups (must divide every width).
+    encoding: how a view becomes the masks (`models.observation.EncodingConfig`); part of the model, since
+      its training data must be encoded the same way.
+  """
+
+  nz: int
+  n_classes: int = 15
+  widths: tuple[int, ...] = (16, 32, 64)
+  semantic_head: str = "shared"
+  semantic_widths: tuple[int, ...] | None = None
+  semantic_slice: int = 0
+  max_alpha: float = 50.0
+  epsilon: float = 1e-3
+  evidence_activation: str = "softplus"
+  activation: str = "relu"
+  norm: str = "layer"
+  norm_groups: int = 8
+  encoding: EncodingConfig = EncodingConfig()
+
+  def __post_init__(self):
+    object.__setattr__(self, "nz", _positive_int("nz", self.nz))
+    n_classes = _positive_int("n_classes", self.n_classes)
+    if n_classes < 2:
+      raise ValueError(f"CNABUConfig.n_classes must be ≥ 2 (background + objects), got {self.n_classes!r}")
+    object.__setattr__(self, "n_classes", n_classes)
+    for name in ("widths", "semantic_widths"):
+      w = getattr(self, name)
+      if w is None and name == "semantic_widths":
+        continue
+      if isinstance(w, (int, str)) or len(tuple(w)) < 1:
+        raise ValueError(f"CNABUConfig.{name} must be a non-empty sequence of positive integers, got {w!r}")
+      object.__setattr__(self, name, tuple(_positive_int(name, v) for v in w))
+    if self.semantic_head not in SEMANTIC_HEADS:
+      raise ValueError(f"CNABUConfig.semantic_head must be one of {SEMANTIC_HEADS}, got {self.semantic_head!r}")
+    k = self.semantic_slice
+    if isinstance(k, bool) or int(k) != k or not 0 <= k < self.nz:
+      raise ValueError(f"CNABUConfig.semantic_slice must be an integer in [0, nz = {self.nz}), got "
+                       f"{self.semantic_slice!r}")
+    object.__setattr__(self, "semantic_slice", int(self.semantic_slice))
+    if not (math.isfinite(self.max_alpha) and self.max_alpha > 1):
+      raise ValueError(f"CNABUConfig.max_alpha must be finite and > 1, got {self.max_alpha!r}")
+    if not (math.isfinite(self.epsilon) and self.epsilon > 0):
+      raise ValueError(f"CNABUConfig.epsilon must be finite and > 0, got {self.epsilon!r}")
+    if self.evidence_activation not in EVIDENCE_ACTIVATIONS:
+      raise ValueError(f"CNABUConfig.evidence_activation must be one of {tuple(EVIDENCE_ACTIVATIONS)}, got "
+                       f"{self.evidence_activation!r}")
+    if self.activation not in ACTIVATIONS:
+      raise ValueError(f"CNABUConfig.activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
+    if self.norm not in NORMS:
+      raise ValueError(f"CNABUConfig.norm must be one of {NORMS}, got {self.norm!r}")
+    object.__setattr__(self, "norm_groups", _positive_int("norm_groups", self.norm_groups))
+    if self.norm == "group":
+      bad = [w for w in self.widths + (self.semantic_widths or ()) if w % self.norm_groups]
+      if bad:
+        raise ValueError(f"CNABUConfig.norm_groups = {self.norm_groups} must divide every width, not {bad}")
+    if not isinstance(self.encoding, EncodingConfig):
+      raise ValueError(f"CNABUConfig.encoding must be an EncodingConfig, got {type(self.encoding).__name__}")
+
+  # ------------------------------------------------------------------------------------ channels
+  @property
+  def in_features(self) -> int:
+    """Trunk input channels: 2·nz (Beta) + nz (occupied) + nz (free) + C (Dirichlet) + C + 1 (one-hot)."""
+    return 4 * self.nz + 2 * self.n_classes + 1
+
+  @property
+  def semantic_in_features(self) -> int:
+    """Second U-Net input channels: p_occ and α + β at the slice, C (Dirichlet), C + 1 (one-hot)."""
+    return 2 + 2 * self.n_classes + 1
+
+  @property
+  def downsampling(self) -> int:
+    """The factor (nx, ny) are padded to a multiple of (the larger of the two U-Nets')."""
+    levels = len(self.widths)
+    if self.semantic_head == "unet":
+      levels = max(levels, len(self.semantic_widths or self.widths))
+    return 2**(levels - 1)
+
+  # ------------------------------------------------------------------------------------- presets
+  @classmethod
+  def for_grid(cls, grid: GridSpec, semantic_height: float = 0.05, **fields) -> "CNABUConfig":
+    """The config for ``grid``: ``nz`` from its shape, ``semantic_slice`` the height bin ``semantic_height``
+    metres above its lower face lies in (MEM: 5 cm above the floor), other fields as given."""
+    if not isinstance(grid, GridSpec):
+      raise ValueError(f"grid must be a GridSpec, got {type(grid).__name__}")
+    if not float(semantic_height) >= 0:
+      raise ValueError(f"semantic_height must be ≥ 0 metres, got {semantic_height!r}")
+    nz = grid.shape[2]
+    k = min(nz - 1, int(math.floor(float(semantic_height) / grid.voxel_size + 1e-9)))
+    return cls(**{"nz": nz, "semantic_slice": k, **fields})
+
+  @classmethod
+  def preset(cls, name: str, grid: GridSpec | None = None, **fields) -> "CNABUConfig":
+    """``"tiny"``, ``"small"`` (small widths, shared semantic head: fast on a CPU) or ``"paper"`` (MEM-sized
+    widths and a second semantic U-Net: for a GPU), on ``grid`` (default: `GridSpec.preset` of the same name).
+
+    ``fields`` override the preset's (e.g. ``n_classes=6``).
+    """
+    try:
+      sizes = CNABU_PRESETS[name]
+    except KeyError:
+      raise ValueError(f"unknown CNABU preset {name!r}; choose one of {sorted(CNABU_PRESETS)}") from None
+    if grid is None:
+      grid = GridSpec.preset(name) if name in GRID_PRESETS else None
+    return cls.for_grid(grid, **{**sizes, **fields})
+
+
+# ----------------------------------------------------------------------------- height as channels
+def pack_heights(x):
+  """``(..., nx, ny, nz, k)`` → ``(..., nx, ny, nz·k)``; channel ``z·k + c`` is ``x[..., z, c]``."""
+  x = jnp.asarray(x)
+  if x.ndim < 4:
+    raise ValueError(f"pack_heights needs (..., nx, ny, nz, k), got shape {x.shape}")
+  return x.reshape(x.shape[:-2] + (x.shape[-2] * x.shape[-1],))
+
+
+def unpack_heights(x, k: int):
+  """The inverse of `pack_heights`: ``(..., nx, ny, nz·k)`` → ``(..., nx, ny, nz, k)``."""
+  x = jnp.asarray(x)
+  if x.ndim < 3 or x.shape[-1] % k:
+    raise ValueError(f"unpack_heights needs (..., nx, ny, nz·{k}), got shape {x.shape}")
+  return x.reshape(x.shape[:-1] + (x.shape[-1] // k, k))
+
+
+def normalize_evidence(x, max_value: float, min_value: float = 1.0):
+  """MEM's input normalisation: clip to ``[min_value, max_value]``, map affinely to ``[−1, 1]``."""
+  a = 2.0 / (max_value - min_value)
+  return a * (jnp.clip(x, min_value, max_value) - min_value) - 1.0
+
+
+def _signed(mask):
+  """``{0, 1}`` → ``{−1, 1}``."""
+  return 2.0 * jnp.asarray(mask, jnp.float32) - 1.0
+
+
+# -------------------------------------------------------------------------------------- modules
+def _norm(kind: str, features: int, groups: int, rngs: nnx.Rngs):
+  if kind == "layer":
+    return nnx.LayerNorm(features, rngs=rngs)
+  if kind == "group":
+    return nnx.GroupNorm(features, num_groups=groups, rngs=rngs)
+  return None
+
+
+class ConvBlock(nnx.Module):
+  """Two 3×3 conv → norm → activation layers, ``(B, H, W, in_features)`` → ``(B, H, W, out_features)``."""
+
+  def __init__(self, in_features: int, out_features: int, *, norm: str = "layer", groups: int = 8,
+               activation: str = "relu", rngs: nnx.Rngs):
+    bias = norm == "none"
+    self.conv1 = nnx.Conv(in_features, out_features, (3, 3), use_bias=bias, rngs=rngs)
+    self.conv2 = nnx.Conv(out_features, out_features, (3, 3), use_bias=bias, rngs=rngs)
+    self.norm1 = nnx.data(_norm(norm, out_features, groups, rngs))
+    self.norm2 = nnx.data(_norm(norm, out_features, groups, rngs))
+    self.activation = activation
+
+  def __call__(self, x):
+    act = ACTIVATIONS[self.activation]
+    x = self.conv1(x)
+    x = act(x if self.norm1 is None else self.norm1(x))
+    x = self.conv2(x)
+    return act(x if self.norm2 is None else self.norm2(x))
+
+
+class UNet2D(nnx.Module):
+  """A 2-D U-Net ``(B, H, W, in_features)`` → ``(B, H, W, out_features)`` for any ``H, W`` (module docstring).
+
+  Attributes:
+    widths: channels per level (full resolution first).
+    factor: the downsampling factor ``2^(len(widths) − 1)``; ``(H, W)`` are padded to its multiples.
+  """
+
+  def __init__(self, in_features: int, out_features: int, widths, *, norm: str = "layer", groups: int = 8,
+               activation: str = "relu", rngs: nnx.Rngs):
+    widths = tuple(int(w) for w in widths)
+    kw = dict(norm=norm, groups=groups, activation=activation, rngs=rngs)
+    self.widths = widths
+    self.down = nnx.List([ConvBlock(c, w, **kw) for c, w in zip((in_features,) + widths[:-1], widths)])
+    self.up = nnx.List(
+        [ConvBlock(widths[l + 1] + widths[l], widths[l], **kw) for l in reversed(range(len(widths) - 1))])
+    self.head = nnx.Conv(widths[0], out_features, (1, 1), rngs=rngs)
+
+  @property
+  def factor(self) -> int:
+    return 2**(len(self.widths) - 1)
+
+  def __call__(self, x):
+    _, h, w, _ = x.shape
+    ph, pw = (-h) % self.factor, (-w) % self.factor
+    x = jnp.pad(x, ((0, 0), (ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)))
+    skips = []
+    for i, block in enumerate(self.down):
+      if i > 0:
+        x = nnx.max_pool(x, (2, 2), strides=(2, 2))
+      x = block(x)
+      skips.append(x)
+    for block, skip in zip(self.up, reversed(skips[:-1])):
+      x = jax.image.resize(x, skip.shape[:3] + (x.shape[-1],), "bilinear")
+      x = block(jnp.concatenate([x, skip], axis=-1))
+    x = self.head(x)
+    return x[:, ph // 2:ph // 2 + h, pw // 2:pw // 2 + w]
+
+
+def _check_input(name: str, x, shape: tuple):
+  if tuple(jnp.shape(x)) != shape:
+    raise ValueError(f"{name} must have shape {shape}, got {tuple(jnp.shape(x))}")
+
+
+class ObservationCNABU(nnx.Module):
+  """σ_o: (previous Beta evidence, occupied mask, free mask, previous Dirichlet, class one-hot) → (Beta evidence,
+  Dirichlet) (module docstring).
+
+  Attributes:
+    config: its `CNABUConfig` (static).
+    trunk: the occupancy `UNet2D` (``2·nz`` outputs, ``+ C`` with the shared semantic head).
+    semantic_net: the semantic `UNet2D` (``semantic_head="unet"`` only).
+  """
+
+  def __init__(self, config: CNABUConfig, *, rngs: nnx.Rngs):
+    if not isinstance(config, CNABUConfig):
+      raise ValueError(f"config must be a CNABUConfig, got {type(config).__name__}")
+    self.config = config
+    kw = dict(norm=config.norm, groups=config.norm_groups, activation=config.activation, rngs=rngs)
+    shared = config.semantic_head == "shared"
+    out = 2 * config.nz + (config.n_classes if shared else 0)
+    self.trunk = UNet2D(config.in_features, out, config.widths, **kw)
+    if not shared:
+      self.semantic_net = UNet2D(config.semantic_in_features, config.n_classes, config.semantic_widths or config.widths,
+                                 **kw)
+
+  def _evidence(self, x):
+    c = self.config
+    return EVIDENCE_ACTIVATIONS[c.evidence_activation](x) + 1.0 + c.epsilon
+
+  def inputs(self, occupancy, occupied, free, semantic, classes):
+    """The trunk's normalised, height-packed input ``(B, nx, ny, 4·nz + 2·C + 1)``: channels ``[0, 2·nz)`` the
+    Beta evidence (``2z`` α, ``2z + 1`` β), then ``nz`` occupied, ``nz`` free, ``C`` Dirichlet, ``C + 1``
+    one-hot (arguments as `__call__`, batched)."""
+    c = self.config
+    return jnp.concatenate([
+        pack_heights(normalize_evidence(occupancy, c.max_alpha)),
+        _signed(occupied),
+        _signed(free),
+        normalize_evidence(semantic, c.max_alpha),
+        jnp.asarray(classes, jnp.float32),
+    ], axis=-1)
+
+  def __call__(self, occupancy, occupied, free, semantic, classes):
+    """One σ_o step. Arrays carry a leading batch axis ``B`` (or none, for a single scene).
+
+    Args:
+      occupancy: ``(B, nx, ny, nz, 2)`` previous Beta evidence (α, β).
+      occupied, free: ``(B, nx, ny, nz)`` bool (or 0 / 1) masks of the view (`encode_observation`).
+      semantic: ``(B, nx, ny, C)`` previous Dirichlet.
+      classes: ``(B, nx, ny, C + 1)`` the view's class one-hot (last channel: not observed).
+
+    Returns:
+      ``(occupancy (B, nx, ny, nz, 2), semantic (B, nx, ny, C))``, every evidence ≥ 1 + ε.
+    """
+    c = self.config
+    single = jnp.ndim(occupancy) == 4
+    if single:
+      occupancy, occupied, free, semantic, classes = (
+          jnp.asarray(a)[None] for a in (occupancy, occupied, free, semantic, classes))
+    if jnp.ndim(occupancy) != 5 or jnp.shape(occupancy)[-2:] != (c.nz, 2):
+      raise ValueError(f"occupancy must have shape (B, nx, ny, nz = {c.nz}, 2), got {jnp.shape(occupancy)}")
+    b, nx, ny = jnp.shape(occupancy)[:3]
+    _check_input("occupied", occupied, (b, nx, ny, c.nz))
+    _check_input("free", free, (b, nx, ny, c.nz))
+    _check_input("semantic", semantic, (b, nx, ny, c.n_classes))
+    _check_input("classes", classes, (b, nx, ny, c.n_classes + 1))
+    x = self.inputs(occupancy, occupied, free, semantic, classes)
+    y = self.trunk(x)
+    occ = self._evidence(unpack_heights(y[..., :2 * c.nz], 2))
+    if c.semantic_head == "shared":
+      sem = self._evidence(y[..., 2 * c.nz:])
+    else:
+      alpha, beta = occ[..., c.semantic_slice, 0], occ[..., c.semantic_slice, 1]
+      total = alpha + beta
+      s = jnp.concatenate([
+          _signed(alpha / total)[..., None],
+          normalize_evidence(total, 2.0 * c.max_alpha, 2.0)[..., None],
+          normalize_evidence(semantic, c.max_alpha),
+          jnp.asarray(classes, jnp.float32),
+      ], axis=-1)
+      sem = self._evidence(self.semantic_net(s))
+    if single:
+      return occ[0], sem[0]
+    return occ, sem
+
+  def observe(self, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
+              stride: int = 1) -> Belief:
+    """σ_o of one scene: the belief after the depth + class image (`encode_observation`, then the network)."""
+    c = self.config
+    belief.validate(grid)
+    if grid.shape[2] != c.nz or belief.n_classes != c.n_classes:
+      raise ValueError(f"the network was built for nz = {c.nz} and {c.n_classes} classes; got grid.shape "
+                       f"{grid.shape} and a belief with {belief.n_classes} classes")
+    obs = encode_observation(depth, labels, intrinsics, pose, grid, c.n_classes, stride, c.encoding)
+    occ, sem = self(belief.occupancy, obs.occupied, obs.free, belief.semantic, obs.classes)
+    return Belief(occ, sem)
+
+
+def count_params(module: nnx.Module) -> int:
+  """Number of scalars in the module's `nnx.Param` variables (also of an abstract one, from `nnx.eval_shape`)."""
+  return int(sum(math.prod(x.shape) for x in jax.tree.leaves(nnx.state(module, nnx.Param))))
+
+
+# ------------------------------------------------------------------------------------ predictor
+@dataclasses.dataclass(frozen=True)
+class LearnedPredictor(NNXPredictor):
+  """The `planner.predictors.Predictor` of an `ObservationCNABU`: σ_o is the network, with its `nnx.State` as the
+  traced ``params``; σ_p / σ_g are the ``geometric`` predictor's (their ``params`` are not used) until the
+  learned push and grasp CNABUs exist. Hashable: a static argument. Make one with `learned_predictor`.
+
+  Attributes:
+    graphdef: the module's `nnx.GraphDef`.
+    geometric: the rule-based σ_p / σ_g.
+  """
+
+  geometric: GeometricPredictor = GeometricPredictor()
+
+  def observe(self, params, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
+              stride: int = 1) -> Belief:
+    """σ_o: `ObservationCNABU.observe` of the module rebuilt from ``params``."""
+    return self.module(params).observe(belief, depth, labels, intrinsics, pose, grid, stride=stride)
+
+  def push(self, params, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
+    """σ_p: the geometric predictor's (``params`` unused)."""
+    return self.geometric.push(None, belief, start_xy, end_xy, swept, grid)
+
+  def grasp(self, params, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
+    """σ_g: the geometric predictor's (``params`` unused)."""
+    return self.geometric.grasp(None, belief, center_xy, swept, grid)
+
+
+def learned_predictor(
+    module: ObservationCNABU,
+    geometric: GeometricPredictor = GeometricPredictor()) -> tuple[LearnedPredictor, nnx.State]:
+  """``(static predictor, params)`` of an `ObservationCNABU` (``nnx.split``; the module is not modified).
+
+  Raises:
+    ValueError: ``module`` is not an `ObservationCNABU`.
+  """
+  if not isinstance(module, ObservationCNABU):
+    raise ValueError(f"module must be an ObservationCNABU, got {type(module).__name__}")
+  graphdef, state = nnx.split(module)
+  return LearnedPredictor(graphdef, geometric), state
