@@ -1,10 +1,11 @@
 r"""Evidential beliefs: Beta, Dirichlet and von Mises-Fisher (S^2) utilities.
 
-Every public function is pure, ``jax.jit``-compiled (``categorical_entropy``'s
-``axis`` and ``vmf_sample``'s ``shape`` are static), ``jax.vmap``/``jax.grad``
-safe (no Python control flow on traced values) and broadcasts over leading
-axes. Guarded points use the "double ``where``" pattern (the unused branch is
-fed a safe dummy input) so that values *and* gradients stay finite.
+Every public function is pure, ``jax.jit``-able (callers compose ``jax.jit``;
+``categorical_entropy``'s ``axis`` and ``vmf_sample``'s ``shape`` are then
+static), ``jax.vmap``/``jax.grad`` safe (no Python control flow on traced
+values) and broadcasts over leading axes. Guarded points use the "double
+``where``" pattern (the unused branch is fed a safe dummy input) so that
+values *and* gradients stay finite.
 
 Float32 stability at large evidence
 -----------------------------------
@@ -51,7 +52,6 @@ within 5e-10 absolute.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -353,7 +353,6 @@ def _log_ratio(x2, x1, d):
 # --------------------------------------------------------------------------- #
 # Beta
 # --------------------------------------------------------------------------- #
-@jax.jit
 def beta_mean(alpha, beta):
     r"""Mean of Beta(α, β): :math:`\alpha / (\alpha + \beta)`.
 
@@ -368,7 +367,6 @@ def beta_mean(alpha, beta):
     return alpha / (alpha + beta)
 
 
-@jax.jit
 def beta_variance(alpha, beta):
     r"""Variance of Beta(α, β).
 
@@ -389,7 +387,6 @@ def beta_variance(alpha, beta):
     return (alpha / s) * (beta / s) / (s + 1.0)
 
 
-@jax.jit
 def beta_uncertainty(alpha, beta):
     """Subjective-logic uncertainty mass of a binomial opinion: :math:`u = 2 / S`.
 
@@ -404,7 +401,6 @@ def beta_uncertainty(alpha, beta):
     return 2.0 / (alpha + beta)
 
 
-@jax.jit
 def beta_entropy(alpha, beta):
     r"""Differential entropy of Beta(α, β), float32-stable at large evidence.
 
@@ -431,7 +427,6 @@ def beta_entropy(alpha, beta):
     return dirichlet_entropy(jnp.stack(jnp.broadcast_arrays(alpha, beta), axis=-1))
 
 
-@jax.jit
 def beta_kl(alpha1, beta1, alpha2, beta2):
     r"""KL(Beta(α1, β1) ‖ Beta(α2, β2)), float32-stable at large evidence.
 
@@ -467,7 +462,6 @@ def beta_kl(alpha1, beta1, alpha2, beta2):
 # --------------------------------------------------------------------------- #
 # Dirichlet (categories along the last axis)
 # --------------------------------------------------------------------------- #
-@jax.jit
 def dirichlet_mean(eta):
     r"""Mean of Dir(η) over the last axis: :math:`\eta_k / S`, :math:`S = \sum_k\eta_k`.
 
@@ -481,7 +475,6 @@ def dirichlet_mean(eta):
     return eta / jnp.sum(eta, axis=-1, keepdims=True)
 
 
-@jax.jit
 def dirichlet_uncertainty(eta):
     """Subjective-logic uncertainty mass :math:`u = K / S` of Dir(η).
 
@@ -496,7 +489,6 @@ def dirichlet_uncertainty(eta):
     return k / jnp.sum(eta, axis=-1)
 
 
-@jax.jit
 def dirichlet_entropy(eta):
     r"""Differential entropy of Dir(η) (last axis), float32-stable at large evidence.
 
@@ -532,7 +524,6 @@ e k}\eta_j` (a prefix + suffix sum, never S − η_k)
     )
 
 
-@jax.jit
 def dirichlet_kl(eta1, eta2):
     r"""KL(Dir(η1) ‖ Dir(η2)) over the last axis, float32-stable.
 
@@ -601,7 +592,6 @@ e k}\eta_{1j}`:
     return jnp.maximum(kl, 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("axis",))
 def categorical_entropy(p, axis=-1):
     r"""Shannon entropy :math:`-\sum_k p_k \ln p_k` with :math:`0\ln 0 = 0`.
 
@@ -620,7 +610,6 @@ def categorical_entropy(p, axis=-1):
     return -jnp.sum(jnp.where(pos, p * jnp.log(p_safe), 0.0), axis=axis)
 
 
-@jax.jit
 def evidence_from_logits(logits):
     """Evidence parameters from unconstrained network outputs: softplus(logits) + 1.
 
@@ -654,7 +643,6 @@ def _vmf_log_c_plus_kappa(kappa):
     return jnp.where(small, series, large)
 
 
-@jax.jit
 def vmf_log_normalizer(kappa):
     r"""Log normaliser of the vMF density on S²: :math:`\log C(\kappa)`.
 
@@ -677,7 +665,6 @@ def vmf_log_normalizer(kappa):
     return _vmf_log_c_plus_kappa(kappa) - kappa
 
 
-@jax.jit
 def vmf_log_prob(x, mu, kappa):
     r"""Log density of vMF(μ, κ) on S² w.r.t. the area measure.
 
@@ -723,7 +710,6 @@ def _vmf_a3_parts(kappa):
     return a, om
 
 
-@jax.jit
 def vmf_mean_resultant_length(kappa):
     r"""Mean resultant length of vMF on S²: :math:`A_3(\kappa) = \coth\kappa - 1/\kappa`.
 
@@ -742,7 +728,6 @@ def vmf_mean_resultant_length(kappa):
     return _vmf_a3_parts(kappa)[0]
 
 
-@jax.jit
 def vmf_entropy(kappa):
     r"""Differential entropy of vMF on S² (w.r.t. area): :math:`H = -\log C(\kappa) - \kappa A_3(\kappa)`.
 
@@ -776,7 +761,6 @@ def vmf_entropy(kappa):
     return jnp.where(small, series, large)
 
 
-@jax.jit
 def vmf_kl(mu1, kappa1, mu2, kappa2):
     r"""KL(vMF(μ1, κ1) ‖ vMF(μ2, κ2)) on S².
 
@@ -833,7 +817,6 @@ def _tangent_basis(n):
     return e1, e2
 
 
-@functools.partial(jax.jit, static_argnames=("shape",))
 def vmf_sample(key, mu, kappa, shape=()):
     r"""Exact samples from vMF(μ, κ) on S² (Wood's algorithm, closed form for p = 3).
 
@@ -888,7 +871,6 @@ def vmf_sample(key, mu, kappa, shape=()):
     return w[..., None] * mu + rad[..., None] * tangent
 
 
-@jax.jit
 def project_approach(mu_a_hat, kappa_a_hat, mu_b, eps=1e-6):
     r"""Projects an approach-direction vMF onto the plane orthogonal to μ_b (MS-MEM Eq. 9).
 

@@ -200,13 +200,11 @@ def _pool_gains_from_table(table, pool: ViewPool, grid: GridSpec, params: IGPara
 def all_view_gains(occ_prob, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams(), entropy=None):
   """IG of every view in ``pool`` on ``occ_prob`` ``(nx, ny, nz)`` → ``(V,)``, in one call.
 
-  Jit it with ``grid`` and ``params`` static, or use `all_view_gains_jit`.
+  Callers jit it with ``grid`` and ``params`` static: ``jax.jit(all_view_gains, static_argnames=("grid",
+  "params"))``.
   """
   _check_prob(occ_prob, grid)
   return _pool_gains_from_table(ig_table(occ_prob, params, entropy), pool, grid, params)
-
-
-all_view_gains_jit = jax.jit(all_view_gains, static_argnames=("grid", "params"))
 
 
 def all_view_gains_batch(occ_probs, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams()):

@@ -60,7 +60,7 @@ def test_lazy_package_namespace():
   from msmem_jax import belief, geometry, info_gain  # pylint: disable=import-outside-toplevel
 
   assert mm.GridSpec is geometry.GridSpec and mm.vpp is info_gain.vpp and mm.Belief is belief.Belief
-  assert mm.info_gain is info_gain and callable(mm.info_gain.all_view_gains_jit)
+  assert mm.info_gain is info_gain and mm.all_view_gains is info_gain.all_view_gains
   for name in mm.__all__:
     assert getattr(mm, name) is not None, name
   assert set(mm.__all__) <= set(dir(mm))

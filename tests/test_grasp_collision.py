@@ -27,6 +27,7 @@ SPEC = RB.GripperSpec()
 SHELF = ShelfSpec()
 GRID = GridSpec.preset("small")
 CFG = C.CollisionConfig()
+_belief_collisions = jax.jit(C.belief_grasp_collisions, static_argnames=("grid", "shelf", "spec", "config"))
 
 
 def make_scene(items, library=LIB, capacity=4):
@@ -78,7 +79,7 @@ def test_hand_built_cases_scene_and_belief(case):
   res = SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width)
   assert flags(res) == expected
   # a belief holding the true occupancy on the 1 cm grid agrees
-  res_b = C.belief_grasp_collisions(gt_belief(scene), GRID, pose.pos, pose.rot, pose.width)
+  res_b = _belief_collisions(gt_belief(scene), GRID, pose.pos, pose.rot, pose.width)
   assert flags(res_b) == expected
 
 
@@ -87,14 +88,14 @@ def test_belief_unknown_and_margin_rules():
   scene = make_scene([("sugar_box", 0.0, 0.32)])
   pose = side_grasp(-hx, 0.32 - hy, hz + 0.02, 2 * hx)
   prior = uniform_prior(GRID, LIB.n_classes)  # nothing observed: E[occ] = 0.5, uncertainty 1
-  assert flags(C.belief_grasp_collisions(prior, GRID, pose.pos, pose.rot, pose.width))[2]  # free
+  assert flags(_belief_collisions(prior, GRID, pose.pos, pose.rot, pose.width))[2]  # free
   strict = C.CollisionConfig(unknown_is_occupied=True)
-  r = C.belief_grasp_collisions(prior, GRID, pose.pos, pose.rot, pose.width, config=strict)
+  r = _belief_collisions(prior, GRID, pose.pos, pose.rot, pose.width, config=strict)
   assert bool(r.at_grasp[0]) and not bool(r.free[0])
   # a 1 cm margin closes the 5 mm finger clearance, in the scene and in the belief
   wide = C.CollisionConfig(margin=0.01)
   assert bool(SC.scene_grasp_collisions(scene, pose.pos, pose.rot, pose.width, config=wide).at_grasp[0])
-  assert bool(C.belief_grasp_collisions(gt_belief(scene), GRID, pose.pos, pose.rot, pose.width, config=wide).at_grasp[0])
+  assert bool(_belief_collisions(gt_belief(scene), GRID, pose.pos, pose.rot, pose.width, config=wide).at_grasp[0])
 
 
 def test_path_matches_simulator_entry():
@@ -278,7 +279,7 @@ def test_belief_check_against_brute_force_reference():
     occ = np.all((centres > lo) & (centres < hi), -1)
     bel = Belief(jnp.where(jnp.asarray(occ)[..., None], jnp.array([9.0, 1.0]), jnp.array([1.0, 9.0])),
                  jnp.ones(GRID.shape2d + (3,)))
-    res = C.belief_grasp_collisions(bel, GRID, pose.pos[None], pose.rot[None], pose.width[None], config=cfg)
+    res = _belief_collisions(bel, GRID, pose.pos[None], pose.rot[None], pose.width[None], config=cfg)
     got.append(not bool(res.free[0]))
     want.append(seps.min() < 0)
   got, want = np.array(got), np.array(want)

@@ -177,5 +177,5 @@ def test_validation():
     PR.ProposerConfig(capacity=0)
   with pytest.raises(ValueError, match="grid"):
     PR.geometric_grasp_proposals(belief, GridSpec((0, 0, 0), 0.02, (4, 4, 4)), pts, jax.random.key(0))
-  out = PR.geometric_grasp_proposals(belief, GRID, pts, jax.random.key(0), config=CFG)  # no surface points
+  out = _propose(belief, GRID, pts, jax.random.key(0), config=CFG)  # no surface points
   assert out.capacity == CFG.capacity and not bool(np.any(out.valid))

@@ -8,9 +8,9 @@ import pytest
 from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, expected_occupancy,
                               integrate_observation, uniform_prior)
 from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool, ViewPoolLayout, viewpoint_pool
-from msmem_jax.info_gain import (DOIGParams, IGParams, all_view_gains, all_view_gains_batch, all_view_gains_jit,
-                                 cdc_penalty, doig, doig_batch, entropy_term, oig, semantic_entropy,
-                                 view_frustum_mask, view_information_gain, vpp)
+from msmem_jax.info_gain import (DOIGParams, IGParams, all_view_gains, all_view_gains_batch, cdc_penalty, doig,
+                                 doig_batch, entropy_term, oig, semantic_entropy, view_frustum_mask,
+                                 view_information_gain, vpp)
 from msmem_jax.testing.reference_numpy import bernoulli_entropy, brute_force_view_gain, threshold_probs
 from msmem_jax.testing.synthetic import random_box_world, render_depth
 
@@ -19,6 +19,7 @@ K = Intrinsics.from_fov(58.0, 40, 30)
 LAYOUT = ViewPoolLayout(nx=4, nz=3)  # 36 views on MEM's curved grid
 POOL = ViewPool.create(viewpoint_pool(LAYOUT), K, stride=2)  # 20×15 rays per view
 EXACT = IGParams(transmission_eps=0.0)
+_all_view_gains = jax.jit(all_view_gains, static_argnames=("grid", "params"))
 
 
 def _mixed_prob(seed, unknown=0.3):
@@ -41,7 +42,7 @@ def test_all_view_gains_match_brute_force(strategy):
   # pallas runs in the Pallas interpreter on CPU (same kernel code, slow), so only the checked views
   pool = POOL.subset(checked) if strategy == "pallas" else POOL
   params = IGParams(transmission_eps=0.0, strategy=strategy, lanes=512, view_chunk=7, block=64)
-  gains = np.asarray(all_view_gains_jit(prob, pool, GRID, params))
+  gains = np.asarray(_all_view_gains(prob, pool, GRID, params))
   assert gains.shape == (pool.num_views,)
   mine = gains if strategy == "pallas" else gains[list(checked)]
   for g, v in zip(mine, checked):
@@ -65,9 +66,9 @@ def test_pallas_ig_kernel_lowers_to_triton_for_cuda():
 
 def test_early_stop_error_is_bounded():
   prob = _mixed_prob(1, unknown=0.8)
-  exact = np.asarray(all_view_gains_jit(prob, POOL, GRID, EXACT))
+  exact = np.asarray(_all_view_gains(prob, POOL, GRID, EXACT))
   eps = 1e-3
-  approx = np.asarray(all_view_gains_jit(prob, POOL, GRID, IGParams(transmission_eps=eps)))
+  approx = np.asarray(_all_view_gains(prob, POOL, GRID, IGParams(transmission_eps=eps)))
   bound = eps * np.log(2) * sum(GRID.shape) * POOL.rays_per_view * EXACT.scale
   assert np.all(approx <= exact + 1e-4) and np.all(exact - approx <= bound)
 
@@ -82,7 +83,7 @@ def test_single_view_and_jit_vmap_agree():
 def test_fully_known_map_has_zero_gain():
   rng = np.random.default_rng(3)
   prob = np.where(rng.uniform(size=GRID.shape) < 0.5, 0.02, 0.97).astype(np.float32)
-  np.testing.assert_array_equal(np.asarray(all_view_gains_jit(prob, POOL, GRID, IGParams())), 0.0)
+  np.testing.assert_array_equal(np.asarray(_all_view_gains(prob, POOL, GRID, IGParams())), 0.0)
 
 
 def test_opaque_wall_hides_what_is_behind():
@@ -94,12 +95,12 @@ def test_opaque_wall_hides_what_is_behind():
   rng = np.random.default_rng(4)
   variants = [np.where(behind, x, base).astype(np.float32) for x in (0.5, rng.uniform(0, 1, GRID.shape), 0.99)]
   # the wall spans the whole grid, so no ray reaches what is behind it
-  gains = [np.asarray(all_view_gains_jit(p, POOL, GRID, EXACT)) for p in variants]
+  gains = [np.asarray(_all_view_gains(p, POOL, GRID, EXACT)) for p in variants]
   np.testing.assert_array_equal(gains[0], gains[1])
   np.testing.assert_array_equal(gains[0], gains[2])
   np.testing.assert_array_equal(gains[0], 0.0)
   no_wall = np.where(behind, 0.5, 0.01).astype(np.float32)
-  assert np.all(np.asarray(all_view_gains_jit(no_wall, POOL, GRID, EXACT)) > 1.0)
+  assert np.all(np.asarray(_all_view_gains(no_wall, POOL, GRID, EXACT)) > 1.0)
 
 
 def test_adding_unknown_voxels_never_lowers_gain():
@@ -113,12 +114,12 @@ def test_adding_unknown_voxels_never_lowers_gain():
   rng = np.random.default_rng(5)
   u = rng.uniform(size=GRID.shape)
   prob = np.where(u < 0.2, 0.5, np.where(u < 0.8, 0.01, 0.99)).astype(np.float32)
-  before = np.asarray(all_view_gains_jit(prob, POOL, GRID, EXACT))
+  before = np.asarray(_all_view_gains(prob, POOL, GRID, EXACT))
   for trial in range(3):
     more = prob.copy()
     flip = rng.uniform(size=GRID.shape) < 0.1
     more[flip] = 0.5  # known free or occupied voxels become unknown
-    after = np.asarray(all_view_gains_jit(more, POOL, GRID, EXACT))
+    after = np.asarray(_all_view_gains(more, POOL, GRID, EXACT))
     assert np.all(after >= before - 1e-5 * np.abs(before).max())
     assert np.any(after > before + 1e-3)
     prob, before = more, after
@@ -128,7 +129,7 @@ def test_batched_and_unbatched_agree():
   probs = np.stack([_mixed_prob(s) for s in range(3)])
   batch = np.asarray(jax.jit(all_view_gains_batch, static_argnames=("grid", "params"))(probs, POOL, GRID, EXACT))
   for i in range(3):
-    np.testing.assert_allclose(batch[i], np.asarray(all_view_gains_jit(probs[i], POOL, GRID, EXACT)), rtol=1e-5)
+    np.testing.assert_allclose(batch[i], np.asarray(_all_view_gains(probs[i], POOL, GRID, EXACT)), rtol=1e-5)
   with pytest.raises(ValueError, match="occ_probs"):
     all_view_gains_batch(probs[0], POOL, GRID)
   with pytest.raises(ValueError, match="occ_prob"):

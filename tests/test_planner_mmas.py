@@ -16,7 +16,7 @@ from msmem_jax.geometry import GridSpec, ViewPool
 from msmem_jax.info_gain import DOIGParams, IGParams, doig_batch, vpp
 from msmem_jax.models.seam import NNXPredictor, nnx_predictor
 from msmem_jax.planner import (GRASP, PUSH, VIEW, Candidates, DecideParams, GeometricPredictor, GraspCandidates,
-                               decide, decide_jit, predict_grasps, predict_pushes)
+                               decide, predict_grasps, predict_pushes)
 from msmem_jax.planner.mmas import trace_count
 from msmem_jax.push import PushCandidates
 
@@ -25,6 +25,7 @@ K = 6
 POOL = ViewPool.default(stride=40)
 PRED = GeometricPredictor()
 CENTERS = np.asarray(GRID.voxel_centers())
+_decide = jax.jit(decide, static_argnames=("grid", "predictor", "params"))
 
 
 def _belief(wall: bool):
@@ -68,13 +69,13 @@ def wall_decisions():
   base = DecideParams(doig=DOIGParams(certain_in="before"))
   out = {}
   for name, p in (("doig", base), ("oig", dataclasses.replace(base, use_cdc=False))):
-    out[name] = decide_jit(b, c, POOL, GRID, PRED, p)
+    out[name] = _decide(b, c, POOL, GRID, PRED, p)
   return b, c, out
 
 
 def test_view_when_no_manipulation_can_reveal_anything():
   b, c = _belief(False), _candidates()
-  d = decide_jit(b, c, POOL, GRID, PRED, DecideParams())
+  d = _decide(b, c, POOL, GRID, PRED, DecideParams())
   assert int(d.skill) == VIEW
   # an empty, half-unknown shelf: the best view sees unknown space; pushes and grasps touch no object, so
   # their predicted beliefs only free swept voxels and cannot beat the two-step view utility
@@ -97,7 +98,7 @@ def test_wall_of_certain_objects_prefers_a_manipulation(wall_decisions):
   scores = d.grasp if int(d.skill) == GRASP else d.push
   assert int(d.next_view) == int(scores.best_view[int(d.index)])
   # forbidding manipulation this step (a traced flag: no recompilation) falls back to the view
-  f = decide_jit(b, c, POOL, GRID, PRED, DecideParams(doig=DOIGParams(certain_in="before")), None, False)
+  f = _decide(b, c, POOL, GRID, PRED, DecideParams(doig=DOIGParams(certain_in="before")), None, False)
   assert int(f.skill) == VIEW
 
 
@@ -135,7 +136,7 @@ def test_scores_equal_doig_batch_on_predicted_beliefs(wall_decisions):
 def test_screening_rescores_the_winner_on_every_view(wall_decisions):
   b, c, out = wall_decisions
   p = DecideParams(doig=DOIGParams(certain_in="before"), screen_every=5)
-  d = decide_jit(b, c, POOL, GRID, PRED, p)
+  d = _decide(b, c, POOL, GRID, PRED, p)
   full = out["doig"]
   for skill in ("push", "grasp"):
     u = np.asarray(getattr(d, skill + "_utility"))
@@ -146,7 +147,7 @@ def test_screening_rescores_the_winner_on_every_view(wall_decisions):
 
 def test_skills_switched_off_are_not_scored():
   b, c = _belief(True), _candidates()
-  d = decide_jit(b, c, POOL, GRID, PRED, DecideParams(allow_push=False, allow_grasp=False))
+  d = _decide(b, c, POOL, GRID, PRED, DecideParams(allow_push=False, allow_grasp=False))
   assert int(d.skill) == VIEW
   assert np.all(np.isneginf(np.asarray(d.push_utility))) and np.all(np.isneginf(np.asarray(d.grasp_utility)))
 
@@ -194,8 +195,8 @@ def test_nnx_predictor_weights_are_traced_and_decide_compiles_once(wall_decision
   pred_b, quarter = nnx_predictor(EvidenceScaledPredictor(0.25))
   assert pred == pred_b and hash(pred) == hash(pred_b)  # one static part for every weight value
   t0 = trace_count()
-  d1 = decide_jit(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=one)
-  d2 = decide_jit(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=quarter)
+  d1 = _decide(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=one)
+  d2 = _decide(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=quarter)
   assert trace_count() - t0 == 1  # the second weights reuse the compiled program
   # w = 1 is the geometric predictor: the same decision and scores
   g = out["doig"]
@@ -231,7 +232,7 @@ def test_nnx_predictor_weights_are_inputs_of_the_program_not_constants():
   weight = jax.random.uniform(jax.random.key(0), (123, 7), minval=0.5, maxval=1.5)
   pred, params = nnx_predictor(EvidenceScaledPredictor(weight, weight.shape))
   ty = "tensor<123x7xf32>"
-  lowered = decide_jit.lower(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=params)
+  lowered = _decide.lower(b, c, POOL, GRID, predictor=pred, params=p, predictor_params=params)
   assert _weights_in_program(lowered.as_text(), ty) == (1, 0)
   # the check can fail: the same weights closed over (static) are baked into the program as a constant
   baked = jax.jit(functools.partial(decide, grid=GRID, predictor=pred, params=p, predictor_params=params))
@@ -246,6 +247,6 @@ def test_nnx_seam_validation():
   with pytest.raises(ValueError, match="predictor_params"):  # weights missing
     pred.push(None, b, pc.start_xy[0], pc.end_xy[0], c.push_swept[0], GRID)
   with pytest.raises(ValueError, match="no parameters"):  # weights for the geometric predictor
-    decide_jit(b, c, POOL, GRID, predictor_params={"w": jnp.ones(2)})
+    _decide(b, c, POOL, GRID, predictor_params={"w": jnp.ones(2)})
   with pytest.raises(ValueError, match="nnx.Module"):
     nnx_predictor(PRED)

@@ -18,6 +18,7 @@ from msmem_jax.sim.types import Scene, ShelfSpec
 SMALL = GridSpec.preset("small")
 #: an odd grid: shifted origin, voxel size that is not a divisor of the shelf
 ODD = GridSpec((-0.33, -0.07, 0.004), 0.0073, (80, 60, 30))
+_push_swept_volumes = jax.jit(W.push_swept_volumes, static_argnames=("grid", "shelf", "gripper", "config"))
 
 
 def random_pushes(seed, n):
@@ -34,7 +35,7 @@ def test_jax_matches_host_reference(approach, grid):
   cfg = S.SkillConfig(push_approach=approach)
   s, e, h = random_pushes(0 if approach == "above" else 1, 4)
   s[0], e[0] = (0.05, 0.1), (0.05, 0.1)  # zero-length push
-  vol = np.asarray(W.push_swept_volumes_jit(grid, s, e, h, config=cfg))
+  vol = np.asarray(_push_swept_volumes(grid, s, e, h, config=cfg))
   assert vol.shape == (4,) + grid.shape and vol.dtype == bool
   for k in range(4):
     ref = W.push_swept_volume_reference(grid, s[k], e[k], h[k], config=cfg)
@@ -86,7 +87,7 @@ def test_matches_simulator_swept_volume(approach):
   r = S.execute_push(state, starts, ends, heights, config=cfg, grid=SMALL, warn=False)
   assert r.moved[0, 0]  # the push really ran into the can
   w = state.world
-  vol = np.asarray(W.push_swept_volumes_jit(SMALL, starts, ends, heights, w.shelf, w.config.gripper, cfg))
+  vol = np.asarray(_push_swept_volumes(SMALL, starts, ends, heights, w.shelf, w.config.gripper, cfg))
   for k in range(2):
     sim = r.swept[k]
     assert sim.sum() > 500

@@ -26,6 +26,8 @@ from msmem_jax.sim.types import ShelfSpec
 SMALL = GridSpec.preset("small")
 SHELF = ShelfSpec()
 N_CLASSES = 6
+_ups_pushes = jax.jit(U.ups_pushes, static_argnames=("grid", "config", "shelf", "return_info"))
+_random_frontier_pushes = jax.jit(F.random_frontier_pushes, static_argnames=("grid", "config", "shelf"))
 
 
 def make_belief(grid, labels, heights, n_classes=N_CLASSES, evidence=500.0):
@@ -238,7 +240,7 @@ def _check_pushes(c, grid, occluder_mask, cfg=U.UPSConfig(), shelf=SHELF, select
 def test_ups_single_occluder(preset):
   grid = GridSpec.preset(preset)
   belief, obj, unk = one_occluder_scene(grid)
-  c, info = U.ups_pushes_jit(belief, grid, jax.random.PRNGKey(0), return_info=True)
+  c, info = _ups_pushes(belief, grid, jax.random.PRNGKey(0), return_info=True)
   assert c.capacity == U.UPSConfig().capacity == 20
   inst = np.asarray(info.instances)
   obj_id = np.unique(inst[obj])
@@ -272,7 +274,7 @@ def test_ups_prefers_corridor_crossing_fewer_objects():
   unk = box(grid, -0.03, 0.03, 0.19, 0.33)
   labels[unk] = -1
   belief = make_belief(grid, labels, heights)
-  c, info = U.ups_pushes_jit(belief, grid, jax.random.PRNGKey(1), return_info=True)
+  c, info = _ups_pushes(belief, grid, jax.random.PRNGKey(1), return_info=True)
   inst = np.asarray(info.instances)
   id_a, id_b = int(inst[a][0]), int(inst[b][0])
   # the rank-0 POI's corridors: recompute them with the public pieces
@@ -307,7 +309,7 @@ def test_ups_visible_region_gets_no_push_and_padding():
   unk = box(grid, -0.05, 0.05, 0.20, 0.30)  # nothing in front of it
   labels[unk] = -1
   belief = make_belief(grid, labels, np.zeros(grid.shape2d))
-  c, info = U.ups_pushes_jit(belief, grid, jax.random.PRNGKey(0), return_info=True)
+  c, info = _ups_pushes(belief, grid, jax.random.PRNGKey(0), return_info=True)
   assert np.asarray(info.poi_valid).any() and not np.asarray(info.active).any()
   assert not np.asarray(c.valid).any() and int(c.num_valid()) == 0
   assert np.all(np.asarray(c.poi) == -1)
@@ -415,7 +417,7 @@ def test_random_frontier_matches_brute_force():
     tmap = ndi.binary_erosion(occ.any(-1), np.ones((3, 3), bool), iterations=2, border_value=0)
     tmap &= M.roi_mask(SMALL, SHELF)
     np.testing.assert_array_equal(np.asarray(F.target_map(b, SMALL, cfg, SHELF)), tmap)
-    c = F.random_frontier_pushes_jit(b, SMALL, jax.random.PRNGKey(seed), cfg)
+    c = _random_frontier_pushes(b, SMALL, jax.random.PRNGKey(seed), cfg)
     v = np.asarray(c.valid)
     assert c.capacity == cfg.n_points and 0 < v.sum() <= min(cfg.n_points, ref_mask.sum())
     s, e, con = (np.asarray(x)[v] for x in (c.start_xy, c.end_xy, c.contact_xy))
@@ -441,10 +443,10 @@ def test_random_frontier_matches_brute_force():
 def test_random_frontier_capacity_and_empty():
   nx, ny, nz = SMALL.shape
   empty = Belief(jnp.ones((nx, ny, nz, 2)), jnp.ones((nx, ny, N_CLASSES)))
-  c = F.random_frontier_pushes_jit(empty, SMALL, jax.random.PRNGKey(0))
+  c = _random_frontier_pushes(empty, SMALL, jax.random.PRNGKey(0))
   assert c.capacity == 80 and not np.asarray(c.valid).any()
   b = random_box_belief(SMALL, 3, n=14)
-  c = F.random_frontier_pushes_jit(b, SMALL, jax.random.PRNGKey(0), F.FrontierConfig(n_points=5, tall_fraction=0.0))
+  c = _random_frontier_pushes(b, SMALL, jax.random.PRNGKey(0), F.FrontierConfig(n_points=5, tall_fraction=0.0))
   assert c.capacity == 5 and 1 <= int(c.num_valid()) <= 5  # starts without a target nearby are dropped
 
 
@@ -502,7 +504,7 @@ def box_world_belief(grid, seed, n_objects=12):
 @pytest.mark.parametrize("seed", [3, 7])
 def test_ups_invariants_on_random_scenes(seed):
   belief, gt_inst, seen = box_world_belief(SMALL, seed)
-  c, info = U.ups_pushes_jit(belief, SMALL, jax.random.PRNGKey(seed), return_info=True)
+  c, info = _ups_pushes(belief, SMALL, jax.random.PRNGKey(seed), return_info=True)
   assert (~seen).any() and np.asarray(info.active).any()
   v = np.asarray(c.valid)
   assert v.any()
@@ -523,11 +525,11 @@ def test_ups_degenerate_beliefs():
   from msmem_jax.belief import uniform_prior
 
   # nothing observed: the front row is the source, POIs exist, but there is no object to push
-  c, info = U.ups_pushes_jit(uniform_prior(SMALL, N_CLASSES), SMALL, jax.random.PRNGKey(0), return_info=True)
+  c, info = _ups_pushes(uniform_prior(SMALL, N_CLASSES), SMALL, jax.random.PRNGKey(0), return_info=True)
   assert np.asarray(info.poi_valid).all() and not np.asarray(info.active).any() and int(c.num_valid()) == 0
   assert np.asarray(info.poi_cell)[0, 1] == SMALL.shape[1] - 1  # the deepest cell is at the back
   # everything certain: no POI at all
   b = make_belief(SMALL, np.zeros(SMALL.shape2d, int), np.zeros(SMALL.shape2d))
-  c, info = U.ups_pushes_jit(b, SMALL, jax.random.PRNGKey(0), return_info=True)
+  c, info = _ups_pushes(b, SMALL, jax.random.PRNGKey(0), return_info=True)
   assert not np.asarray(info.poi_valid).any() and int(c.num_valid()) == 0
   assert all(np.isfinite(np.asarray(x)).all() for x in (c.start_xy, c.end_xy, c.contact_xy, c.score))

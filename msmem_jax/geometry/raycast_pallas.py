@@ -58,8 +58,6 @@ def _kernel(ox, oy, oz, dx, dy, dz, tmin, tmax, h_ref, q_ref, out_ref, *, grid: 
   out_ref[...] = gain
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "eps", "block", "unroll", "num_warps", "interpret",
-                                             "max_steps"))
 def ray_sums(h, q, origins, directions, t_min, t_max, grid: GridSpec, eps: float = 1e-4, block: int = 128,
              unroll: int = 4, num_warps: int = 4, interpret: bool = False, max_steps: int | None = None):
   """``out[r] = Σ_k T_k h_k`` along each ray (see module docstring), as one fused kernel.

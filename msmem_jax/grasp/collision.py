@@ -34,7 +34,6 @@ Pure and jittable (the configs are static); batched over grasps with `jax.lax.ma
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -265,7 +264,6 @@ def obstacle_grid(belief: Belief, grid: GridSpec, config: CollisionConfig | None
   return occ
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "shelf", "spec", "config"))
 def belief_grasp_collisions_unchecked(belief, pos, rot, width, grid, shelf, spec, config):
   """`belief_grasp_collisions` without its host-side argument checks, for callers inside traced code."""
   cfg = config

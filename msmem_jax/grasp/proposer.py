@@ -40,7 +40,6 @@ a padded `GraspBuffer` with Beta affordance evidence, so the planner can pass th
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -141,7 +140,6 @@ def _draw(key, valid, n: int):
   return idx, ok
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "shelf", "spec", "config"))
 def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   cfg = config
   vs = grid.voxel_size

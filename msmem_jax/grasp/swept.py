@@ -28,7 +28,6 @@ nominal width (soft contacts); the agreement is measured in ``tests/test_grasp_s
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -150,7 +149,6 @@ def _window(n: int, size: float, vs: float) -> int:
   return int(min(n, math.ceil(size / vs - 1e-9) + 1))
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "shelf", "spec", "skill", "conservative"))
 def _swept_impl(pos, rot, width, final_width, grid, shelf, spec, skill, conservative):
   vs = grid.voxel_size
   g = 0.5 * math.sqrt(3.0) * vs if conservative else 0.0

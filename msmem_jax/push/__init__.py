@@ -11,10 +11,9 @@ Importing this package loads MuJoCo (the shelf and gripper specs live in `msmem_
 
 from msmem_jax.push.candidates import PushCandidates, concatenate
 from msmem_jax.push.corridors import CorridorWeights, Corridors, RayFeatures, cast_ray_features, group_corridors
-from msmem_jax.push.frontier import FrontierConfig, frontier_cells, random_frontier_pushes, random_frontier_pushes_jit
+from msmem_jax.push.frontier import FrontierConfig, frontier_cells, random_frontier_pushes
 from msmem_jax.push.maps import (instance_labels, multi_source_costs, points_of_interest, shelf_roi,
                                  uncertainty_field)
 from msmem_jax.push.swept import (push_path_samples, push_swept_volume, push_swept_volume_reference,
-                                  push_swept_volumes, push_swept_volumes_for, push_swept_volumes_for_jit,
-                                  push_swept_volumes_jit, push_waypoints)
-from msmem_jax.push.ups import UPSConfig, UPSInfo, direction_from_angle, ups_analysis, ups_pushes, ups_pushes_jit
+                                  push_swept_volumes, push_swept_volumes_for, push_waypoints)
+from msmem_jax.push.ups import UPSConfig, UPSInfo, direction_from_angle, ups_analysis, ups_pushes

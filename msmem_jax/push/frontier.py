@@ -184,6 +184,3 @@ def random_frontier_pushes(belief: Belief, grid: GridSpec, key, config: Frontier
                          poi=jnp.full((n,), -1, jnp.int32), occluder=jnp.full((n,), -1, jnp.int32),
                          score=jnp.zeros((n,), jnp.float32)).masked()
   return cands.pad(cfg.n_points) if n < cfg.n_points else cands
-
-
-random_frontier_pushes_jit = jax.jit(random_frontier_pushes, static_argnames=("grid", "config", "shelf"))

@@ -215,7 +215,3 @@ def push_swept_volumes_for(candidates, grid: GridSpec, shelf: ShelfSpec = ShelfS
   """``(K, nx, ny, nz)`` swept volumes of a `PushCandidates` (padding slots are all False)."""
   vol = push_swept_volumes(grid, candidates.start_xy, candidates.end_xy, candidates.height, shelf, gripper, config)
   return vol & candidates.valid[:, None, None, None]
-
-
-push_swept_volumes_jit = jax.jit(push_swept_volumes, static_argnames=("grid", "shelf", "gripper", "config"))
-push_swept_volumes_for_jit = jax.jit(push_swept_volumes_for, static_argnames=("grid", "shelf", "gripper", "config"))

@@ -362,7 +362,3 @@ def ups_pushes(belief: Belief, grid: GridSpec, key, config: UPSConfig = UPSConfi
   cands = PushCandidates(start_xy=start, end_xy=end, height=height, valid=valid, contact_xy=contact, poi=poi,
                          occluder=occ, score=jnp.where(valid, score, 0.0)).masked()
   return (cands, info) if return_info else cands
-
-
-ups_pushes_jit = jax.jit(ups_pushes, static_argnames=("grid", "config", "shelf", "return_info"))
-ups_analysis_jit = jax.jit(ups_analysis, static_argnames=("grid", "config", "shelf"))

@@ -85,6 +85,7 @@ def _clip_polytopes(planes, valid, x0, u1, len1, u2, len2, margin):
   return inside & v, hit1, hit2
 
 
+# jit kept: the GT data job calls this eagerly per check batch (CPU, 128 grasps: 0.17 s jitted vs 8.0 s eager)
 @functools.partial(jax.jit, static_argnames=("library", "shelf", "spec", "config"))
 def _scene_impl(scene, pos, rot, width, library, shelf, spec, config):
   cfg = config

@@ -134,7 +134,6 @@ def _kernel(*refs, m: int, p: int, block: int, per_ray_origin: bool, tiles_per_o
   i_ref[...] = best_i
 
 
-@functools.partial(jax.jit, static_argnames=("num_warps", "interpret"))
 def nearest_hits(planes, lower, upper, valid, origins, dirs, t_max, num_warps: int | None = None,
                  interpret: bool = False):
   """Nearest polytope hit of every ray of ``n`` tiles of ``T`` rays, one Triton program per tile.
