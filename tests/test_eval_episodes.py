@@ -81,6 +81,7 @@ def test_policies_use_only_their_skills():
     EpisodeConfig(push_sampler="spiral")
 
 
+@pytest.mark.slow  # a subprocess compiles the episode programs of two policies afresh (~1 min of CPU)
 def test_table1_tiny_harness_writes_table_and_curves(tmp_path):
   out = tmp_path / "t1"
   env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -141,6 +142,7 @@ def assert_same_episode(got, want, tag: str) -> None:
       np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5, err_msg=f"{tag} {name}")
 
 
+@pytest.mark.slow  # compiles the agent's programs for a batch of 3 and of 1 (~3 min of CPU on a 2-core machine)
 def test_batched_equals_run_episode_per_key():
   keys = [jax.random.key(s) for s in SEEDS]
   got = run_episodes(keys, TINY_SCENE, POLICY, STEPS, EAGER)
@@ -175,6 +177,7 @@ print("OK", [[x.action for x in r.steps] for r in four])
 '''
 
 
+@pytest.mark.slow  # a subprocess compiles the agent's programs for a 4-device and a 1-device mesh
 def test_four_fake_devices_equal_one_device():
   flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
                    if not f.startswith("--xla_force_host_platform_device_count"))
