@@ -98,23 +98,23 @@ _NEAR = 0.5
 # helpers
 # --------------------------------------------------------------------------- #
 def _as_float(*xs):
-    """Converts inputs to arrays sharing one floating dtype (at least float32)."""
-    arrs = [jnp.asarray(x) for x in xs]
-    dtype = jnp.result_type(*[a.dtype for a in arrs], jnp.float32)
-    if not jnp.issubdtype(dtype, jnp.floating):  # pragma: no cover - defensive
-        dtype = jnp.float32
-    out = tuple(a.astype(dtype) for a in arrs)
-    return out if len(out) > 1 else out[0]
+  """Converts inputs to arrays sharing one floating dtype (at least float32)."""
+  arrs = [jnp.asarray(x) for x in xs]
+  dtype = jnp.result_type(*[a.dtype for a in arrs], jnp.float32)
+  if not jnp.issubdtype(dtype, jnp.floating):  # pragma: no cover - defensive
+    dtype = jnp.float32
+  out = tuple(a.astype(dtype) for a in arrs)
+  return out if len(out) > 1 else out[0]
 
 
 def _safe_sqrt(x):
-    """sqrt(x) for x >= 0 with a finite (zero) gradient at x <= 0."""
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+  """sqrt(x) for x >= 0 with a finite (zero) gradient at x <= 0."""
+  pos = x > 0
+  return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def _g0(x):
-    r"""Stirling remainder of the log-gamma function, without its constant.
+  r"""Stirling remainder of the log-gamma function, without its constant.
 
     ``_g0(x) = g(x) - ½ln 2π``: the constants cancel in the KLs, and ~1/(12x)
     keeps full relative precision at large x.
@@ -139,47 +139,40 @@ def _g0(x):
     Returns:
       g(x), same shape.
     """
-    lo = x < _GH_SWITCH
-    xl = jnp.where(lo, x, 1.0)
-    xh = jnp.where(lo, x + 3.0, x)
-    r = 1.0 / xh
-    r2 = r * r
-    series = r * (
-        1.0 / 12.0
-        + r2 * (-1.0 / 360.0 + r2 * (1.0 / 1260.0 + r2 * (-1.0 / 1680.0 + r2 * (1.0 / 1188.0))))
-    )
-    corr = (
-        (xl + 0.5) * jnp.log1p(3.0 / xl)
-        + jnp.log1p((3.0 * xl + 7.0) / ((xl + 1.0) * (xl + 2.0)))
-        - 3.0
-    )
-    return series + jnp.where(lo, corr, 0.0)
+  lo = x < _GH_SWITCH
+  xl = jnp.where(lo, x, 1.0)
+  xh = jnp.where(lo, x + 3.0, x)
+  r = 1.0 / xh
+  r2 = r * r
+  series = r * (1.0 / 12.0 + r2 * (-1.0 / 360.0 + r2 * (1.0 / 1260.0 + r2 * (-1.0 / 1680.0 + r2 * (1.0 / 1188.0)))))
+  corr = ((xl + 0.5) * jnp.log1p(3.0 / xl) + jnp.log1p((3.0 * xl + 7.0) / ((xl + 1.0) * (xl + 2.0))) - 3.0)
+  return series + jnp.where(lo, corr, 0.0)
 
 
 def _series_divdiff(r1, r2, coefs):
-    """[Σ_n c_n (r2^n - r1^n)] / (r2 - r1) = Σ_n c_n P_n, P_n = Σ_{k<n} r1^(n-1-k) r2^k."""
-    p = jnp.ones_like(r1)
-    r2n = r2  # r2^(n-1) at the top of iteration n
-    acc = coefs.get(1, 0.0) * p
-    for n in range(2, max(coefs) + 1):
-        p = r1 * p + r2n
-        r2n = r2n * r2
-        if n in coefs:
-            acc = acc + coefs[n] * p
-    return acc
+  """[Σ_n c_n (r2^n - r1^n)] / (r2 - r1) = Σ_n c_n P_n, P_n = Σ_{k<n} r1^(n-1-k) r2^k."""
+  p = jnp.ones_like(r1)
+  r2n = r2  # r2^(n-1) at the top of iteration n
+  acc = coefs.get(1, 0.0) * p
+  for n in range(2, max(coefs) + 1):
+    p = r1 * p + r2n
+    r2n = r2n * r2
+    if n in coefs:
+      acc = acc + coefs[n] * p
+  return acc
 
 
 def _log_shift_ratio(x1, x2, d):
-    """log1p(3/x2) - log1p(3/x1) = log1p(z), z = -3d/((x1+3) x2), plus z itself.
+  """log1p(3/x2) - log1p(3/x1) = log1p(z), z = -3d/((x1+3) x2), plus z itself.
 
     For |z| ≥ 0.5 (z → -1 when x1 ≪ 1 ≪ d) it is evaluated from the exact
     factorisation 1 + z = x1 (x2 + 3) / ((x1 + 3) x2) instead.
     """
-    z = -3.0 * d / ((x1 + 3.0) * x2)
-    near = jnp.abs(z) < 0.5
-    lp_near = jnp.log1p(jnp.where(near, z, 0.0))
-    lp_far = jnp.log(x1 / x2) + jnp.log((x2 + 3.0) / (x1 + 3.0))
-    return jnp.where(near, lp_near, lp_far), z
+  z = -3.0 * d / ((x1 + 3.0) * x2)
+  near = jnp.abs(z) < 0.5
+  lp_near = jnp.log1p(jnp.where(near, z, 0.0))
+  lp_far = jnp.log(x1 / x2) + jnp.log((x2 + 3.0) / (x1 + 3.0))
+  return jnp.where(near, lp_near, lp_far), z
 
 
 _G_COEFS = {1: 1.0 / 12.0, 3: -1.0 / 360.0, 5: 1.0 / 1260.0, 7: -1.0 / 1680.0, 9: 1.0 / 1188.0}
@@ -187,7 +180,7 @@ _H_COEFS = {1: -0.5, 2: -1.0 / 12.0, 4: 1.0 / 120.0, 6: -1.0 / 252.0, 8: 1.0 / 2
 
 
 def _h_divdiff(x, d):
-    r"""Divided difference [h(x + d) - h(x)] / d without cancellation (x, d > 0).
+  r"""Divided difference [h(x + d) - h(x)] / d without cancellation (x, d > 0).
 
     Here h(x) = ψ(x) - ln x, whose asymptotic series (truncation error < 4e-8
     for x >= 3) is
@@ -218,34 +211,27 @@ def _h_divdiff(x, d):
     (with :math:`\mathrm{log1p}(z)/d = -3\,\mathrm{log1p}(z)/(z (x_1+3)x_2)`
     by series for |z| < 1e-3).
     """
-    lo = x < _GH_SWITCH
-    x2 = x + d
-    y1 = jnp.where(lo, x + 3.0, x)
-    y2 = jnp.where(lo, x2 + 3.0, x2)
-    r1 = 1.0 / y1
-    r2 = 1.0 / y2
-    dseries = -(r1 * r2) * _series_divdiff(r1, r2, _H_COEFS)
-    # recurrence correction (only where x < 3)
-    xl = jnp.where(lo, x, 1.0)
-    dl = jnp.where(lo, d, 1.0)
-    x2l = xl + dl
-    lp, z = _log_shift_ratio(xl, x2l, dl)
-    tiny = jnp.abs(z) < 1e-3
-    z_series = 1.0 + z * (-0.5 + z * (1.0 / 3.0 - z * 0.25))  # log1p(z)/z
-    lp_over_d = jnp.where(
-        tiny, -3.0 / ((xl + 3.0) * x2l) * z_series, lp / jnp.where(tiny, 1.0, dl)
-    )
-    dcorr = (
-        1.0 / (xl * x2l)
-        + 1.0 / ((xl + 1.0) * (x2l + 1.0))
-        + 1.0 / ((xl + 2.0) * (x2l + 2.0))
-        + lp_over_d
-    )
-    return dseries + jnp.where(lo, dcorr, 0.0)
+  lo = x < _GH_SWITCH
+  x2 = x + d
+  y1 = jnp.where(lo, x + 3.0, x)
+  y2 = jnp.where(lo, x2 + 3.0, x2)
+  r1 = 1.0 / y1
+  r2 = 1.0 / y2
+  dseries = -(r1 * r2) * _series_divdiff(r1, r2, _H_COEFS)
+  # recurrence correction (only where x < 3)
+  xl = jnp.where(lo, x, 1.0)
+  dl = jnp.where(lo, d, 1.0)
+  x2l = xl + dl
+  lp, z = _log_shift_ratio(xl, x2l, dl)
+  tiny = jnp.abs(z) < 1e-3
+  z_series = 1.0 + z * (-0.5 + z * (1.0 / 3.0 - z * 0.25))  # log1p(z)/z
+  lp_over_d = jnp.where(tiny, -3.0 / ((xl + 3.0) * x2l) * z_series, lp / jnp.where(tiny, 1.0, dl))
+  dcorr = (1.0 / (xl * x2l) + 1.0 / ((xl + 1.0) * (x2l + 1.0)) + 1.0 / ((xl + 2.0) * (x2l + 2.0)) + lp_over_d)
+  return dseries + jnp.where(lo, dcorr, 0.0)
 
 
 def _g0_diff(x, x2, d):
-    r"""g(x2) - g(x) without cancellation, given d = x2 - x (x, x2 > 0, d of any sign).
+  r"""g(x2) - g(x) without cancellation, given d = x2 - x (x, x2 > 0, d of any sign).
 
     For |d| > x/2 the plain difference is accurate enough and is used. Otherwise
     the recurrence branch is used for both points when min(x, x + d) < 3:
@@ -261,59 +247,54 @@ def _g0_diff(x, x2, d):
     naive difference of two ``g`` values has an absolute error ~5e-7 that does
     not shrink as the two beliefs approach each other.
     """
-    near = jnp.abs(d) <= 0.5 * x
-    far = _g0(x2) - _g0(x)
-    dn = jnp.where(near, d, 0.0)
-    x2 = jnp.where(near, x2, x)
-    lo = jnp.minimum(x, x2) < _GH_SWITCH
-    y1 = jnp.where(lo, x + 3.0, x)
-    y2 = jnp.where(lo, x2 + 3.0, x2)
-    r1 = 1.0 / y1
-    r2 = 1.0 / y2
-    dseries = -dn * (r1 * r2) * _series_divdiff(r1, r2, _G_COEFS)
-    xl = jnp.where(lo, x, 1.0)
-    dl = jnp.where(lo, dn, 0.0)
-    x2l = xl + dl
-    lp, _ = _log_shift_ratio(xl, x2l, dl)
-    dcorr = (
-        dl * jnp.log1p(3.0 / x2l)
-        + (xl + 0.5) * lp
-        + 2.0 * jnp.log1p(dl / (xl + 3.0))
-        - jnp.log1p(dl / (xl + 1.0))
-        - jnp.log1p(dl / (xl + 2.0))
-    )
-    return jnp.where(near, dseries + jnp.where(lo, dcorr, 0.0), far)
+  near = jnp.abs(d) <= 0.5 * x
+  far = _g0(x2) - _g0(x)
+  dn = jnp.where(near, d, 0.0)
+  x2 = jnp.where(near, x2, x)
+  lo = jnp.minimum(x, x2) < _GH_SWITCH
+  y1 = jnp.where(lo, x + 3.0, x)
+  y2 = jnp.where(lo, x2 + 3.0, x2)
+  r1 = 1.0 / y1
+  r2 = 1.0 / y2
+  dseries = -dn * (r1 * r2) * _series_divdiff(r1, r2, _G_COEFS)
+  xl = jnp.where(lo, x, 1.0)
+  dl = jnp.where(lo, dn, 0.0)
+  x2l = xl + dl
+  lp, _ = _log_shift_ratio(xl, x2l, dl)
+  dcorr = (dl * jnp.log1p(3.0 / x2l) + (xl + 0.5) * lp + 2.0 * jnp.log1p(dl / (xl + 3.0)) - jnp.log1p(dl / (xl + 1.0)) -
+           jnp.log1p(dl / (xl + 2.0)))
+  return jnp.where(near, dseries + jnp.where(lo, dcorr, 0.0), far)
 
 
 def _exclusive_sum(x):
-    """For each k, sum_{j != k} x_j over the last axis, without cancellation."""
-    zeros = jnp.zeros_like(x[..., :1])
-    pre = jnp.concatenate([zeros, jnp.cumsum(x, axis=-1)[..., :-1]], axis=-1)
-    rev = jnp.flip(x, axis=-1)
-    suf = jnp.flip(jnp.concatenate([zeros, jnp.cumsum(rev, axis=-1)[..., :-1]], axis=-1), axis=-1)
-    return pre + suf
+  """For each k, sum_{j != k} x_j over the last axis, without cancellation."""
+  zeros = jnp.zeros_like(x[..., :1])
+  pre = jnp.concatenate([zeros, jnp.cumsum(x, axis=-1)[..., :-1]], axis=-1)
+  rev = jnp.flip(x, axis=-1)
+  suf = jnp.flip(jnp.concatenate([zeros, jnp.cumsum(rev, axis=-1)[..., :-1]], axis=-1), axis=-1)
+  return pre + suf
 
 
 def _cancel_min(p, q, r, s, p2, q2, r2, s2):
-    """p*q - r*s or p2*q2 - r2*s2 (equal in exact arithmetic), whichever has the
+  """p*q - r*s or p2*q2 - r2*s2 (equal in exact arithmetic), whichever has the
     smaller terms and hence the smaller rounding error of the cancellation."""
-    first = jnp.abs(p * q) + jnp.abs(r * s) <= jnp.abs(p2 * q2) + jnp.abs(r2 * s2)
-    return jnp.where(first, p * q - r * s, p2 * q2 - r2 * s2)
+  first = jnp.abs(p * q) + jnp.abs(r * s) <= jnp.abs(p2 * q2) + jnp.abs(r2 * s2)
+  return jnp.where(first, p * q - r * s, p2 * q2 - r2 * s2)
 
 
 def _log1p_minus_id(r):
-    """log1p(r) - r for |r| < 0.5 without cancellation (series below |r| = 0.1)."""
-    small = jnp.abs(r) < 0.1
-    rb = jnp.where(small, 0.25, r)
-    # -r^2 (1/2 - r/3 + r^2/4 - ... - r^9/11)
-    poly = 1.0 / 11.0
-    for n in range(10, 1, -1):
-        poly = 1.0 / n - r * poly
-    return jnp.where(small, -r * r * poly, jnp.log1p(rb) - rb)
+  """log1p(r) - r for |r| < 0.5 without cancellation (series below |r| = 0.1)."""
+  small = jnp.abs(r) < 0.1
+  rb = jnp.where(small, 0.25, r)
+  # -r^2 (1/2 - r/3 + r^2/4 - ... - r^9/11)
+  poly = 1.0 / 11.0
+  for n in range(10, 1, -1):
+    poly = 1.0 / n - r * poly
+  return jnp.where(small, -r * r * poly, jnp.log1p(rb) - rb)
 
 
 def _sum_x2_log_frac_diff(num, x1, s1, x2, s2):
-    r"""Σ_k x2_k [ln(x2_k/S2) - ln(x1_k/S1)] over the last axis, float32-stable.
+  r"""Σ_k x2_k [ln(x2_k/S2) - ln(x1_k/S1)] over the last axis, float32-stable.
 
     ``num`` must equal ``x2*S1 - x1*S2`` computed without cancellation (and
     ``s1``, ``s2`` have a kept last axis). With :math:`r_k = num_k/(x1_k S_2)`,
@@ -330,31 +311,29 @@ def _sum_x2_log_frac_diff(num, x1, s1, x2, s2):
     Σ num²/(S1 S2 x1) + Σ x2 (log1p(r) − r). This resolves KLs ~1e-7 between
     nearby beliefs with evidence ~1e6.
     """
-    r = num / (x1 * s2)
-    near = jnp.abs(r) < _NEAR
-    r_safe = jnp.where(near, r, 0.0)
-    far = jnp.log(x2 / s2) - jnp.log(x1 / s1)
-    form_a = jnp.sum(x2 * jnp.where(near, jnp.log1p(r_safe), far), axis=-1)
-    all_near = jnp.all(near, axis=-1)
-    num_safe = jnp.where(all_near[..., None], num, 0.0)
-    form_b = jnp.sum(
-        jnp.square(num_safe) / (s1 * s2 * x1) + x2 * _log1p_minus_id(r_safe), axis=-1
-    )
-    return jnp.where(all_near, form_b, form_a)
+  r = num / (x1 * s2)
+  near = jnp.abs(r) < _NEAR
+  r_safe = jnp.where(near, r, 0.0)
+  far = jnp.log(x2 / s2) - jnp.log(x1 / s1)
+  form_a = jnp.sum(x2 * jnp.where(near, jnp.log1p(r_safe), far), axis=-1)
+  all_near = jnp.all(near, axis=-1)
+  num_safe = jnp.where(all_near[..., None], num, 0.0)
+  form_b = jnp.sum(jnp.square(num_safe) / (s1 * s2 * x1) + x2 * _log1p_minus_id(r_safe), axis=-1)
+  return jnp.where(all_near, form_b, form_a)
 
 
 def _log_ratio(x2, x1, d):
-    """ln(x2/x1) given d = x2 - x1: log1p(d/x1) when close, else log(x2/x1)."""
-    r = d / x1
-    near = jnp.abs(r) < _NEAR
-    return jnp.where(near, jnp.log1p(jnp.where(near, r, 0.0)), jnp.log(x2 / x1))
+  """ln(x2/x1) given d = x2 - x1: log1p(d/x1) when close, else log(x2/x1)."""
+  r = d / x1
+  near = jnp.abs(r) < _NEAR
+  return jnp.where(near, jnp.log1p(jnp.where(near, r, 0.0)), jnp.log(x2 / x1))
 
 
 # --------------------------------------------------------------------------- #
 # Beta
 # --------------------------------------------------------------------------- #
 def beta_mean(alpha, beta):
-    r"""Mean of Beta(α, β): :math:`\alpha / (\alpha + \beta)`.
+  r"""Mean of Beta(α, β): :math:`\alpha / (\alpha + \beta)`.
 
     Args:
       alpha: positive (occupied / positive) evidence, any shape.
@@ -363,12 +342,12 @@ def beta_mean(alpha, beta):
     Returns:
       The mean, broadcast shape.
     """
-    alpha, beta = _as_float(alpha, beta)
-    return alpha / (alpha + beta)
+  alpha, beta = _as_float(alpha, beta)
+  return alpha / (alpha + beta)
 
 
 def beta_variance(alpha, beta):
-    r"""Variance of Beta(α, β).
+  r"""Variance of Beta(α, β).
 
     .. math:: \mathrm{Var} = \frac{\alpha\beta}{S^2 (S + 1)}
               = \frac{(\alpha/S)(\beta/S)}{S + 1}, \quad S = \alpha + \beta
@@ -382,13 +361,13 @@ def beta_variance(alpha, beta):
     Returns:
       The variance, broadcast shape.
     """
-    alpha, beta = _as_float(alpha, beta)
-    s = alpha + beta
-    return (alpha / s) * (beta / s) / (s + 1.0)
+  alpha, beta = _as_float(alpha, beta)
+  s = alpha + beta
+  return (alpha / s) * (beta / s) / (s + 1.0)
 
 
 def beta_uncertainty(alpha, beta):
-    """Subjective-logic uncertainty mass of a binomial opinion: :math:`u = 2 / S`.
+  """Subjective-logic uncertainty mass of a binomial opinion: :math:`u = 2 / S`.
 
     Args:
       alpha: positive evidence.
@@ -397,12 +376,12 @@ def beta_uncertainty(alpha, beta):
     Returns:
       u in (0, ∞) (u = 1 for the uniform prior α = β = 1), broadcast shape.
     """
-    alpha, beta = _as_float(alpha, beta)
-    return 2.0 / (alpha + beta)
+  alpha, beta = _as_float(alpha, beta)
+  return 2.0 / (alpha + beta)
 
 
 def beta_entropy(alpha, beta):
-    r"""Differential entropy of Beta(α, β), float32-stable at large evidence.
+  r"""Differential entropy of Beta(α, β), float32-stable at large evidence.
 
     .. math::
 
@@ -423,12 +402,12 @@ def beta_entropy(alpha, beta):
     Returns:
       Entropy in nats (≤ 0, zero for the uniform Beta(1, 1)), broadcast shape.
     """
-    alpha, beta = _as_float(alpha, beta)
-    return dirichlet_entropy(jnp.stack(jnp.broadcast_arrays(alpha, beta), axis=-1))
+  alpha, beta = _as_float(alpha, beta)
+  return dirichlet_entropy(jnp.stack(jnp.broadcast_arrays(alpha, beta), axis=-1))
 
 
 def beta_kl(alpha1, beta1, alpha2, beta2):
-    r"""KL(Beta(α1, β1) ‖ Beta(α2, β2)), float32-stable at large evidence.
+  r"""KL(Beta(α1, β1) ‖ Beta(α2, β2)), float32-stable at large evidence.
 
     Written as cross-entropy minus entropy with the Stirling split; with
     :math:`\Delta_\alpha = \ln(\alpha_2/S_2) - \ln(\alpha_1/S_1)` (likewise
@@ -455,15 +434,15 @@ def beta_kl(alpha1, beta1, alpha2, beta2):
     Returns:
       KL(p‖q) ≥ 0 in nats, broadcast shape.
     """
-    a1, b1, a2, b2 = jnp.broadcast_arrays(*_as_float(alpha1, beta1, alpha2, beta2))
-    return dirichlet_kl(jnp.stack([a1, b1], axis=-1), jnp.stack([a2, b2], axis=-1))
+  a1, b1, a2, b2 = jnp.broadcast_arrays(*_as_float(alpha1, beta1, alpha2, beta2))
+  return dirichlet_kl(jnp.stack([a1, b1], axis=-1), jnp.stack([a2, b2], axis=-1))
 
 
 # --------------------------------------------------------------------------- #
 # Dirichlet (categories along the last axis)
 # --------------------------------------------------------------------------- #
 def dirichlet_mean(eta):
-    r"""Mean of Dir(η) over the last axis: :math:`\eta_k / S`, :math:`S = \sum_k\eta_k`.
+  r"""Mean of Dir(η) over the last axis: :math:`\eta_k / S`, :math:`S = \sum_k\eta_k`.
 
     Args:
       eta: positive concentrations, shape (..., K).
@@ -471,12 +450,12 @@ def dirichlet_mean(eta):
     Returns:
       Probability vectors, shape (..., K).
     """
-    eta = _as_float(eta)
-    return eta / jnp.sum(eta, axis=-1, keepdims=True)
+  eta = _as_float(eta)
+  return eta / jnp.sum(eta, axis=-1, keepdims=True)
 
 
 def dirichlet_uncertainty(eta):
-    """Subjective-logic uncertainty mass :math:`u = K / S` of Dir(η).
+  """Subjective-logic uncertainty mass :math:`u = K / S` of Dir(η).
 
     Args:
       eta: positive concentrations, shape (..., K).
@@ -484,13 +463,13 @@ def dirichlet_uncertainty(eta):
     Returns:
       u, shape (...) (u = 1 for the uniform prior η = 1).
     """
-    eta = _as_float(eta)
-    k = eta.shape[-1]
-    return k / jnp.sum(eta, axis=-1)
+  eta = _as_float(eta)
+  k = eta.shape[-1]
+  return k / jnp.sum(eta, axis=-1)
 
 
 def dirichlet_entropy(eta):
-    r"""Differential entropy of Dir(η) (last axis), float32-stable at large evidence.
+  r"""Differential entropy of Dir(η) (last axis), float32-stable at large evidence.
 
     .. math::
 
@@ -512,20 +491,18 @@ e k}\eta_j` (a prefix + suffix sum, never S − η_k)
     Returns:
       Entropy in nats, shape (...).
     """
-    eta = _as_float(eta)
-    k = eta.shape[-1]
-    s = jnp.sum(eta, axis=-1, keepdims=True)
-    rest = _exclusive_sum(eta)
-    g0 = _g0(jnp.concatenate([eta, s], axis=-1))  # one fused call for η_k and S
-    terms = 0.5 * jnp.log(eta / s) + g0[..., :k] + (eta - 1.0) * rest * _h_divdiff(eta, rest)
-    s = s[..., 0]
-    return (
-        jnp.sum(terms, axis=-1) - 0.5 * (k - 1) * jnp.log(s) - g0[..., k] + (k - 1) * _HALF_LOG_2PI
-    )
+  eta = _as_float(eta)
+  k = eta.shape[-1]
+  s = jnp.sum(eta, axis=-1, keepdims=True)
+  rest = _exclusive_sum(eta)
+  g0 = _g0(jnp.concatenate([eta, s], axis=-1))  # one fused call for η_k and S
+  terms = 0.5 * jnp.log(eta / s) + g0[..., :k] + (eta - 1.0) * rest * _h_divdiff(eta, rest)
+  s = s[..., 0]
+  return (jnp.sum(terms, axis=-1) - 0.5 * (k - 1) * jnp.log(s) - g0[..., k] + (k - 1) * _HALF_LOG_2PI)
 
 
 def dirichlet_kl(eta1, eta2):
-    r"""KL(Dir(η1) ‖ Dir(η2)) over the last axis, float32-stable.
+  r"""KL(Dir(η1) ‖ Dir(η2)) over the last axis, float32-stable.
 
     Cross-entropy minus entropy with the Stirling split. With
     :math:`d = \eta_2 - \eta_1`, :math:`D = \sum_k d_k = S_2 - S_1`,
@@ -568,32 +545,32 @@ e k}\eta_{1j}`:
     Returns:
       KL(p‖q) ≥ 0 in nats, shape (...).
     """
-    e1, e2 = _as_float(eta1, eta2)
-    e1, e2 = jnp.broadcast_arrays(e1, e2)
-    k = e1.shape[-1]
-    s1 = jnp.sum(e1, axis=-1, keepdims=True)
-    s2 = jnp.sum(e2, axis=-1, keepdims=True)
-    d = e2 - e1
-    dd = jnp.sum(d, axis=-1, keepdims=True)
-    rest1 = _exclusive_sum(e1)
-    rest2 = _exclusive_sum(e2)
-    num = _cancel_min(d, rest1, e1, _exclusive_sum(d), e2, rest1, e1, rest2)
-    mixed = _sum_x2_log_frac_diff(num, e1, s1, e2, s2)
-    # components and the totals S in one fused call each
-    x1 = jnp.concatenate([e1, s1], axis=-1)
-    x2 = jnp.concatenate([e2, s2], axis=-1)
-    dx = jnp.concatenate([d, dd], axis=-1)
-    sign = jnp.concatenate([jnp.ones((k,), e1.dtype), -jnp.ones((1,), e1.dtype)])
-    gdiff = _g0_diff(x1, x2, dx)
-    lratio = _log_ratio(x2, x1, dx)  # ln(x2/x1)
-    terms = sign * (gdiff - 0.5 * lratio)
-    hterm = d * rest1 * _h_divdiff(e1, rest1)  # = -d_k (h(η1k) - h(S1))
-    kl = mixed + jnp.sum(terms, axis=-1) + jnp.sum(hterm, axis=-1)
-    return jnp.maximum(kl, 0.0)
+  e1, e2 = _as_float(eta1, eta2)
+  e1, e2 = jnp.broadcast_arrays(e1, e2)
+  k = e1.shape[-1]
+  s1 = jnp.sum(e1, axis=-1, keepdims=True)
+  s2 = jnp.sum(e2, axis=-1, keepdims=True)
+  d = e2 - e1
+  dd = jnp.sum(d, axis=-1, keepdims=True)
+  rest1 = _exclusive_sum(e1)
+  rest2 = _exclusive_sum(e2)
+  num = _cancel_min(d, rest1, e1, _exclusive_sum(d), e2, rest1, e1, rest2)
+  mixed = _sum_x2_log_frac_diff(num, e1, s1, e2, s2)
+  # components and the totals S in one fused call each
+  x1 = jnp.concatenate([e1, s1], axis=-1)
+  x2 = jnp.concatenate([e2, s2], axis=-1)
+  dx = jnp.concatenate([d, dd], axis=-1)
+  sign = jnp.concatenate([jnp.ones((k,), e1.dtype), -jnp.ones((1,), e1.dtype)])
+  gdiff = _g0_diff(x1, x2, dx)
+  lratio = _log_ratio(x2, x1, dx)  # ln(x2/x1)
+  terms = sign * (gdiff - 0.5 * lratio)
+  hterm = d * rest1 * _h_divdiff(e1, rest1)  # = -d_k (h(η1k) - h(S1))
+  kl = mixed + jnp.sum(terms, axis=-1) + jnp.sum(hterm, axis=-1)
+  return jnp.maximum(kl, 0.0)
 
 
 def categorical_entropy(p, axis=-1):
-    r"""Shannon entropy :math:`-\sum_k p_k \ln p_k` with :math:`0\ln 0 = 0`.
+  r"""Shannon entropy :math:`-\sum_k p_k \ln p_k` with :math:`0\ln 0 = 0`.
 
     Gradients are finite at p_k = 0 (they are taken as 0 there).
 
@@ -604,14 +581,14 @@ def categorical_entropy(p, axis=-1):
     Returns:
       Entropy in nats, ``p`` with ``axis`` removed.
     """
-    p = _as_float(p)
-    pos = p > 0
-    p_safe = jnp.where(pos, p, 1.0)
-    return -jnp.sum(jnp.where(pos, p * jnp.log(p_safe), 0.0), axis=axis)
+  p = _as_float(p)
+  pos = p > 0
+  p_safe = jnp.where(pos, p, 1.0)
+  return -jnp.sum(jnp.where(pos, p * jnp.log(p_safe), 0.0), axis=axis)
 
 
 def evidence_from_logits(logits):
-    """Evidence parameters from unconstrained network outputs: softplus(logits) + 1.
+  """Evidence parameters from unconstrained network outputs: softplus(logits) + 1.
 
     Args:
       logits: any real array.
@@ -619,32 +596,31 @@ def evidence_from_logits(logits):
     Returns:
       Concentrations ≥ 1 (zero logit → ln 2 + 1), same shape.
     """
-    return jax.nn.softplus(_as_float(logits)) + 1.0
+  return jax.nn.softplus(_as_float(logits)) + 1.0
 
 
 # --------------------------------------------------------------------------- #
 # von Mises-Fisher on S^2 (unit vectors along the last axis, size 3)
 # --------------------------------------------------------------------------- #
 def _one_minus_exp_m2k(kappa):
-    """t(κ) = 1 - e^{-2κ} = -expm1(-2κ), computed without cancellation."""
-    return -jnp.expm1(-2.0 * kappa)
+  """t(κ) = 1 - e^{-2κ} = -expm1(-2κ), computed without cancellation."""
+  return -jnp.expm1(-2.0 * kappa)
 
 
 def _vmf_log_c_plus_kappa(kappa):
-    """ℓ(κ) = log C(κ) + κ = log κ - log 2π - log(1 - e^{-2κ}) (series near 0)."""
-    small = kappa < _VMF_LOGC_SWITCH
-    ks = jnp.where(small, kappa, 0.0)
-    kl = jnp.where(small, 1.0, kappa)
-    k2 = ks * ks
-    series = -_LOG_4PI + ks + k2 * (
-        -1.0 / 6.0 + k2 * (1.0 / 180.0 + k2 * (-1.0 / 2835.0 + k2 * (1.0 / 37800.0 - k2 / 467775.0)))
-    )
-    large = jnp.log(kl) - _LOG_2PI - jnp.log(_one_minus_exp_m2k(kl))
-    return jnp.where(small, series, large)
+  """ℓ(κ) = log C(κ) + κ = log κ - log 2π - log(1 - e^{-2κ}) (series near 0)."""
+  small = kappa < _VMF_LOGC_SWITCH
+  ks = jnp.where(small, kappa, 0.0)
+  kl = jnp.where(small, 1.0, kappa)
+  k2 = ks * ks
+  series = -_LOG_4PI + ks + k2 * (-1.0 / 6.0 + k2 * (1.0 / 180.0 + k2 * (-1.0 / 2835.0 + k2 *
+                                                                         (1.0 / 37800.0 - k2 / 467775.0))))
+  large = jnp.log(kl) - _LOG_2PI - jnp.log(_one_minus_exp_m2k(kl))
+  return jnp.where(small, series, large)
 
 
 def vmf_log_normalizer(kappa):
-    r"""Log normaliser of the vMF density on S²: :math:`\log C(\kappa)`.
+  r"""Log normaliser of the vMF density on S²: :math:`\log C(\kappa)`.
 
     .. math::
 
@@ -661,12 +637,12 @@ def vmf_log_normalizer(kappa):
     Returns:
       log C(κ), same shape.
     """
-    kappa = _as_float(kappa)
-    return _vmf_log_c_plus_kappa(kappa) - kappa
+  kappa = _as_float(kappa)
+  return _vmf_log_c_plus_kappa(kappa) - kappa
 
 
 def vmf_log_prob(x, mu, kappa):
-    r"""Log density of vMF(μ, κ) on S² w.r.t. the area measure.
+  r"""Log density of vMF(μ, κ) on S² w.r.t. the area measure.
 
     .. math::
 
@@ -684,34 +660,31 @@ def vmf_log_prob(x, mu, kappa):
     Returns:
       Log densities, broadcast batch shape (last axis removed).
     """
-    x, mu, kappa = _as_float(x, mu, kappa)
-    half_sq = 0.5 * jnp.sum(jnp.square(x - mu), axis=-1)  # = 1 - mu.x for unit vectors
-    return _vmf_log_c_plus_kappa(kappa) - kappa * half_sq
+  x, mu, kappa = _as_float(x, mu, kappa)
+  half_sq = 0.5 * jnp.sum(jnp.square(x - mu), axis=-1)  # = 1 - mu.x for unit vectors
+  return _vmf_log_c_plus_kappa(kappa) - kappa * half_sq
 
 
 def _vmf_a3_parts(kappa):
-    """Returns (A₃(κ), 1 - A₃(κ)), both without cancellation."""
-    small = kappa < _VMF_A3_SWITCH
-    ks = jnp.where(small, kappa, 0.0)
-    kl = jnp.where(small, 1.0, kappa)
-    k2 = ks * ks
-    series = ks * (
-        1.0 / 3.0
-        + k2 * (-1.0 / 45.0 + k2 * (2.0 / 945.0 + k2 * (-1.0 / 4725.0 + k2 * (2.0 / 93555.0))))
-    )
-    t = _one_minus_exp_m2k(kl)
-    e = jnp.exp(-2.0 * kl)
-    inv = 1.0 / kl
-    # coth κ = 1 + 2 e^{-2κ}/t
-    a_large = 1.0 + 2.0 * e / t - inv
-    om_large = inv - 2.0 * e / t
-    a = jnp.where(small, series, a_large)
-    om = jnp.where(small, 1.0 - series, om_large)
-    return a, om
+  """Returns (A₃(κ), 1 - A₃(κ)), both without cancellation."""
+  small = kappa < _VMF_A3_SWITCH
+  ks = jnp.where(small, kappa, 0.0)
+  kl = jnp.where(small, 1.0, kappa)
+  k2 = ks * ks
+  series = ks * (1.0 / 3.0 + k2 * (-1.0 / 45.0 + k2 * (2.0 / 945.0 + k2 * (-1.0 / 4725.0 + k2 * (2.0 / 93555.0)))))
+  t = _one_minus_exp_m2k(kl)
+  e = jnp.exp(-2.0 * kl)
+  inv = 1.0 / kl
+  # coth κ = 1 + 2 e^{-2κ}/t
+  a_large = 1.0 + 2.0 * e / t - inv
+  om_large = inv - 2.0 * e / t
+  a = jnp.where(small, series, a_large)
+  om = jnp.where(small, 1.0 - series, om_large)
+  return a, om
 
 
 def vmf_mean_resultant_length(kappa):
-    r"""Mean resultant length of vMF on S²: :math:`A_3(\kappa) = \coth\kappa - 1/\kappa`.
+  r"""Mean resultant length of vMF on S²: :math:`A_3(\kappa) = \coth\kappa - 1/\kappa`.
 
     :math:`E[x] = A_3(\kappa)\,\mu`. Uses :math:`\coth\kappa = 1 + 2e^{-2\kappa}/
     (1 - e^{-2\kappa})` and, for κ < 0.5, the series
@@ -724,12 +697,12 @@ def vmf_mean_resultant_length(kappa):
     Returns:
       A₃(κ) ∈ [0, 1), same shape.
     """
-    kappa = _as_float(kappa)
-    return _vmf_a3_parts(kappa)[0]
+  kappa = _as_float(kappa)
+  return _vmf_a3_parts(kappa)[0]
 
 
 def vmf_entropy(kappa):
-    r"""Differential entropy of vMF on S² (w.r.t. area): :math:`H = -\log C(\kappa) - \kappa A_3(\kappa)`.
+  r"""Differential entropy of vMF on S² (w.r.t. area): :math:`H = -\log C(\kappa) - \kappa A_3(\kappa)`.
 
     Rearranged to avoid cancelling O(κ) terms:
 
@@ -748,21 +721,19 @@ def vmf_entropy(kappa):
     Returns:
       Entropy in nats, same shape.
     """
-    kappa = _as_float(kappa)
-    small = kappa < _VMF_ENTROPY_SWITCH
-    ks = jnp.where(small, kappa, 0.0)
-    kl = jnp.where(small, 1.0, kappa)
-    k2 = ks * ks
-    series = _LOG_4PI + k2 * (
-        -1.0 / 6.0 + k2 * (1.0 / 60.0 + k2 * (-1.0 / 567.0 + k2 * (1.0 / 5400.0 - k2 / 51975.0)))
-    )
-    t = _one_minus_exp_m2k(kl)
-    large = _LOG_2PI + 1.0 - jnp.log(kl) + jnp.log(t) - 2.0 * kl * jnp.exp(-2.0 * kl) / t
-    return jnp.where(small, series, large)
+  kappa = _as_float(kappa)
+  small = kappa < _VMF_ENTROPY_SWITCH
+  ks = jnp.where(small, kappa, 0.0)
+  kl = jnp.where(small, 1.0, kappa)
+  k2 = ks * ks
+  series = _LOG_4PI + k2 * (-1.0 / 6.0 + k2 * (1.0 / 60.0 + k2 * (-1.0 / 567.0 + k2 * (1.0 / 5400.0 - k2 / 51975.0))))
+  t = _one_minus_exp_m2k(kl)
+  large = _LOG_2PI + 1.0 - jnp.log(kl) + jnp.log(t) - 2.0 * kl * jnp.exp(-2.0 * kl) / t
+  return jnp.where(small, series, large)
 
 
 def vmf_kl(mu1, kappa1, mu2, kappa2):
-    r"""KL(vMF(μ1, κ1) ‖ vMF(μ2, κ2)) on S².
+  r"""KL(vMF(μ1, κ1) ‖ vMF(μ2, κ2)) on S².
 
     .. math::
 
@@ -786,21 +757,21 @@ def vmf_kl(mu1, kappa1, mu2, kappa2):
     Returns:
       KL(p‖q) ≥ 0 in nats, broadcast batch shape.
     """
-    mu1, kappa1, mu2, kappa2 = _as_float(mu1, kappa1, mu2, kappa2)
-    a1, om1 = _vmf_a3_parts(kappa1)
-    # ℓ(κ1) - ℓ(κ2); both in the large branch: log(κ1/κ2) + log(t2/t1).
-    both = (kappa1 >= _VMF_LOGC_SWITCH) & (kappa2 >= _VMF_LOGC_SWITCH)
-    k1s = jnp.where(both, kappa1, 1.0)
-    k2s = jnp.where(both, kappa2, 1.0)
-    dl_large = jnp.log(k1s / k2s) + jnp.log(_one_minus_exp_m2k(k2s) / _one_minus_exp_m2k(k1s))
-    dl = jnp.where(both, dl_large, _vmf_log_c_plus_kappa(kappa1) - _vmf_log_c_plus_kappa(kappa2))
-    half_sq = 0.5 * jnp.sum(jnp.square(mu1 - mu2), axis=-1)
-    kl = dl - (kappa1 - kappa2) * om1 + kappa2 * a1 * half_sq
-    return jnp.maximum(kl, 0.0)
+  mu1, kappa1, mu2, kappa2 = _as_float(mu1, kappa1, mu2, kappa2)
+  a1, om1 = _vmf_a3_parts(kappa1)
+  # ℓ(κ1) - ℓ(κ2); both in the large branch: log(κ1/κ2) + log(t2/t1).
+  both = (kappa1 >= _VMF_LOGC_SWITCH) & (kappa2 >= _VMF_LOGC_SWITCH)
+  k1s = jnp.where(both, kappa1, 1.0)
+  k2s = jnp.where(both, kappa2, 1.0)
+  dl_large = jnp.log(k1s / k2s) + jnp.log(_one_minus_exp_m2k(k2s) / _one_minus_exp_m2k(k1s))
+  dl = jnp.where(both, dl_large, _vmf_log_c_plus_kappa(kappa1) - _vmf_log_c_plus_kappa(kappa2))
+  half_sq = 0.5 * jnp.sum(jnp.square(mu1 - mu2), axis=-1)
+  kl = dl - (kappa1 - kappa2) * om1 + kappa2 * a1 * half_sq
+  return jnp.maximum(kl, 0.0)
 
 
 def _tangent_basis(n):
-    """Two unit vectors (e1, e2) with (e1, e2, n) a right-handed orthonormal frame.
+  """Two unit vectors (e1, e2) with (e1, e2, n) a right-handed orthonormal frame.
 
     Branch-free construction (Duff et al., 2017, "Building an orthonormal
     basis, revisited"): with s = sign(n_z) (s = 1 at n_z = 0), a = -1/(s + n_z),
@@ -808,17 +779,17 @@ def _tangent_basis(n):
     e1 = (1 + s n_x² a, s b, -s n_x), e2 = (b, s + n_y² a, -n_y).
     Continuous except across n_z = 0; deterministic everywhere.
     """
-    x, y, z = n[..., 0], n[..., 1], n[..., 2]
-    s = jnp.where(z >= 0, 1.0, -1.0).astype(n.dtype)
-    a = -1.0 / (s + z)
-    b = x * y * a
-    e1 = jnp.stack([1.0 + s * x * x * a, s * b, -s * x], axis=-1)
-    e2 = jnp.stack([b, s + y * y * a, -y], axis=-1)
-    return e1, e2
+  x, y, z = n[..., 0], n[..., 1], n[..., 2]
+  s = jnp.where(z >= 0, 1.0, -1.0).astype(n.dtype)
+  a = -1.0 / (s + z)
+  b = x * y * a
+  e1 = jnp.stack([1.0 + s * x * x * a, s * b, -s * x], axis=-1)
+  e2 = jnp.stack([b, s + y * y * a, -y], axis=-1)
+  return e1, e2
 
 
 def vmf_sample(key, mu, kappa, shape=()):
-    r"""Exact samples from vMF(μ, κ) on S² (Wood's algorithm, closed form for p = 3).
+  r"""Exact samples from vMF(μ, κ) on S² (Wood's algorithm, closed form for p = 3).
 
     The cosine :math:`w = \mu^\top x` has density ∝ :math:`e^{\kappa w}` on
     [−1, 1] and is drawn by inversion with u ∈ (0, 1]:
@@ -849,30 +820,30 @@ def vmf_sample(key, mu, kappa, shape=()):
     Returns:
       Unit vectors, shape ``tuple(shape) + B + (3,)``.
     """
-    mu, kappa = _as_float(mu, kappa)
-    batch = jnp.broadcast_shapes(mu.shape[:-1], kappa.shape)
-    shape = (shape,) if isinstance(shape, int) else tuple(shape)
-    full = shape + tuple(batch)
-    mu = jnp.broadcast_to(mu, tuple(batch) + (3,))
-    kappa = jnp.broadcast_to(kappa, batch)
-    ku, kphi = jax.random.split(key)
-    u = 1.0 - jax.random.uniform(ku, full, dtype=mu.dtype)  # (0, 1]
-    phi = (2.0 * math.pi) * jax.random.uniform(kphi, full, dtype=mu.dtype)
-    k = jnp.broadcast_to(kappa, full)
-    small = k < _VMF_SAMPLE_SWITCH
-    kl = jnp.where(small, 1.0, k)
-    delta_large = -jnp.log1p((1.0 - u) * jnp.expm1(-2.0 * kl)) / kl
-    delta_small = 2.0 * (1.0 - u) - 2.0 * k * u * (1.0 - u)
-    delta = jnp.clip(jnp.where(small, delta_small, delta_large), 0.0, 2.0)
-    w = 1.0 - delta
-    rad = _safe_sqrt(delta * (2.0 - delta))
-    e1, e2 = _tangent_basis(mu)
-    tangent = jnp.cos(phi)[..., None] * e1 + jnp.sin(phi)[..., None] * e2
-    return w[..., None] * mu + rad[..., None] * tangent
+  mu, kappa = _as_float(mu, kappa)
+  batch = jnp.broadcast_shapes(mu.shape[:-1], kappa.shape)
+  shape = (shape,) if isinstance(shape, int) else tuple(shape)
+  full = shape + tuple(batch)
+  mu = jnp.broadcast_to(mu, tuple(batch) + (3,))
+  kappa = jnp.broadcast_to(kappa, batch)
+  ku, kphi = jax.random.split(key)
+  u = 1.0 - jax.random.uniform(ku, full, dtype=mu.dtype)  # (0, 1]
+  phi = (2.0 * math.pi) * jax.random.uniform(kphi, full, dtype=mu.dtype)
+  k = jnp.broadcast_to(kappa, full)
+  small = k < _VMF_SAMPLE_SWITCH
+  kl = jnp.where(small, 1.0, k)
+  delta_large = -jnp.log1p((1.0 - u) * jnp.expm1(-2.0 * kl)) / kl
+  delta_small = 2.0 * (1.0 - u) - 2.0 * k * u * (1.0 - u)
+  delta = jnp.clip(jnp.where(small, delta_small, delta_large), 0.0, 2.0)
+  w = 1.0 - delta
+  rad = _safe_sqrt(delta * (2.0 - delta))
+  e1, e2 = _tangent_basis(mu)
+  tangent = jnp.cos(phi)[..., None] * e1 + jnp.sin(phi)[..., None] * e2
+  return w[..., None] * mu + rad[..., None] * tangent
 
 
 def project_approach(mu_a_hat, kappa_a_hat, mu_b, eps=1e-6):
-    r"""Projects an approach-direction vMF onto the plane orthogonal to μ_b (MS-MEM Eq. 9).
+  r"""Projects an approach-direction vMF onto the plane orthogonal to μ_b (MS-MEM Eq. 9).
 
     .. math::
 
@@ -896,13 +867,13 @@ def project_approach(mu_a_hat, kappa_a_hat, mu_b, eps=1e-6):
       (mu_a, kappa_a): unit vectors ⟂ μ_b of the broadcast shape (..., 3), and
       concentrations of shape (...).
     """
-    mu_a_hat, kappa_a_hat, mu_b = _as_float(mu_a_hat, kappa_a_hat, mu_b)
-    c = jnp.sum(mu_b * mu_a_hat, axis=-1, keepdims=True)
-    v = mu_a_hat - c * mu_b
-    norm = _safe_sqrt(jnp.sum(v * v, axis=-1))
-    ok = norm >= eps
-    n_safe = jnp.where(ok, norm, 1.0)
-    fallback, _ = _tangent_basis(jnp.broadcast_to(mu_b, v.shape))
-    mu_a = jnp.where(ok[..., None], v / n_safe[..., None], fallback)
-    kappa_a = kappa_a_hat * norm
-    return mu_a, kappa_a
+  mu_a_hat, kappa_a_hat, mu_b = _as_float(mu_a_hat, kappa_a_hat, mu_b)
+  c = jnp.sum(mu_b * mu_a_hat, axis=-1, keepdims=True)
+  v = mu_a_hat - c * mu_b
+  norm = _safe_sqrt(jnp.sum(v * v, axis=-1))
+  ok = norm >= eps
+  n_safe = jnp.where(ok, norm, 1.0)
+  fallback, _ = _tangent_basis(jnp.broadcast_to(mu_b, v.shape))
+  mu_a = jnp.where(ok[..., None], v / n_safe[..., None], fallback)
+  kappa_a = kappa_a_hat * norm
+  return mu_a, kappa_a

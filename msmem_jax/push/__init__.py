@@ -4,9 +4,10 @@
 * `ups_pushes` — uncertainty-informed push sampling with visibility corridors (arXiv 2506.02286, MS-MEM
   §III-D); `ups_analysis` exposes its intermediate maps and choices.
 * `random_frontier_pushes` — MEM's random frontier sampler.
-* `push_swept_volumes` — gripper + forearm swept volumes along `sim.skills.execute_push`'s path.
+* `push_swept_volumes` — gripper + forearm swept volumes along the robot's push path (`robot.push_waypoints`,
+  which the simulator's `execute_push` executes).
 
-Importing this package loads MuJoCo (the shelf and gripper specs live in `msmem_jax.sim`).
+Simulator-free: the shelf and gripper come from `msmem_jax.robot`.
 """
 
 from msmem_jax.push.candidates import PushCandidates, concatenate
