@@ -5,6 +5,8 @@ belief predictors, UPS pushes, UGS grasps from the geometric proposer, one jitte
 prints a per-step progress bar and a final metrics table, and writes summary.json, steps.jsonl and
 PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to --out.
 msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
+msmem evaluate is the group of evaluations: msmem evaluate mapping scores the belief a σ_o builds from views alone
+(IoU, calibration) on seeded scenes (msmem_jax.eval.mapping).
 
 Only the standard library is imported at module level: argument parsing (and --help) never loads JAX,
 MuJoCo or the rest of msmem_jax; the command functions import them.
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -95,7 +98,8 @@ def _parser() -> argparse.ArgumentParser:
              "  msmem run                                   # one MS-MEM episode, small preset, CPU\n"
              "  msmem run --policy push-only --scenes 5 --steps 40\n"
              "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)\n"
-             "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth")
+             "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth\n"
+             "  msmem evaluate mapping --json runs/eval/geometric.json   # view-only mapping metrics (see its --help)")
   sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)", formatter_class=fmt,
                      description="Run seeded closed-loop episodes; print the final metrics and write summary.json,\n"
@@ -122,7 +126,84 @@ def _parser() -> argparse.ArgumentParser:
                  help="grasps: the FE-vMF training data (MS-MEM App. C); maps: the sigma_o training data (view "
                       "sequences with ground truth, MEM)")
   g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps|maps --help)")
+  _evaluate_parser(sub, fmt)
   return parser
+
+
+# ------------------------------------------------------------------------------------ msmem evaluate
+def _evaluate_parser(sub, fmt) -> None:
+  """``msmem evaluate EVALUATION``: one subparser per evaluation; each sets ``handler(args, argv) -> status``."""
+  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping --help)",
+                     formatter_class=fmt, description="Evaluations on seeded evaluation scenes (seeds below 1000; "
+                     "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help")
+  evaluations = e.add_subparsers(dest="evaluation", required=True, metavar="EVALUATION")
+  m = evaluations.add_parser(
+      "mapping", formatter_class=fmt, help="view-only mapping with one sigma_o: IoU and calibration of the belief",
+      description="View-only mapping: per seeded scene (seed + i), the agent starts from the prior and fuses V\n"
+                  "distinct pool views with the chosen sigma_o (agent.update, the episodes' code path); the final\n"
+                  "belief is scored against the ground truth: occupancy mIoU and occupied IoU (unresolved voxels\n"
+                  "count as occupied), semantic mIoU (top-down), 10-bin ECE of the Beta occupancy and of the\n"
+                  "Dirichlet classes over the whole grid. The views are a function of the scene's seed only, so\n"
+                  "both predictors see the same ones. Writes the JSON and, beside it (--out), <stem>_reliability.png\n"
+                  "and <stem>_belief.png. Rules: msmem_jax.eval.mapping.",
+      epilog="examples:\n"
+             "  msmem evaluate mapping --preset tiny --scenes 2 --views 3 --json /tmp/eval/geometric.json\n"
+             "  msmem evaluate mapping --predictor learned --checkpoint runs/sigma_o --json runs/eval/learned.json")
+  m.add_argument("--predictor", choices=("geometric", "learned"), default="geometric",
+                 help="sigma_o: the geometric ray-casting update or the learned observation CNABU "
+                      "(default: %(default)s)")
+  m.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                 help="grid, scenes, camera and strides of msmem_jax.configs (default: %(default)s)")
+  m.add_argument("--scenes", type=int, default=10, help="number of scenes (default: %(default)s)")
+  m.add_argument("--seed", type=int, default=0,
+                 help="scene i has seed seed + i; keep seed + scenes <= 1000 (default: %(default)s)")
+  m.add_argument("--views", type=int, default=10, help="distinct views fused per scene (default: %(default)s)")
+  m.add_argument("--json", required=True, metavar="PATH", help="the report's JSON file (required)")
+  m.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="learned sigma_o checkpoint: a step folder or a training run's folder (default: the one "
+                      "shipped with the package, through LearnedPredictor.load)")
+  m.add_argument("--out", default=None, metavar="DIR", help="folder of the figures (default: the JSON's folder)")
+  m.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  m.add_argument("--quiet", action="store_true", help="no progress bar")
+  m.set_defaults(handler=_evaluate_mapping, subparser=m)
+
+
+def _fmt(x) -> str:
+  return "n/a" if x is None else f"{x:.3f}"
+
+
+def _evaluate_mapping(args, argv) -> int:
+  """``msmem evaluate mapping``: run `msmem_jax.eval.mapping.evaluate_mapping`, write the report, print one line."""
+  if args.scenes < 1 or args.views < 1 or args.seed < 0:
+    args.subparser.error("--scenes and --views must be positive and --seed non-negative")
+  if args.checkpoint is not None and args.predictor != "learned":
+    args.subparser.error("--checkpoint applies to --predictor learned only")
+  if args.checkpoint is not None and not os.path.exists(args.checkpoint):  # before loading JAX
+    print(f"error: no checkpoint at {args.checkpoint}; train one with `msmem train observation ...`", file=sys.stderr)
+    return 2
+  _configure_jax(args.cache)
+  import warnings
+
+  from msmem_jax.eval import mapping
+
+  try:
+    with warnings.catch_warnings(record=True) as caught:
+      warnings.simplefilter("always", UserWarning)
+      report = mapping.evaluate_mapping(args.predictor, args.preset, args.scenes, args.seed, args.views,
+                                        args.checkpoint, progress=not args.quiet, command=shlex.join(["msmem"] + argv))
+    for w in caught:
+      print(f"warning: {w.message}", file=sys.stderr)
+    paths = mapping.write_report(report, args.json, args.out)
+  except (mapping.CheckpointMissing, ValueError, OSError) as e:
+    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+  m = report["mean"]
+  print(f"{report['predictor']} sigma_o, {report['preset']}, {report['scenes']} scene(s) x {report['views']} views: "
+        f"occupancy mIoU {_fmt(m['occupancy_miou'])}, IoU(occupied) {_fmt(m['occupancy_iou_occupied'])}, semantic "
+        f"mIoU {_fmt(m['semantic_miou'])}, ECE occupancy {_fmt(m['occupancy_ece'])} / semantic "
+        f"{_fmt(m['semantic_ece'])} ({report['seconds']:.1f} s) -> {paths['json']}")
+  return 0
 
 
 def _preset(name: str):
@@ -146,6 +227,8 @@ def main(argv=None) -> int:
 
     return generate_maps(list(argv[2:]), _preset)
   args = parser.parse_args(argv)
+  if args.command == "evaluate":
+    return args.handler(args, list(argv))
   if args.command == "run":
     _configure_jax(args.cache)
     if args.scenes < 1 or args.steps < 1:
