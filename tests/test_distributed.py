@@ -238,6 +238,7 @@ def _free_port() -> int:
     return s.getsockname()[1]
 
 
+@pytest.mark.slow  # two fresh jax.distributed processes, each compiling the job's programs (~45 s of CPU)
 def test_two_processes_write_each_shard_once(tmp_path, reference):
   """Two jax.distributed processes (2 fake devices each): disjoint shard blocks, one merged manifest."""
   from msmem_jax.data import shards as S  # pylint: disable=import-outside-toplevel

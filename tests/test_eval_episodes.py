@@ -102,6 +102,7 @@ def test_table1_tiny_harness_writes_table_and_curves(tmp_path):
   assert len(again) == 4
 
 
+@pytest.mark.slow  # compiles the default tiny configuration (~70 s of CPU); CI's install step also runs msmem run
 def test_msmem_run_cli_prints_metrics_and_writes_figures(tmp_path, capsys):
   from msmem_jax import cli
 

@@ -105,7 +105,8 @@ def dense_path(k, i, step=0.002):
   return np.concatenate(pos), np.concatenate(wid)
 
 
-@pytest.mark.parametrize("conservative", [True, False])
+# the conservative volume (what collision checks use) in the default run; the exact one (~25 s of CPU) is slow
+@pytest.mark.parametrize("conservative", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_volume_matches_rasterised_dense_path(conservative):
   rng = np.random.default_rng(2)
   c = np.array([[0.0, 0.2, 0.06], [-0.25, 0.3, 0.1]])
