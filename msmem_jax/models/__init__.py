@@ -10,6 +10,14 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.models.seam import NNXProposer
 from msmem_jax.models.seam import nnx_predictor
 from msmem_jax.models.seam import nnx_proposer
+from msmem_jax.models.losses import annealing
+from msmem_jax.models.losses import beta_evidential_loss
+from msmem_jax.models.losses import beta_expected_ce
+from msmem_jax.models.losses import beta_kl_to_uniform
+from msmem_jax.models.losses import cnabu_loss
+from msmem_jax.models.losses import dirichlet_expected_ce
+from msmem_jax.models.losses import evidential_loss
+from msmem_jax.models.losses import kl_to_uniform
 from msmem_jax.models.cnabu import CNABUConfig
 from msmem_jax.models.cnabu import LearnedPredictor
 from msmem_jax.models.cnabu import ObservationCNABU
