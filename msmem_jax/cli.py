@@ -6,7 +6,8 @@ prints a per-step progress bar and a final metrics table, and writes summary.jso
 PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to --out.
 msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
 msmem evaluate is the group of evaluations: msmem evaluate mapping scores the belief a σ_o builds from views alone
-(IoU, calibration) on seeded scenes (msmem_jax.eval.mapping).
+(IoU, calibration) on seeded scenes (msmem_jax.eval.mapping). msmem train observation trains σ_o on the maps data
+(msmem_jax.train.observation).
 
 Only the standard library is imported at module level: argument parsing (and --help) never loads JAX,
 MuJoCo or the rest of msmem_jax; the command functions import them.
@@ -99,7 +100,8 @@ def _parser() -> argparse.ArgumentParser:
              "  msmem run --policy push-only --scenes 5 --steps 40\n"
              "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)\n"
              "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth\n"
-             "  msmem evaluate mapping --json runs/eval/geometric.json   # view-only mapping metrics (see its --help)")
+             "  msmem evaluate mapping --json runs/eval/geometric.json   # view-only mapping metrics (see its --help)\n"
+             "  msmem train observation --data data/maps --out runs/sigma_o   # train sigma_o (see its --help)")
   sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)", formatter_class=fmt,
                      description="Run seeded closed-loop episodes; print the final metrics and write summary.json,\n"
@@ -127,6 +129,7 @@ def _parser() -> argparse.ArgumentParser:
                       "sequences with ground truth, MEM)")
   g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps|maps --help)")
   _evaluate_parser(sub, fmt)
+  _train_parser(sub, fmt)
   return parser
 
 
@@ -206,6 +209,74 @@ def _evaluate_mapping(args, argv) -> int:
   return 0
 
 
+# --------------------------------------------------------------------------------------- msmem train
+def _train_parser(sub, fmt) -> None:
+  """``msmem train MODEL``: one subparser per network; each sets ``handler(args, argv) -> status``."""
+  t = sub.add_parser("train", help="train the networks (msmem train observation --help)", formatter_class=fmt,
+                     description="Training jobs. Options of one: msmem train observation --help")
+  models = t.add_subparsers(dest="model", required=True, metavar="MODEL")
+  o = models.add_parser(
+      "observation", formatter_class=fmt, help="the observation CNABU sigma_o, on msmem generate maps data",
+      description="Train the observation CNABU sigma_o recursively on view sequences: each scene's views are fed\n"
+                  "one after another from the uniform prior, the output belief is the next view's input, and the\n"
+                  "evidential loss against the ground truth is averaged over the views. The last --val-fraction\n"
+                  "of the scenes by scene index are the validation set. --out gets config.json (model, training\n"
+                  "and data configs, the commands), checkpoints/, metrics.jsonl and curves.png; the trained\n"
+                  "predictor loads with LearnedPredictor.load(OUT). Rules: msmem_jax.train.observation.",
+      epilog="examples:\n"
+             "  msmem generate maps --out data/maps --preset small\n"
+             "  msmem train observation --data data/maps --out runs/sigma_o --preset small\n"
+             "  msmem train observation --data data/maps --out runs/sigma_o --preset small --resume")
+  o.add_argument("--data", metavar="DIR", help="dataset folder of msmem generate maps (required)")
+  o.add_argument("--out", metavar="DIR", help="the run's folder (required)")
+  o.add_argument("--preset", default="small", choices=("tiny", "small", "paper"),
+                 help="network size, views, batch and schedule; the data set the grid (default: %(default)s)")
+  o.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+  o.add_argument("--steps", type=int, default=None,
+                 help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
+                      "preset's (default: the preset's total steps)")
+  o.add_argument("--seed", type=int, default=0, help="seed of the weights, data order and noise (default: %(default)s)")
+  o.add_argument("--val-fraction", type=float, default=0.1,
+                 help="fraction of the scenes held out for validation, in [0, 1) (default: %(default)s)")
+  o.add_argument("--no-progress", action="store_true", help="no progress bar")
+  o.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  o.set_defaults(handler=_train_observation, subparser=o)
+
+
+def _train_observation(args, argv) -> int:
+  """``msmem train observation``: refusals before JAX loads, then `train.observation.train_observation`."""
+  if not args.data or not args.out:
+    args.subparser.error("--data and --out are required")
+  if (args.steps is not None and args.steps < 1) or args.seed < 0 or not 0.0 <= args.val_fraction < 1.0:
+    args.subparser.error("--steps must be positive, --seed non-negative and --val-fraction in [0, 1)")
+  if not os.path.isfile(os.path.join(args.data, "manifest.json")):
+    print(f"error: no dataset at --data {args.data} (no manifest.json); make one with msmem generate maps",
+          file=sys.stderr)
+    return 2
+  held = [p for p in (os.path.join(args.out, n) for n in ("config.json", "metrics.jsonl", "checkpoints"))
+          if os.path.exists(p)]
+  if held and not args.resume:
+    print(f"error: --out {args.out} already holds a run ({held[0]}); pass --resume to continue it, or choose another "
+          f"--out", file=sys.stderr)
+    return 2
+  _configure_jax(args.cache)
+  from msmem_jax.data.map_data import MapDataset
+  from msmem_jax.train import checkpoint, observation
+
+  done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
+  try:
+    result = observation.train_observation(args.data, args.out, args.preset, resume=args.resume, steps=args.steps,
+                                           val_fraction=args.val_fraction, seed=args.seed, open_dataset=MapDataset,
+                                           progress=False if args.no_progress else None,
+                                           command=shlex.join(["msmem"] + argv))
+  except (ValueError, OSError) as e:
+    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+  print(json.dumps(observation.run_summary(result, done[-1] if done else 0), sort_keys=True))
+  return 0
+
+
 def _preset(name: str):
   """``configs.get(name)``, imported only when a job needs it."""
   from msmem_jax import configs
@@ -227,7 +298,7 @@ def main(argv=None) -> int:
 
     return generate_maps(list(argv[2:]), _preset)
   args = parser.parse_args(argv)
-  if args.command == "evaluate":
+  if args.command in ("evaluate", "train"):
     return args.handler(args, list(argv))
   if args.command == "run":
     _configure_jax(args.cache)

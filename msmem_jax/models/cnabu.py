@@ -42,19 +42,22 @@ ones — one U-Net, about half the cost.
 **In the planner.** `LearnedPredictor` is the `planner.predictors.Predictor`: the module's `nnx.GraphDef` is its
 static part and its `nnx.State` the traced ``params`` (`models.seam`), so one compiled program serves every
 checkpoint. Its σ_o is the network; σ_p / σ_g delegate to the `GeometricPredictor` until the learned push and grasp
-CNABUs exist (a later issue). No trained weights exist yet.
+CNABUs exist (a later issue). `LearnedPredictor.load` rebuilds one from a training run's checkpoint
+(`msmem_jax.train.observation`, ``msmem train observation``); no trained weights ship with the package yet.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from msmem_jax.belief import Belief
+from msmem_jax.belief import Belief, ObservationParams
 from msmem_jax.geometry.camera import Intrinsics
 from msmem_jax.geometry.grid import GRID_PRESETS, GridSpec
 from msmem_jax.models.observation import EncodingConfig, encode_observation
@@ -62,14 +65,23 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
-    "CNABUConfig", "CNABU_PRESETS", "ConvBlock", "LearnedPredictor", "ObservationCNABU", "UNet2D", "count_params",
-    "learned_predictor", "normalize_evidence", "pack_heights", "unpack_heights"
+    "CHECKPOINT_MODEL", "CNABUConfig", "CNABU_PRESETS", "ConvBlock", "DEFAULT_CHECKPOINT", "LearnedPredictor",
+    "ObservationCNABU", "UNet2D", "count_params", "learned_predictor", "load_learned_predictor", "normalize_evidence",
+    "pack_heights", "unpack_heights"
 ]
 
 ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu, "silu": jax.nn.silu}
 EVIDENCE_ACTIVATIONS = {"softplus": jax.nn.softplus, "relu": jax.nn.relu}
 NORMS = ("layer", "group", "none")
 SEMANTIC_HEADS = ("shared", "unet")
+
+#: The ``model`` entry of an `ObservationCNABU` checkpoint's ``config.json`` (`load_learned_predictor`).
+CHECKPOINT_MODEL = "ObservationCNABU"
+#: Where `LearnedPredictor.load` looks without a path: a σ_o checkpoint shipped inside the package (none yet).
+DEFAULT_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "checkpoints", "sigma_o_small")
+#: How to train one (`LearnedPredictor.load`'s error message).
+TRAIN_COMMAND = ("msmem generate maps --out data/maps --preset small, then "
+                 "msmem train observation --data data/maps --out runs/sigma_o --preset small")
 
 #: Network sizes of the named presets (the grid's nz and the semantic slice come from the grid).
 CNABU_PRESETS: dict[str, dict] = {
@@ -179,6 +191,35 @@ class CNABUConfig:
       levels = max(levels, len(self.semantic_widths or self.widths))
     return 2**(levels - 1)
 
+  # ---------------------------------------------------------------------------------------- JSON
+  def to_dict(self) -> dict:
+    """The config as JSON-able builtins (nested dicts; tuples as lists): a checkpoint's ``config.json`` part that
+    rebuilds the module (`from_dict` is its inverse)."""
+    return _jsonable(dataclasses.asdict(self))
+
+  @classmethod
+  def from_dict(cls, data: Mapping[str, Any]) -> "CNABUConfig":
+    """The config of `to_dict`'s output (lists back to tuples; ``encoding`` and its ``observation`` rebuilt).
+    Missing fields take their defaults (``nz`` has none).
+
+    Raises:
+      ValueError: ``data`` is not a mapping, has unknown fields, lacks ``nz``, or holds a bad value (the message
+        names the field).
+    """
+    fields = _known_fields(cls, data, "CNABUConfig")
+    if "nz" not in fields:
+      raise ValueError("CNABUConfig.from_dict: the field 'nz' is required")
+    for name in ("widths", "semantic_widths"):
+      if isinstance(fields.get(name), list):
+        fields[name] = tuple(fields[name])
+    if "encoding" in fields:
+      enc = _known_fields(EncodingConfig, fields["encoding"], "CNABUConfig.encoding")
+      if "observation" in enc:
+        enc["observation"] = ObservationParams(
+            **_known_fields(ObservationParams, enc["observation"], "CNABUConfig.encoding.observation"))
+      fields["encoding"] = EncodingConfig(**enc)
+    return cls(**fields)
+
   # ------------------------------------------------------------------------------------- presets
   @classmethod
   def for_grid(cls, grid: GridSpec, semantic_height: float = 0.05, **fields) -> "CNABUConfig":
@@ -206,6 +247,26 @@ class CNABUConfig:
     if grid is None:
       grid = GridSpec.preset(name) if name in GRID_PRESETS else None
     return cls.for_grid(grid, **{**sizes, **fields})
+
+
+def _jsonable(x):
+  """Nested dicts / lists of JSON builtins (tuples → lists)."""
+  if isinstance(x, dict):
+    return {str(k): _jsonable(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_jsonable(v) for v in x]
+  return x
+
+
+def _known_fields(kind, data, where: str) -> dict:
+  """``data`` as a dict of ``kind``'s dataclass fields (ValueError naming ``where`` for anything else)."""
+  if not isinstance(data, Mapping):
+    raise ValueError(f"{where} must be a mapping of its fields, got {type(data).__name__}")
+  known = {f.name for f in dataclasses.fields(kind)}
+  unknown = sorted(set(data) - known)
+  if unknown:
+    raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
+  return dict(data)
 
 
 # ----------------------------------------------------------------------------- height as channels
@@ -428,6 +489,14 @@ class LearnedPredictor(NNXPredictor):
     """σ_o: `ObservationCNABU.observe` of the module rebuilt from ``params``."""
     return self.module(params).observe(belief, depth, labels, intrinsics, pose, grid, stride=stride)
 
+  @staticmethod
+  def load(
+      path: str | os.PathLike | None = None, geometric: GeometricPredictor = GeometricPredictor()
+  ) -> tuple["LearnedPredictor", nnx.State]:
+    """``(predictor, params)`` of a trained checkpoint: `load_learned_predictor` (``path=None``: the shipped
+    default, none yet — it raises `FileNotFoundError` saying how to train one)."""
+    return load_learned_predictor(path, geometric)
+
   def push(self, params, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
     """σ_p: the geometric predictor's (``params`` unused)."""
     return self.geometric.push(None, belief, start_xy, end_xy, swept, grid)
@@ -435,6 +504,67 @@ class LearnedPredictor(NNXPredictor):
   def grasp(self, params, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
     """σ_g: the geometric predictor's (``params`` unused)."""
     return self.geometric.grasp(None, belief, center_xy, swept, grid)
+
+
+def _checkpoint_folder(path) -> str:
+  """The step folder of ``path``: itself (a step folder), or the newest under it or its ``checkpoints/``."""
+  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train.loop import CHECKPOINTS_DIR  # pylint: disable=import-outside-toplevel
+
+  path = os.fspath(path)
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"{path}: no such checkpoint folder")
+  if os.path.isfile(os.path.join(path, ckpt.MANIFEST_NAME)):
+    return path
+  for folder in (path, os.path.join(path, CHECKPOINTS_DIR)):
+    found = ckpt.latest(folder)
+    if found is not None:
+      return found
+  raise FileNotFoundError(f"{path}: no complete checkpoint here (a step_XXXXXXXX folder with a "
+                          f"{ckpt.MANIFEST_NAME}, a folder of them, or a training run's folder holding "
+                          f"{CHECKPOINTS_DIR}/)")
+
+
+def load_learned_predictor(
+    path: str | os.PathLike | None = None, geometric: GeometricPredictor = GeometricPredictor()
+) -> tuple[LearnedPredictor, nnx.State]:
+  """``(predictor, params)`` of a trained σ_o checkpoint, the module rebuilt from its ``config.json``.
+
+  Args:
+    path: a checkpoint step folder (``…/checkpoints/step_XXXXXXXX``), a ``checkpoints/`` folder or a training
+      run's folder (``msmem train observation --out``; both: the newest complete checkpoint). None: the
+      checkpoint shipped with the package, `DEFAULT_CHECKPOINT` (none ships yet).
+    geometric: the σ_p / σ_g of the predictor.
+
+  Returns:
+    As `learned_predictor` of the restored module: a `LearnedPredictor` and its ``params``.
+
+  Raises:
+    FileNotFoundError: no checkpoint at ``path`` (for None, the message says how to train one).
+    ValueError: the checkpoint is corrupt, or its ``config.json`` is not an `ObservationCNABU`'s (``model`` must
+      be `CHECKPOINT_MODEL`, ``cnabu`` a `CNABUConfig.to_dict`), or its weights do not fit that config.
+  """
+  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
+
+  if path is None:
+    if not os.path.isdir(DEFAULT_CHECKPOINT):
+      raise FileNotFoundError(f"no trained σ_o checkpoint ships with msmem_jax yet (looked in {DEFAULT_CHECKPOINT}). "
+                              f"Train one: {TRAIN_COMMAND}; then load it with LearnedPredictor.load('runs/sigma_o')")
+    path = DEFAULT_CHECKPOINT
+  found = _checkpoint_folder(path)
+  config = ckpt.load_config(found)
+  where = os.path.join(found, ckpt.CONFIG_NAME)
+  if not isinstance(config, dict) or config.get("model") != CHECKPOINT_MODEL or "cnabu" not in config:
+    raise ValueError(f"{where}: not an {CHECKPOINT_MODEL} checkpoint (config.json needs \"model\": "
+                     f"\"{CHECKPOINT_MODEL}\" and \"cnabu\": the CNABUConfig)")
+  try:
+    cnabu = CNABUConfig.from_dict(config["cnabu"])
+  except (TypeError, ValueError) as e:
+    raise ValueError(f"{where}: bad CNABU config ({e})") from None
+  abstract = nnx.eval_shape(lambda: ObservationCNABU(cnabu, rngs=nnx.Rngs(0)))
+  graphdef, params_like = nnx.split(abstract, nnx.Param)
+  params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
+  return learned_predictor(nnx.merge(graphdef, params), geometric)
 
 
 def learned_predictor(

@@ -8,6 +8,9 @@ carry the model's ``config.json`` next to its weights.
   the last checkpoint left off. The module docstring shows how a network plugs in.
 * `checkpoint` — atomic, checksummed checkpoints of any pytree (`save`, `latest`, `steps`, `restore` into a
   target structure with shape / dtype / config checks, `load_config`).
+* `observation` — training the observation CNABU σ_o: the recursive loss over view sequences
+  (`ObservationLoss`), batches of a map dataset (`SequenceBatches`), presets (`ObservationTrainConfig`) and
+  `train_observation` (``msmem train observation``).
 
 Nothing here imports MuJoCo, trimesh or the simulator side (`sim`, `data`, `eval`).
 """
@@ -34,3 +37,7 @@ from msmem_jax.train.loop import make_optimizer
 from msmem_jax.train.loop import make_train_step
 from msmem_jax.train.loop import plot_curves
 from msmem_jax.train.loop import read_metrics
+from msmem_jax.train.observation import ObservationLoss
+from msmem_jax.train.observation import ObservationTrainConfig
+from msmem_jax.train.observation import SequenceBatches
+from msmem_jax.train.observation import train_observation
