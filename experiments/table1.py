@@ -5,8 +5,10 @@
 
 Every (policy, scene) episode uses scene key ``seed + scene``, so all policies see the same scenes. Each
 finished episode is appended to ``episodes.jsonl`` at once (``--resume`` skips the ones already there), and
-``table1.md`` (Markdown table), ``summary.json`` and ``curves.png`` are written at the end. The predictors
-are the geometric ones (`msmem_jax.planner.GeometricPredictor`); the table says so.
+``table1.md`` (Markdown table), ``summary.json`` and ``curves.png`` are written at the end. σ_o is the learned
+observation CNABU where a checkpoint ships for the preset's grid (``--predictor geometric``: the rule-based
+one; ``--checkpoint DIR``: another checkpoint); σ_p / σ_g and the grasp proposer are the geometric ones. The
+table says which.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ COLUMNS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupi
 
 
 def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out: str | None, resume: bool = False,
-        quiet: bool = False) -> dict:
+        quiet: bool = False, predictor_params=None) -> dict:
   """Run the grid of episodes; returns ``{policy: [per-episode dict of metric arrays]}``."""
   import jax
 
@@ -57,7 +59,8 @@ def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out:
       if (policy, scene) in done:
         continue
       t0 = time.time()
-      r = run_episode(jax.random.key(seed + scene), scene_config, policy, steps, config)
+      r = run_episode(jax.random.key(seed + scene), scene_config, policy, steps, config,
+                      predictor_params=predictor_params)
       rec = dict(policy=policy, scene=scene, seed=seed + scene, seconds=time.time() - t0,
                  actions=[s.action for s in r.steps], compiles=r.compiles,
                  **{k: r.metric(k).tolist() for k, _, _ in COLUMNS},
@@ -72,7 +75,7 @@ def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out:
   return {p: [done[(p, s)] for s in range(scenes)] for p in policies}
 
 
-def table(results: dict, steps: int, scenes: int, command: str) -> str:
+def table(results: dict, steps: int, scenes: int, command: str, predictor: str = "geometric") -> str:
   """Markdown Table I: mean ± std over scenes at the last step."""
   head = "| Policy | " + " | ".join(c for _, c, _ in COLUMNS) + " | Actions (view/push/grasp) |"
   lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
@@ -85,7 +88,9 @@ def table(results: dict, steps: int, scenes: int, command: str) -> str:
     acts = [a for e in eps for a in e["actions"][1:]]
     cells.append(f"{acts.count('view')}/{acts.count('push')}/{acts.count('grasp')}")
     lines.append(f"| {policy} | " + " | ".join(cells) + " |")
-  note = (f"\n{scenes} scenes × {steps} steps, last step; geometric predictors (rule-based σ_o/σ_p/σ_g), geometric "
+  which = ("learned σ_o (observation CNABU), geometric σ_p/σ_g" if predictor == "learned" else
+           "geometric predictors (rule-based σ_o/σ_p/σ_g)")
+  note = (f"\n{scenes} scenes × {steps} steps, last step; {which}, geometric "
           f"grasp proposer (not FE-vMF). Occupancy mIoU = mean of free and occupied IoU, unresolved voxels counted "
           f"as occupied. Σ displacement: objects still in the shelf and not grasped.\n\nCommand: `{command}`\n")
   return "\n".join(lines) + "\n" + note
@@ -103,6 +108,9 @@ def main(argv=None) -> int:
                   help="default: SceneConfig() (30–45 %% fill); sparse: ≤ 8 objects (default with --tiny)")
   ap.add_argument("--first-manipulation", type=int, default=None,
                   help="first step at which manipulations are allowed (MEM: 3; the tiny preset: 1)")
+  ap.add_argument("--predictor", choices=("learned", "geometric"), default=None,
+                  help="sigma_o (default: learned where a checkpoint ships for the preset's grid, else geometric)")
+  ap.add_argument("--checkpoint", default=None, help="learned sigma_o checkpoint folder (default: the shipped one)")
   ap.add_argument("--out", default="runs/table1")
   ap.add_argument("--resume", action="store_true", help="skip episodes already in out/episodes.jsonl")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
@@ -128,10 +136,18 @@ def main(argv=None) -> int:
   scene_config = configs.get("tiny" if scene_kind == "sparse" else "small").scene
   if args.first_manipulation is not None:
     config = dataclasses.replace(config, manipulation_steps=(args.first_manipulation, config.manipulation_steps[1]))
+  from msmem_jax.eval import predictors as P
+
+  predictor = args.predictor or ("learned" if args.checkpoint else P.default_predictor(config.grid))
+  try:
+    config, params, record = P.with_predictor(config, predictor, args.checkpoint)
+  except (P.CheckpointMissing, ValueError) as e:
+    ap.error(str(e))
   t0 = time.time()
-  results = run(policies, args.scenes, args.steps, args.seed, config, scene_config, args.out, args.resume, args.quiet)
+  results = run(policies, args.scenes, args.steps, args.seed, config, scene_config, args.out, args.resume, args.quiet,
+                params)
   command = "python experiments/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
-  md = table(results, args.steps, args.scenes, command)
+  md = table(results, args.steps, args.scenes, command, predictor)
   print("\n" + md)
   print(f"{len(policies) * args.scenes} episodes in {time.time() - t0:.1f} s on {jax.default_backend()}")
   if args.out:
@@ -141,12 +157,13 @@ def main(argv=None) -> int:
       f.write(md)
     with open(os.path.join(args.out, "summary.json"), "w") as f:
       json.dump(dict(scenes=args.scenes, steps=args.steps, seed=args.seed, tiny=args.tiny, preset=args.preset,
+                     predictor=predictor, checkpoint=record,
                      backend=jax.default_backend(), seconds=time.time() - t0,
                      final={p: {k: [e[k][-1] for e in eps] for k, _, _ in COLUMNS} for p, eps in results.items()}),
                 f, indent=2)
     try:
       figures.curves_figure(os.path.join(args.out, "curves.png"), results,
-                            f"{args.scenes} scenes × {args.steps} steps (geometric predictors)")
+                            f"{args.scenes} scenes × {args.steps} steps ({predictor} σ_o)")
     except ImportError as e:  # a headless machine without matplotlib: the table and JSON are still written
       print(f"curves.png skipped: {e}")
   return 0

@@ -1,7 +1,8 @@
 """The msmem command line.
 
-msmem run runs closed-loop MS-MEM episodes on the CPU path (C MuJoCo shelf, ray-cast camera, geometric
-belief predictors, UPS pushes, UGS grasps from the geometric proposer, one jitted MMAS decide per step),
+msmem run runs closed-loop MS-MEM episodes on the CPU path (C MuJoCo shelf, ray-cast camera, the learned σ_o
+where a checkpoint ships for the preset (else the geometric one) with geometric σ_p / σ_g, UPS pushes, UGS
+grasps from the geometric proposer, one jitted MMAS decide per step),
 prints a per-step progress bar and a final metrics table, and writes summary.json, steps.jsonl and
 PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to --out.
 msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
@@ -31,22 +32,42 @@ def _configure_jax(cache_dir: str | None):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+class UsageError(Exception):
+  """A command's input cannot be used (the message says why); the command prints it and exits with status 2."""
+
+
 METRICS = (("occupancy_miou", "occ mIoU"), ("occupancy_iou_occupied", "occ IoU(occ)"), ("semantic_miou", "sem mIoU"),
            ("displacement", "disp (m)"), ("drops", "drops"), ("removed", "grasped"))
 
 
 def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed: int = 0, preset: str = "small",
-                 out: str | None = "runs/msmem", quiet: bool = False, hard: bool = False) -> dict:
-  """Run ``scenes`` seeded episodes of ``policy``; returns the summary dict (also ``out/summary.json``)."""
+                 out: str | None = "runs/msmem", quiet: bool = False, hard: bool = False, predictor: str | None = None,
+                 checkpoint: str | None = None) -> dict:
+  """Run ``scenes`` seeded episodes of ``policy``; returns the summary dict (also ``out/summary.json``).
+
+  ``predictor``: ``"learned"`` (the σ_o of ``checkpoint``, default the one shipped for the preset's grid) or
+  ``"geometric"``; None: learned where a checkpoint ships for the grid, else geometric
+  (`msmem_jax.eval.predictors.default_predictor`).
+  """
   import jax
   import numpy as np
 
   from msmem_jax import configs
   from msmem_jax.eval import figures
+  from msmem_jax.eval import predictors as P
   from msmem_jax.eval.episodes import run_episode
 
   chosen = configs.get(preset, scene=dict(hard=hard))
-  config, scene_cfg = chosen.episode, chosen.scene
+  if predictor is None:
+    predictor = "learned" if checkpoint is not None else P.default_predictor(chosen.episode.grid)
+  try:
+    config, params, record = P.with_predictor(chosen.episode, predictor, checkpoint)
+  except (P.CheckpointMissing, ValueError) as e:
+    raise UsageError(str(e)) from None
+  scene_cfg = chosen.scene
+  if not quiet:
+    where = "" if record is None else f" ({record['resolved']})"
+    print(f"sigma_o: {predictor}{where}; sigma_p, sigma_g: geometric")
   results, rows = [], []
   t0 = time.time()
   if out:
@@ -59,12 +80,14 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
         with open(log_path, "a") as f:
           f.write(json.dumps(dict(scene=i, policy=policy, **rec._asdict())) + "\n")
 
-    r = run_episode(jax.random.key(seed + i), scene_cfg, policy, steps, config, progress=not quiet, callback=emit)
+    r = run_episode(jax.random.key(seed + i), scene_cfg, policy, steps, config, progress=not quiet, callback=emit,
+                    predictor_params=params)
     results.append(r)
     rows.append(r.final._asdict())
   elapsed = time.time() - t0
   actions = [s.action for r in results for s in r.steps[1:]]
-  summary = dict(policy=policy, preset=preset, scenes=scenes, steps=steps, seed=seed, seconds=elapsed,
+  summary = dict(policy=policy, preset=preset, scenes=scenes, steps=steps, seed=seed, predictor=predictor,
+                 checkpoint=record, seconds=elapsed,
                  backend=jax.default_backend(), actions={a: actions.count(a) for a in ("view", "push", "grasp")},
                  final={k: dict(mean=float(np.mean([r[k] for r in rows])), std=float(np.std([r[k] for r in rows])))
                         for k, _ in METRICS},
@@ -116,6 +139,13 @@ def _parser() -> argparse.ArgumentParser:
                  help="small: 1 cm grid (CPU); paper: 5 mm (GPU); tiny: 2 cm, seconds-scale smoke run "
                       "(default: %(default)s)")
   r.add_argument("--hard", action="store_true", help="tall objects in front (SceneConfig.hard)")
+  r.add_argument("--predictor", choices=("learned", "geometric"), default=None,
+                 help="sigma_o: the learned observation CNABU or the geometric ray-casting update (sigma_p and "
+                      "sigma_g are geometric either way) (default: learned where a checkpoint ships for the "
+                      "preset's grid, i.e. small; else geometric)")
+  r.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="learned sigma_o checkpoint: a step folder or a training run's folder (default: the one "
+                      "shipped for the preset's grid)")
   r.add_argument("--out", default="runs/msmem",
                  help="output folder for summary, step log and figures; '' writes nothing (default: %(default)s)")
   r.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
@@ -213,7 +243,7 @@ def _evaluate_mapping(args, argv) -> int:
 def _train_parser(sub, fmt) -> None:
   """``msmem train MODEL``: one subparser per network; each sets ``handler(args, argv) -> status``."""
   t = sub.add_parser("train", help="train the networks (msmem train observation --help)", formatter_class=fmt,
-                     description="Training jobs. Options of one: msmem train observation --help")
+                     description="Training jobs. Options of one: msmem train observation --help, msmem train export --help")
   models = t.add_subparsers(dest="model", required=True, metavar="MODEL")
   o = models.add_parser(
       "observation", formatter_class=fmt, help="the observation CNABU sigma_o, on msmem generate maps data",
@@ -242,6 +272,34 @@ def _train_parser(sub, fmt) -> None:
   o.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   o.set_defaults(handler=_train_observation, subparser=o)
+  x = models.add_parser(
+      "export", formatter_class=fmt, help="write a run's weights (no optimiser state) for shipping",
+      description="Export the weights of a training run's checkpoint to a folder the loaders read like any\n"
+                  "checkpoint (LearnedPredictor.load(OUT), --checkpoint OUT), with TRAINING.md and\n"
+                  "training.json beside it: the run's commands, data, steps, wall time, samples/s and last\n"
+                  "metrics. Refuses an export over 16 MB. Rules: msmem_jax.train.export.",
+      epilog="example:\n"
+             "  msmem train export --run runs/sigma_o --out msmem_jax/models/checkpoints/sigma_o_small")
+  x.add_argument("--run", metavar="DIR", help="the training run's folder, its checkpoints/ or a step folder (required)")
+  x.add_argument("--out", metavar="DIR", help="the export folder; a previous export in it is replaced (required)")
+  x.add_argument("--step", type=int, default=None, help="the checkpoint step (default: the newest)")
+  x.set_defaults(handler=_train_export, subparser=x)
+
+
+def _train_export(args, argv) -> int:
+  """``msmem train export``: `train.export.export_checkpoint`."""
+  if not args.run or not args.out:
+    args.subparser.error("--run and --out are required")
+  from msmem_jax.train import export
+
+  try:
+    path = export.export_checkpoint(args.run, args.out, step=args.step, command=shlex.join(["msmem"] + argv))
+  except (FileNotFoundError, ValueError) as e:
+    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+  size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(path) for n in names)
+  print(f"exported {path} ({size / 1e6:.2f} MB) with {export.TRAINING_MD} and {export.TRAINING_JSON}")
+  return 0
 
 
 def _train_observation(args, argv) -> int:
@@ -304,8 +362,14 @@ def main(argv=None) -> int:
     _configure_jax(args.cache)
     if args.scenes < 1 or args.steps < 1:
       parser.error("--scenes and --steps must be positive")
-    run_episodes(args.policy, args.scenes, args.steps, args.seed, args.preset, args.out or None, args.quiet,
-                 args.hard)
+    if args.checkpoint is not None and args.predictor == "geometric":
+      parser.error("--checkpoint applies to --predictor learned only")
+    try:
+      run_episodes(args.policy, args.scenes, args.steps, args.seed, args.preset, args.out or None, args.quiet,
+                   args.hard, args.predictor, args.checkpoint)
+    except UsageError as e:
+      print(f"msmem run: error: {e}", file=sys.stderr)
+      return 2
   return 0
 
 

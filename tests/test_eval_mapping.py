@@ -19,6 +19,7 @@ from flax import nnx
 from msmem_jax import cli, configs
 from msmem_jax.belief import integrate_observation, uniform_prior
 from msmem_jax.eval import mapping as M
+from msmem_jax.eval import predictors
 from msmem_jax.eval.episodes import EPISODE_OBSERVATION
 from msmem_jax.geometry.camera import ViewPool
 from msmem_jax.models import cnabu
@@ -216,8 +217,8 @@ def test_cli_refuses_learned_without_a_checkpoint(tmp_path, where):
   ]
   if where == "missing folder":
     argv += ["--checkpoint", str(tmp_path / "no_such_checkpoint")]
-  elif os.path.isdir(getattr(cnabu, "DEFAULT_CHECKPOINT", "")):
-    pytest.skip("a default sigma_o checkpoint ships with the package")
+  elif predictors.shipped_checkpoint(configs.get("tiny").grid) is not None:
+    pytest.skip("a sigma_o checkpoint for the tiny grid ships with the package")
   proc = subprocess.run([sys.executable, "-m", "msmem_jax.cli"] + argv, cwd=ROOT, env=_env(), capture_output=True,
                         text=True, check=False)
   assert proc.returncode != 0

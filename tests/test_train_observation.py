@@ -19,7 +19,7 @@ from flax import nnx
 from msmem_jax import cli, configs
 from msmem_jax.belief import Belief, ObservationParams, uniform_prior
 from msmem_jax.data import map_data as md
-from msmem_jax.models.cnabu import (DEFAULT_CHECKPOINT, CNABUConfig, LearnedPredictor, ObservationCNABU,
+from msmem_jax.models.cnabu import (CNABUConfig, LearnedPredictor, ObservationCNABU,
                                     load_learned_predictor)
 from msmem_jax.models.losses import cnabu_loss
 from msmem_jax.models.observation import EncodingConfig, encode_observation
@@ -294,8 +294,10 @@ def test_loaded_predictor_equals_the_trained_model(run, setup):
   assert any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(init), jax.tree.leaves(params)))
 
 
-def test_load_without_a_checkpoint_says_how_to_train_one(tmp_path):
-  assert not os.path.exists(DEFAULT_CHECKPOINT)  # none ships yet
+def test_load_without_a_checkpoint_says_how_to_train_one(tmp_path, monkeypatch):
+  from msmem_jax.models import cnabu
+
+  monkeypatch.setattr(cnabu, "DEFAULT_CHECKPOINT", str(tmp_path / "not_shipped"))  # as if none shipped
   with pytest.raises(FileNotFoundError, match="msmem train observation --data"):
     LearnedPredictor.load()
   with pytest.raises(FileNotFoundError, match="no complete checkpoint"):

@@ -36,8 +36,12 @@ Logged per step (`StepLog`):
   difference", metres), and drops;
 - timings of the batched stages (shared by the scenes that took part) and of each scene's simulator call.
 
-The predictors are the **geometric** ones (`predictors.GeometricPredictor`) unless ``config.predictor`` is
-another `Predictor`; its weights are passed as ``predictor_params`` (traced: new weights do not recompile).
+The predictors of an `EpisodeConfig` are the **geometric** ones (`predictors.GeometricPredictor`) unless
+``config.predictor`` is another `Predictor`; its weights are passed as ``predictor_params`` (traced: new
+weights do not recompile; a learned predictor without them is a ValueError).
+``eval.predictors.with_predictor(config, "learned")`` returns the configuration with the learned σ_o of the
+checkpoint shipped for its grid, and the weights; ``msmem run`` and Table I use it by default where one ships
+(``--predictor geometric`` keeps the rule-based baseline).
 A learned grasp proposer is passed the same way, as ``config.proposer`` and ``proposer_params``
 (`msmem_jax.models.seam`).
 """
@@ -61,6 +65,7 @@ from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.proposer import ProposerConfig
 from msmem_jax.info_gain import DOIGParams
+from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner import agent as A
 from msmem_jax.planner.mmas import GRASP, PUSH, SKILLS, VIEW, DecideParams, trace_count
 from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig, Predictor
@@ -397,6 +402,9 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
     ValueError: empty or malformed keys, unknown policy, ``steps < 1``, a bad config, mesh or scene list.
   """
   steps, cfg = _check_run(policy, steps, config, scene_config)
+  if isinstance(cfg.predictor, NNXPredictor) and predictor_params is None:
+    raise ValueError(f"config.predictor is a learned {type(cfg.predictor).__name__}: pass its weights as "
+                     "predictor_params (eval.predictors.with_predictor(config, 'learned') returns both)")
   mesh = D.default_mesh() if mesh is None else mesh
   D.mesh_size(mesh)  # a Mesh with one axis, else ValueError
   key_list = episode_keys(keys)

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import json
 import math
 import os
@@ -69,12 +68,11 @@ import numpy as np
 
 from msmem_jax.belief import Belief, estimated_class, expected_occupancy, semantic_uncertainty
 from msmem_jax.eval.episodes import EpisodeConfig
+from msmem_jax.eval.predictors import (PREDICTORS, TRAIN_HINT, CheckpointMissing, checkpoint_sha256, load_learned,
+                                       params_sha256, resolve_predictor)
 from msmem_jax.eval.metrics import (beta_confidence, beta_ece, calibration_bins, dirichlet_confidence, dirichlet_ece,
                                     occupancy_iou, semantic_iou)
-from msmem_jax.models import cnabu
-from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner import agent as A
-from msmem_jax.planner.predictors import GeometricPredictor
 from msmem_jax.sim import physics as phys
 from msmem_jax.sim.groundtruth import GroundTruth, ground_truth
 from msmem_jax.sim.library import default_library
@@ -91,7 +89,6 @@ __all__ = [
 
 #: The report's metrics, in the order they are printed.
 METRICS = ("occupancy_miou", "occupancy_iou_occupied", "semantic_miou", "occupancy_ece", "semantic_ece")
-PREDICTORS = ("geometric", "learned")
 ECE_BINS = 10
 #: The first seed of training data (`msmem_jax.data.map_data.TRAIN_SEED_START`): evaluation scenes stay below it.
 TRAIN_SEED_START = 1000
@@ -99,14 +96,6 @@ TRAIN_SEED_START = 1000
 VIEW_ENTROPY = 0x6D6170
 #: The height (metres above the grid's lower face) of the E[occupancy] slice in the belief figure.
 FIGURE_HEIGHT = 0.05
-TRAIN_HINT = ("train one with `msmem train observation ...` and pass its folder as --checkpoint DIR (Python: "
-              "evaluate_mapping(..., checkpoint=DIR), or predictor=(predictor, params))")
-
-
-class CheckpointMissing(RuntimeError):
-  """No trained σ_o: the checkpoint loader or the checkpoint itself does not exist (the message says which)."""
-
-
 # ----------------------------------------------------------------------------------------- the rules
 def view_sequence(scene_seed: int, num_views: int, pool_size: int) -> np.ndarray:
   """The ``(num_views,)`` int32 pool views of the scene with seed ``scene_seed``, in the order they are observed.
@@ -166,127 +155,6 @@ def _reliability(sums: np.ndarray) -> dict[str, list]:
 
 
 # ------------------------------------------------------------------------------------ predictors
-def _sha256_file(path: str) -> str:
-  h = hashlib.sha256()
-  with open(path, "rb") as f:
-    for chunk in iter(lambda: f.read(1 << 20), b""):
-      h.update(chunk)
-  return h.hexdigest()
-
-
-def checkpoint_sha256(path: str) -> str:
-  """The sha256 of a checkpoint: of the file itself, or, for a folder, of the lines ``relative path NUL sha256 of
-  the file LF`` over all its files in sorted order of their relative paths (POSIX separators)."""
-  if os.path.isfile(path):
-    return _sha256_file(path)
-  if not os.path.isdir(path):
-    raise CheckpointMissing(f"no checkpoint at {path}; {TRAIN_HINT}")
-  files = []
-  for root, _, names in os.walk(path):
-    files += [os.path.join(root, n) for n in names]
-  h = hashlib.sha256()
-  for rel, full in sorted((os.path.relpath(f, path).replace(os.sep, "/"), f) for f in files):
-    h.update(f"{rel}\0{_sha256_file(full)}\n".encode())
-  return h.hexdigest()
-
-
-def params_sha256(params) -> str | None:
-  """The sha256 of a parameter pytree: every leaf's tree path, shape, dtype and bytes, in tree order (None for an
-  empty tree)."""
-  leaves = jax.tree_util.tree_flatten_with_path(params)[0]
-  if not leaves:
-    return None
-  h = hashlib.sha256()
-  for path, leaf in leaves:
-    x = np.asarray(leaf)
-    h.update(f"{jax.tree_util.keystr(path)}|{x.shape}|{x.dtype}\n".encode())
-    h.update(np.ascontiguousarray(x).tobytes())
-  return h.hexdigest()
-
-
-def _loader():
-  load = getattr(getattr(cnabu, "LearnedPredictor", None), "load", None)
-  return load if callable(load) else getattr(cnabu, "load_learned_predictor", None)
-
-
-def _step_folder(path: str) -> str:
-  """The checkpoint step folder the loader reads for ``path``: ``path`` itself when it holds a manifest, else the
-  newest complete checkpoint under it or under its ``checkpoints/`` (``path`` when there is none)."""
-  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
-  from msmem_jax.train.loop import CHECKPOINTS_DIR  # pylint: disable=import-outside-toplevel
-
-  if os.path.isdir(path) and not os.path.isfile(os.path.join(path, ckpt.MANIFEST_NAME)):
-    for folder in (path, os.path.join(path, CHECKPOINTS_DIR)):
-      found = ckpt.latest(folder) if os.path.isdir(folder) else None
-      if found is not None:
-        return found
-  return path
-
-
-def load_learned(checkpoint: str | None = None):
-  """``(LearnedPredictor, params, checkpoint record)`` of the checkpoint ``checkpoint``, or of the shipped default
-  when it is None.
-
-  The loader is ``models.cnabu.LearnedPredictor.load``, or else ``models.cnabu.load_learned_predictor``. It is
-  called as ``load(checkpoint)`` (or ``load()``) and returns ``(predictor, params)``. The record holds ``path``
-  (absolute), ``resolved`` (the step folder read: the newest checkpoint of a run's folder), ``sha256`` of the
-  resolved folder's files (`checkpoint_sha256`), ``params_sha256`` of the loaded weights (`params_sha256`), and
-  ``source`` (``"checkpoint"`` or ``"default"``).
-
-  Raises:
-    CheckpointMissing: ``checkpoint`` does not exist, no checkpoint is found there or ships with the package, or
-      there is no loader yet. The one-line message names what is missing and how to train a checkpoint.
-    ValueError: the checkpoint is not a σ_o checkpoint, or it is corrupt (the loader's message).
-  """
-  if checkpoint is not None and not os.path.exists(checkpoint):
-    raise CheckpointMissing(f"no checkpoint at {checkpoint}; {TRAIN_HINT}")
-  load = _loader()
-  if load is None:
-    raise CheckpointMissing("no trained sigma_o to load: msmem_jax.models.cnabu has no LearnedPredictor.load or "
-                            f"load_learned_predictor yet (and no checkpoint ships with the package); {TRAIN_HINT}")
-  try:
-    out = load() if checkpoint is None else load(checkpoint)
-  except FileNotFoundError as e:
-    msg = " ".join(str(e).split())
-    raise CheckpointMissing(msg if "msmem train" in msg else f"{msg}; {TRAIN_HINT}") from None
-  if not (isinstance(out, tuple) and len(out) == 2):
-    raise ValueError(f"{getattr(load, '__qualname__', load)} returned {type(out).__name__}, expected a "
-                     "(predictor, params) pair")
-  pred, params = out
-  path = checkpoint if checkpoint is not None else getattr(cnabu, "DEFAULT_CHECKPOINT", None)
-  resolved = None if path is None else _step_folder(path)
-  record = dict(path=None if path is None else os.path.abspath(path),
-                resolved=None if resolved is None else os.path.abspath(resolved),
-                sha256=checkpoint_sha256(resolved) if resolved is not None and os.path.exists(resolved) else None,
-                params_sha256=params_sha256(params), source="checkpoint" if checkpoint is not None else "default")
-  return pred, params, record
-
-
-def _resolve(predictor, checkpoint, config: EpisodeConfig):
-  """``(name, Predictor, params, checkpoint record or None)``."""
-  if isinstance(predictor, tuple):
-    if len(predictor) != 2:
-      raise ValueError(f"predictor must be 'geometric', 'learned' or a (predictor, params) pair, got a tuple of "
-                       f"{len(predictor)}")
-    if checkpoint is not None:
-      raise ValueError("pass either predictor=(predictor, params) or checkpoint=, not both")
-    pred, params = predictor
-    name = ("learned" if isinstance(pred, NNXPredictor) else
-            "geometric" if isinstance(pred, GeometricPredictor) else type(pred).__name__)
-    digest = params_sha256(params)
-    record = None if digest is None else dict(path=None, resolved=None, sha256=None, params_sha256=digest,
-                                              source="injected")
-    return name, pred, params, record
-  if predictor == "geometric":
-    if checkpoint is not None:
-      raise ValueError("checkpoint applies to the learned predictor only (predictor='learned')")
-    return "geometric", config.predictor, None, None
-  if predictor == "learned":
-    pred, params, record = load_learned(checkpoint)
-    return "learned", pred, params, record
-  raise ValueError(f"predictor must be one of {PREDICTORS} or a (predictor, params) pair, got {predictor!r}")
-
-
 # --------------------------------------------------------------------------------------- mapping
 @functools.lru_cache(maxsize=8)
 def _programs(cfg: EpisodeConfig, n_classes: int):
@@ -372,7 +240,7 @@ def evaluate_mapping(predictor="geometric", preset="tiny", scenes: int = 1, seed
   views = _count("views", views, 1)
   chosen = _preset(preset)
   base: EpisodeConfig = chosen.episode
-  name, pred, params, record = _resolve(predictor, checkpoint, base)
+  name, pred, params, record = resolve_predictor(predictor, checkpoint, base)
   if seed + scenes > TRAIN_SEED_START:
     warnings.warn(
         f"scene seeds {seed}..{seed + scenes - 1} reach {TRAIN_SEED_START}+, the seeds of training data; "

@@ -1,0 +1,246 @@
+r"""Which σ_o / σ_p / σ_g an evaluation or an episode uses: the named choices ``"learned"`` and ``"geometric"``.
+
+* ``"geometric"`` — the rule-based ray-casting predictor of the configuration (`EpisodeConfig.predictor`, by
+  default `eval.episodes.EPISODE_PREDICTOR`); it has no weights (``params`` None).
+* ``"learned"`` — the observation CNABU (`models.cnabu.LearnedPredictor`) restored from a checkpoint; its σ_p /
+  σ_g are the configuration's geometric ones. Without a path, the checkpoint **shipped with the package** for
+  the configuration's grid (`shipped_checkpoint`: a folder ``msmem_jax/models/checkpoints/sigma_o_*`` whose
+  ``config.json`` names that grid).
+
+`resolve_predictor` turns a choice into ``(name, predictor, params, record)``; the record says which checkpoint
+was read (path, sha256 of its files and of the weights) so that reports can name it. `default_predictor` is the
+choice of ``msmem run`` and Table I when none is given: ``"learned"`` where a checkpoint ships for the grid,
+else ``"geometric"``. A learned checkpoint trained for another grid is refused (ValueError naming both grids):
+the network's input width depends on the grid's height bins and its weights on the voxel size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import json
+import os
+
+import jax
+import numpy as np
+
+from msmem_jax.geometry.grid import GridSpec
+from msmem_jax.models import cnabu
+from msmem_jax.models.seam import NNXPredictor
+from msmem_jax.planner.predictors import GeometricPredictor
+
+__all__ = [
+    "PREDICTORS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_sha256", "default_predictor",
+    "load_learned", "params_sha256", "resolve_predictor", "shipped_checkpoint", "shipped_checkpoints"
+]
+
+PREDICTORS = ("geometric", "learned")
+TRAIN_HINT = ("train one with `msmem train observation ...` and pass its folder as --checkpoint DIR (Python: "
+              "checkpoint=DIR, or predictor=(predictor, params))")
+
+
+class CheckpointMissing(RuntimeError):
+  """No trained σ_o: the checkpoint loader or the checkpoint itself does not exist (the message says which)."""
+
+
+# ------------------------------------------------------------------------------------------------ hashes
+def _sha256_file(path: str) -> str:
+  h = hashlib.sha256()
+  with open(path, "rb") as f:
+    for chunk in iter(lambda: f.read(1 << 20), b""):
+      h.update(chunk)
+  return h.hexdigest()
+
+
+def checkpoint_sha256(path: str) -> str:
+  """The sha256 of a checkpoint: of the file itself, or, for a folder, of the lines ``relative path NUL sha256 of
+  the file LF`` over all its files in sorted order of their relative paths (POSIX separators)."""
+  if os.path.isfile(path):
+    return _sha256_file(path)
+  if not os.path.isdir(path):
+    raise CheckpointMissing(f"no checkpoint at {path}; {TRAIN_HINT}")
+  files = []
+  for root, _, names in os.walk(path):
+    files += [os.path.join(root, n) for n in names]
+  h = hashlib.sha256()
+  for rel, full in sorted((os.path.relpath(f, path).replace(os.sep, "/"), f) for f in files):
+    h.update(f"{rel}\0{_sha256_file(full)}\n".encode())
+  return h.hexdigest()
+
+
+def params_sha256(params) -> str | None:
+  """The sha256 of a parameter pytree: every leaf's tree path, shape, dtype and bytes, in tree order (None for an
+  empty tree)."""
+  leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+  if not leaves:
+    return None
+  h = hashlib.sha256()
+  for path, leaf in leaves:
+    x = np.asarray(leaf)
+    h.update(f"{jax.tree_util.keystr(path)}|{x.shape}|{x.dtype}\n".encode())
+    h.update(np.ascontiguousarray(x).tobytes())
+  return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------------------- checkpoints
+def _step_folder(path: str) -> str:
+  """The checkpoint step folder the loader reads for ``path``: ``path`` itself when it holds a manifest, else the
+  newest complete checkpoint under it or under its ``checkpoints/`` (``path`` when there is none)."""
+  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train.loop import CHECKPOINTS_DIR  # pylint: disable=import-outside-toplevel
+
+  if os.path.isdir(path) and not os.path.isfile(os.path.join(path, ckpt.MANIFEST_NAME)):
+    for folder in (path, os.path.join(path, CHECKPOINTS_DIR)):
+      found = ckpt.latest(folder) if os.path.isdir(folder) else None
+      if found is not None:
+        return found
+  return path
+
+
+def checkpoint_grid(path: str) -> GridSpec | None:
+  """The `GridSpec` a σ_o checkpoint (step folder, ``checkpoints/`` or run folder) was trained for; None when its
+  ``config.json`` names none or there is no checkpoint."""
+  cfg_path = os.path.join(_step_folder(os.fspath(path)), "config.json")
+  try:
+    with open(cfg_path, encoding="utf-8") as f:
+      g = json.load(f)["grid"]
+    return GridSpec(tuple(float(x) for x in g["origin"]), float(g["voxel_size"]), tuple(int(n) for n in g["shape"]))
+  except (OSError, KeyError, TypeError, ValueError):
+    return None
+
+
+def shipped_checkpoints() -> list[str]:
+  """The σ_o checkpoints shipped inside the package: ``msmem_jax/models/checkpoints/sigma_o_*`` folders."""
+  root = os.path.dirname(cnabu.DEFAULT_CHECKPOINT)
+  return sorted(p for p in glob.glob(os.path.join(root, "sigma_o_*")) if os.path.isdir(p))
+
+
+def _same_grid(a: GridSpec, b: GridSpec) -> bool:
+  return (tuple(a.shape) == tuple(b.shape) and np.isclose(a.voxel_size, b.voxel_size)
+          and np.allclose(a.origin, b.origin, atol=1e-9))
+
+
+def shipped_checkpoint(grid: GridSpec) -> str | None:
+  """The shipped σ_o checkpoint trained for ``grid`` (None: none ships for it)."""
+  for path in shipped_checkpoints():
+    g = checkpoint_grid(path)
+    if g is not None and _same_grid(g, grid):
+      return path
+  return None
+
+
+def default_predictor(grid: GridSpec) -> str:
+  """``"learned"`` when a σ_o checkpoint ships for ``grid`` (`shipped_checkpoint`), else ``"geometric"``."""
+  return "learned" if shipped_checkpoint(grid) is not None else "geometric"
+
+
+def _loader():
+  load = getattr(getattr(cnabu, "LearnedPredictor", None), "load", None)
+  return load if callable(load) else getattr(cnabu, "load_learned_predictor", None)
+
+
+def load_learned(checkpoint: str | None = None, geometric: GeometricPredictor | None = None):
+  """``(LearnedPredictor, params, checkpoint record)`` of the checkpoint ``checkpoint``, or of the shipped default
+  when it is None.
+
+  The loader is ``models.cnabu.LearnedPredictor.load``, or else ``models.cnabu.load_learned_predictor``. It is
+  called as ``load(checkpoint)`` (``load()`` for the default; ``geometric``, when given, as the second argument:
+  the σ_p / σ_g) and returns ``(predictor, params)``. The record holds ``path`` (absolute), ``resolved`` (the step
+  folder read: the newest checkpoint of a run's folder), ``sha256`` of the resolved folder's files
+  (`checkpoint_sha256`), ``params_sha256`` of the loaded weights (`params_sha256`), and ``source``
+  (``"checkpoint"`` or ``"default"``).
+
+  Raises:
+    CheckpointMissing: ``checkpoint`` does not exist, no checkpoint is found there or ships with the package, or
+      there is no loader yet. The one-line message names what is missing and how to train a checkpoint.
+    ValueError: the checkpoint is not a σ_o checkpoint, or it is corrupt (the loader's message).
+  """
+  if checkpoint is not None and not os.path.exists(checkpoint):
+    raise CheckpointMissing(f"no checkpoint at {checkpoint}; {TRAIN_HINT}")
+  load = _loader()
+  if load is None:
+    raise CheckpointMissing("no trained sigma_o to load: msmem_jax.models.cnabu has no LearnedPredictor.load or "
+                            f"load_learned_predictor yet (and no checkpoint ships with the package); {TRAIN_HINT}")
+  extra = () if geometric is None else (geometric,)
+  try:
+    out = load(checkpoint, *extra) if (checkpoint is not None or extra) else load()
+  except FileNotFoundError as e:
+    msg = " ".join(str(e).split())
+    raise CheckpointMissing(msg if "msmem train" in msg else f"{msg}; {TRAIN_HINT}") from None
+  if not (isinstance(out, tuple) and len(out) == 2):
+    raise ValueError(f"{getattr(load, '__qualname__', load)} returned {type(out).__name__}, expected a "
+                     "(predictor, params) pair")
+  pred, params = out
+  path = checkpoint if checkpoint is not None else getattr(cnabu, "DEFAULT_CHECKPOINT", None)
+  resolved = None if path is None else _step_folder(path)
+  record = dict(path=None if path is None else os.path.abspath(path),
+                resolved=None if resolved is None else os.path.abspath(resolved),
+                sha256=checkpoint_sha256(resolved) if resolved is not None and os.path.exists(resolved) else None,
+                params_sha256=params_sha256(params), source="checkpoint" if checkpoint is not None else "default")
+  return pred, params, record
+
+
+def resolve_predictor(predictor, checkpoint, config):
+  """``(name, Predictor, params, checkpoint record or None)`` of a choice on the configuration ``config`` (an
+  `EpisodeConfig`: its ``grid`` and its geometric ``predictor``).
+
+  Args:
+    predictor: ``"geometric"``, ``"learned"`` or a ``(static predictor, params)`` pair (reported as ``"learned"``
+      for an NNX predictor, with ``source`` ``"injected"``).
+    checkpoint: the learned σ_o's checkpoint folder; None: the one shipped for ``config.grid``.
+    config: the `EpisodeConfig`.
+
+  Raises:
+    CheckpointMissing: ``"learned"`` and no checkpoint (none given, none ships for the grid).
+    ValueError: an unknown choice; a checkpoint with the geometric predictor; a checkpoint trained for
+      another grid.
+  """
+  if isinstance(predictor, tuple):
+    if len(predictor) != 2:
+      raise ValueError(f"predictor must be 'geometric', 'learned' or a (predictor, params) pair, got a tuple of "
+                       f"{len(predictor)}")
+    if checkpoint is not None:
+      raise ValueError("pass either predictor=(predictor, params) or checkpoint=, not both")
+    pred, params = predictor
+    name = ("learned" if isinstance(pred, NNXPredictor) else
+            "geometric" if isinstance(pred, GeometricPredictor) else type(pred).__name__)
+    digest = params_sha256(params)
+    record = None if digest is None else dict(path=None, resolved=None, sha256=None, params_sha256=digest,
+                                              source="injected")
+    return name, pred, params, record
+  if predictor == "geometric":
+    if checkpoint is not None:
+      raise ValueError("checkpoint applies to the learned predictor only (predictor='learned')")
+    return "geometric", config.predictor, None, None
+  if predictor != "learned":
+    raise ValueError(f"predictor must be one of {PREDICTORS} or a (predictor, params) pair, got {predictor!r}")
+  geometric = config.predictor if isinstance(config.predictor, GeometricPredictor) else None
+  source = "checkpoint"
+  if checkpoint is None:
+    checkpoint = shipped_checkpoint(config.grid)
+    source = "default"
+    if checkpoint is None:
+      shipped = [os.path.basename(p) for p in shipped_checkpoints()]
+      raise CheckpointMissing(f"no sigma_o checkpoint ships for this grid ({_grid_text(config.grid)}; shipped: "
+                              f"{', '.join(shipped) or 'none'}): use the geometric predictor, or {TRAIN_HINT}")
+  elif not os.path.exists(checkpoint):
+    raise CheckpointMissing(f"no checkpoint at {checkpoint}; {TRAIN_HINT}")
+  trained = checkpoint_grid(checkpoint)
+  if trained is not None and not _same_grid(trained, config.grid):
+    raise ValueError(f"the sigma_o checkpoint {checkpoint} was trained for the grid {_grid_text(trained)}, but this "
+                     f"configuration's grid is {_grid_text(config.grid)}: use a checkpoint of that grid (its preset)")
+  pred, params, record = load_learned(checkpoint, geometric)
+  return "learned", pred, params, dict(record, source=source)
+
+
+def _grid_text(g: GridSpec) -> str:
+  return f"shape {tuple(int(n) for n in g.shape)}, voxel {float(g.voxel_size):g} m"
+
+
+def with_predictor(config, predictor="learned", checkpoint: str | None = None):
+  """``(config with its predictor replaced, params, record)``: `resolve_predictor` applied to an `EpisodeConfig`
+  (``record`` None for the geometric one)."""
+  name, pred, params, record = resolve_predictor(predictor, checkpoint, config)
+  record = None if record is None else dict(record, predictor=name)
+  return dataclasses.replace(config, predictor=pred), params, record

@@ -1,0 +1,163 @@
+r"""Export a trained network for shipping: the weights alone, with the model's config and a record of the training.
+
+A training checkpoint (`loop.fit`) holds the weights, the optimiser state, keys and counters. `export_checkpoint`
+writes a new checkpoint folder with only ``{"params": ...}`` (about a third of the bytes for Adam) and the same
+``config.json``, so the loaders (`models.cnabu.LearnedPredictor.load`, ``msmem evaluate mapping --checkpoint``) read
+it like any other, and beside it ``TRAINING.md`` and ``training.json``: the commands that made the run, its data,
+steps, wall time, samples/s and the last metrics (from the run's ``config.json`` and ``metrics.jsonl``). The
+shipped σ_o checkpoint (``msmem_jax/models/checkpoints/sigma_o_small``) is made this way:
+``msmem train export --run RUN --out msmem_jax/models/checkpoints/sigma_o_small``.
+
+The exported folder holds one ``step_XXXXXXXX`` checkpoint (an existing export there is replaced atomically by
+the checkpoint writer) and is refused when larger than ``max_bytes`` (default 16 MB, the repository's limit).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shutil
+from typing import Any
+
+import numpy as np
+from flax import nnx
+
+from msmem_jax.models import cnabu
+from msmem_jax.train import checkpoint as ckpt
+from msmem_jax.train.loop import CHECKPOINTS_DIR, METRICS_NAME
+
+__all__ = ["MAX_BYTES", "TRAINING_JSON", "TRAINING_MD", "export_checkpoint", "training_record"]
+
+MAX_BYTES = 16 * 1024 * 1024
+TRAINING_JSON = "training.json"
+TRAINING_MD = "TRAINING.md"
+_RUN_CONFIG = "config.json"
+
+
+def _display(path: str) -> str:
+  """``path`` relative to the working folder when it lies inside it (records that travel with a repository),
+  else absolute."""
+  full = os.path.abspath(path)
+  rel = os.path.relpath(full)
+  return full if rel.startswith("..") else rel
+
+
+def _rows(run_dir: str) -> list[dict]:
+  path = os.path.join(run_dir, METRICS_NAME)
+  if not os.path.exists(path):
+    return []
+  with open(path, encoding="utf-8") as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
+  """What the run that made ``step_folder`` was: its commands, data, model and training configs (the run's
+  ``config.json``), the checkpoint's step, the wall time up to it, the median samples/s, the last training and
+  validation metrics up to it, and the software of the checkpoint's manifest."""
+  run_cfg = {}
+  path = os.path.join(run_dir, _RUN_CONFIG)
+  if os.path.exists(path):
+    with open(path, encoding="utf-8") as f:
+      run_cfg = json.load(f)
+  manifest = ckpt.read_manifest(step_folder)
+  step = int(manifest["step"])
+  rows = [r for r in _rows(run_dir) if int(r.get("step", 0)) <= step]
+  train_rows = [r for r in rows if r.get("loss") is not None]
+  val_rows = [r for r in rows if r.get("val_loss") is not None]
+  speed = [r["samples_per_s"] for r in train_rows[1:] if r.get("samples_per_s")]
+  last = train_rows[-1] if train_rows else {}
+  last_val = val_rows[-1] if val_rows else {}
+  return dict(
+      step=step, commands=run_cfg.get("commands", []), data=run_cfg.get("data"), model=run_cfg.get("model"),
+      observation=run_cfg.get("observation"), parameters=run_cfg.get("parameters"),
+      wall_time_s=float(last["wall_time_s"]) if "wall_time_s" in last else None,
+      samples_per_s=float(np.median(speed)) if speed else None,
+      last_train={k: v for k, v in last.items() if k.startswith("train_") or k in ("loss", "lr", "grad_norm")},
+      last_val={k: v for k, v in last_val.items() if k.startswith("val_")}, val_step=last_val.get("step"),
+      versions=manifest.get("versions"), source=_display(step_folder))
+
+
+def _markdown(rec: dict, command: str) -> str:
+  data = rec.get("data") or {}
+  lines = [
+      "# Shipped checkpoint: how it was made", "",
+      f"Exported with `{command}` on {datetime.date.today().isoformat()} from `{rec['source']}` (step {rec['step']}).",
+      "", "Training commands of the run:", ""
+  ]
+  lines += [f"- `{c.get('command')}` ({c.get('time')})" for c in rec.get("commands", [])] or ["- (not recorded)"]
+  wall = rec.get("wall_time_s")
+  sps = rec.get("samples_per_s")
+  lines += [
+      "", f"Data: {data.get('scenes')} scenes of `msmem generate maps` (seed {data.get('seed')}; "
+      f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation), "
+      f"{data.get('views_per_scene')} views each.",
+      f"Parameters: {rec.get('parameters')}. Steps: {rec['step']}. Wall time: "
+      f"{'n/a' if wall is None else f'{wall:.0f} s ({wall / 3600:.2f} h)'}; median samples/s: "
+      f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
+      "The last logged training metrics and the last validation metrics are in `training.json`."
+  ]
+  return "\n".join(lines) + "\n"
+
+
+def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: int | None = None,
+                      max_bytes: int = MAX_BYTES, command: str | None = None) -> str:
+  """Write the weights of a training run's checkpoint to ``out`` (module docstring); returns the step folder.
+
+  Args:
+    run: the training run's folder (``msmem train observation --out``), its ``checkpoints/`` or a step folder.
+    out: the export folder (created; a previous export in it is replaced).
+    step: the checkpoint step to export (default: the newest).
+    max_bytes: refuse an export larger than this many bytes.
+    command: the command line recorded in ``TRAINING.md``.
+
+  Raises:
+    FileNotFoundError: no checkpoint found.
+    ValueError: a corrupt checkpoint (the restore's message), or the export exceeds ``max_bytes``.
+  """
+  run = os.fspath(run)
+  out = os.fspath(out)
+  if os.path.isfile(os.path.join(run, ckpt.MANIFEST_NAME)):
+    folder = run
+    run_dir = os.path.dirname(os.path.dirname(os.path.abspath(run)))
+  else:
+    ck_dir = run if os.path.basename(os.path.normpath(run)) == CHECKPOINTS_DIR else os.path.join(run, CHECKPOINTS_DIR)
+    run_dir = os.path.dirname(os.path.abspath(ck_dir))
+    folder = ckpt.checkpoint_path(ck_dir, step) if step is not None else ckpt.latest(ck_dir)
+    if folder is None or not os.path.isdir(folder):
+      raise FileNotFoundError(f"{run}: no checkpoint{'' if step is None else f' of step {step}'} to export")
+  config = ckpt.load_config(folder)
+  manifest = ckpt.read_manifest(folder)
+  ckpt.verify(folder)
+  params = ckpt.restore(folder, {"params": _abstract_params(config, folder)}, partial=True,
+                        check=False).state["params"]
+  step_num = int(manifest["step"])
+  os.makedirs(out, exist_ok=True)
+  for name in os.listdir(out):  # one checkpoint per export folder
+    full = os.path.join(out, name)
+    if name.startswith("step_") and os.path.isdir(full):
+      shutil.rmtree(full)
+  written = ckpt.save(out, step_num, {"params": params}, config, metadata=dict(exported_from=_display(folder)))
+  size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(written) for n in names)
+  if size > max_bytes:
+    shutil.rmtree(written)
+    raise ValueError(f"the export is {size} bytes, over the limit of {max_bytes}")
+  rec = training_record(run_dir, folder)
+  rec["exported_bytes"] = int(size)
+  command = command or f"msmem train export --run {run} --out {out}"
+  with open(os.path.join(out, TRAINING_JSON), "w", encoding="utf-8") as f:
+    json.dump(dict(rec, export_command=command), f, indent=2, sort_keys=True)
+    f.write("\n")
+  with open(os.path.join(out, TRAINING_MD), "w", encoding="utf-8") as f:
+    f.write(_markdown(rec, command))
+  return written
+
+
+def _abstract_params(config: dict, folder: str):
+  """The abstract ``nnx.Param`` state of the network a checkpoint's ``config.json`` describes."""
+  if not isinstance(config, dict) or config.get("model") != cnabu.CHECKPOINT_MODEL or "cnabu" not in config:
+    raise ValueError(f"{os.path.join(folder, ckpt.CONFIG_NAME)}: not a checkpoint of a network this command exports "
+                     f"(config.json needs \"model\": \"{cnabu.CHECKPOINT_MODEL}\")")
+  spec = cnabu.CNABUConfig.from_dict(config["cnabu"])
+  abstract = nnx.eval_shape(lambda: cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(0)))
+  return nnx.split(abstract, nnx.Param)[1]
