@@ -254,7 +254,8 @@ def test_network_input_and_output_channel_layout():
 def test_every_parameter_gets_a_gradient():
   grid = GridSpec((0.0, 0.0, 0.0), 0.02, (10, 7, 5))
   # the second semantic U-Net: both U-Nets' parameters (the shared head is the trunk's head conv, wider)
-  m = ObservationCNABU(_config(grid, semantic_head="unet"), rngs=nnx.Rngs(0))
+  m = ObservationCNABU(_config(grid, semantic_head="unet", input_skip=True), rngs=nnx.Rngs(0))
+  assert hasattr(m, "trunk_skip") and hasattr(m, "semantic_skip")
   graphdef, params = nnx.split(m, nnx.Param)
   inputs = _random_inputs(jax.random.key(5), 2, grid)
   k1, k2 = jax.random.split(jax.random.key(6))
@@ -376,3 +377,26 @@ def test_learned_predictor_weights_are_traced_in_the_planner(view):
   assert bool(s_a.visited[0])
   with pytest.raises(ValueError, match="predictor_params"):  # the weights are required
     pred.observe(None, state.belief, depth, labels, INTR, POSE, GRID)
+
+
+def test_input_skip_is_a_linear_path_from_the_input_to_the_head():
+  """With the U-Net's head zeroed, the pre-activation is the 1×1 skip of the normalised input: checked against
+  numpy (softplus(x · W) + 1 + ε per cell), for the shared head's occupancy and semantic channels."""
+  cfg = _config(ODD, input_skip=True)
+  m = ObservationCNABU(cfg, rngs=nnx.Rngs(2))
+  m.trunk.head.kernel[...] = jnp.zeros_like(m.trunk.head.kernel[...])
+  m.trunk.head.bias[...] = jnp.zeros_like(m.trunk.head.bias[...])
+  inputs = _random_inputs(jax.random.key(8), 1, ODD)
+  o, s = _forward(m, *inputs)
+  x = np.asarray(m.inputs(*inputs), np.float64)
+  w = np.asarray(m.trunk_skip.kernel[...], np.float64)[0, 0]  # (in, out)
+  pre = x @ w
+  want = np.log1p(np.exp(pre)) + 1.0 + 1e-3
+  nz = cfg.nz
+  np.testing.assert_allclose(np.asarray(o).reshape(o.shape[:3] + (2 * nz,)), want[..., :2 * nz], rtol=2e-5)
+  np.testing.assert_allclose(np.asarray(s), want[..., 2 * nz:], rtol=2e-5)
+  # an old checkpoint's config (no input_skip field) rebuilds the network without the path
+  old = {k: v for k, v in _config(ODD).to_dict().items() if k != "input_skip"}
+  assert CNABUConfig.from_dict(old).input_skip is False
+  with pytest.raises(ValueError, match="input_skip"):
+    _config(ODD, input_skip=1)

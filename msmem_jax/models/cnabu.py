@@ -39,6 +39,15 @@ the shelf floor), the normalised previous Dirichlet and the one-hot (``2 + 2·C 
 ``"shared"`` (tiny / small): the trunk's 1×1 head emits the ``C`` semantic channels beside the ``2·nz`` occupancy
 ones — one U-Net, about half the cost.
 
+**Input skip** (``input_skip``; not in MEM). A 1×1 convolution of a U-Net's (normalised) input is added to its
+head's output before the evidence activation: a linear path from every input channel to every output channel
+at full resolution. The U-Net's full-resolution stage is narrow in the CPU presets (24 channels in ``small``)
+while the head emits ``2·nz + C`` channels (67 in ``small``), so without the path the previous evidence and the
+observed classes of a cell must squeeze through that stage to reach the output; with it, keeping or raising a
+cell's evidence of the class it was seen as is one weight. The network still outputs the new belief (not an
+increment); the skip only adds a way to compute it. The presets leave it off (the shipped ``small`` checkpoint
+was trained without it); it is an option for new runs.
+
 **In the planner.** `LearnedPredictor` is the `planner.predictors.Predictor`: the module's `nnx.GraphDef` is its
 static part and its `nnx.State` the traced ``params`` (`models.seam`), so one compiled program serves every
 checkpoint. Its σ_o is the network; σ_p / σ_g delegate to the `GeometricPredictor` until the learned push and grasp
@@ -117,6 +126,8 @@ class CNABUConfig:
     norm_groups: GroupNorm's groups (must divide every width).
     encoding: how a view becomes the masks (`models.observation.EncodingConfig`); part of the model, since
       its training data must be encoded the same way.
+    input_skip: add a 1×1 convolution of each U-Net's input to its head's output (before the evidence
+      activation; module docstring, "Input skip").
   """
 
   nz: int
@@ -132,6 +143,7 @@ class CNABUConfig:
   norm: str = "layer"
   norm_groups: int = 8
   encoding: EncodingConfig = EncodingConfig()
+  input_skip: bool = False
 
   def __post_init__(self):
     object.__setattr__(self, "nz", _positive_int("nz", self.nz))
@@ -171,6 +183,8 @@ class CNABUConfig:
         raise ValueError(f"CNABUConfig.norm_groups = {self.norm_groups} must divide every width, not {bad}")
     if not isinstance(self.encoding, EncodingConfig):
       raise ValueError(f"CNABUConfig.encoding must be an EncodingConfig, got {type(self.encoding).__name__}")
+    if not isinstance(self.input_skip, bool):
+      raise ValueError(f"CNABUConfig.input_skip must be a bool, got {self.input_skip!r}")
 
   # ------------------------------------------------------------------------------------ channels
   @property
@@ -388,9 +402,14 @@ class ObservationCNABU(nnx.Module):
     shared = config.semantic_head == "shared"
     out = 2 * config.nz + (config.n_classes if shared else 0)
     self.trunk = UNet2D(config.in_features, out, config.widths, **kw)
+    if config.input_skip:
+      self.trunk_skip = nnx.Conv(config.in_features, out, (1, 1), use_bias=False, rngs=rngs)
     if not shared:
       self.semantic_net = UNet2D(config.semantic_in_features, config.n_classes, config.semantic_widths or config.widths,
                                  **kw)
+      if config.input_skip:
+        self.semantic_skip = nnx.Conv(config.semantic_in_features, config.n_classes, (1, 1), use_bias=False,
+                                      rngs=rngs)
 
   def _evidence(self, x):
     c = self.config
@@ -435,6 +454,8 @@ class ObservationCNABU(nnx.Module):
     _check_input("classes", classes, (b, nx, ny, c.n_classes + 1))
     x = self.inputs(occupancy, occupied, free, semantic, classes)
     y = self.trunk(x)
+    if c.input_skip:
+      y = y + self.trunk_skip(x)
     occ = self._evidence(unpack_heights(y[..., :2 * c.nz], 2))
     if c.semantic_head == "shared":
       sem = self._evidence(y[..., 2 * c.nz:])
@@ -447,7 +468,10 @@ class ObservationCNABU(nnx.Module):
           normalize_evidence(semantic, c.max_alpha),
           jnp.asarray(classes, jnp.float32),
       ], axis=-1)
-      sem = self._evidence(self.semantic_net(s))
+      y_sem = self.semantic_net(s)
+      if c.input_skip:
+        y_sem = y_sem + self.semantic_skip(s)
+      sem = self._evidence(y_sem)
     if single:
       return occ[0], sem[0]
     return occ, sem
