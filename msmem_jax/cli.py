@@ -283,7 +283,56 @@ def _train_parser(sub, fmt) -> None:
   x.add_argument("--run", metavar="DIR", help="the training run's folder, its checkpoints/ or a step folder (required)")
   x.add_argument("--out", metavar="DIR", help="the export folder; a previous export in it is replaced (required)")
   x.add_argument("--step", type=int, default=None, help="the checkpoint step (default: the newest)")
+  x.add_argument("--calibrate", action="store_true",
+                 help="fit an occupancy temperature on the run's validation scenes (held out of training) and ship "
+                      "it with the weights (msmem_jax.train.calibration)")
+  x.add_argument("--data", metavar="DIR", default=None,
+                 help="with --calibrate: the run's dataset folder (default: the one its config.json names)")
   x.set_defaults(handler=_train_export, subparser=x)
+
+
+def _fit_calibration(args) -> dict:
+  """The occupancy temperature of ``msmem train export --calibrate``: fitted on the run's validation split."""
+  from msmem_jax.data.map_data import MapDataset
+  from msmem_jax.models.cnabu import LearnedPredictor
+  from msmem_jax.train import calibration, observation
+  from msmem_jax.train.loop import CHECKPOINTS_DIR
+
+  run = os.path.abspath(args.run)
+  if os.path.isfile(os.path.join(run, "manifest.json")):  # a step folder: <run>/checkpoints/step_X
+    run_dir = os.path.dirname(os.path.dirname(run))
+  elif os.path.basename(run) == CHECKPOINTS_DIR:
+    run_dir = os.path.dirname(run)
+  else:
+    run_dir = run
+  cfg_path = os.path.join(run_dir, "config.json")
+  if not os.path.isfile(cfg_path):
+    raise FileNotFoundError(f"{args.run}: no training run's config.json found (needed for --calibrate)")
+  with open(cfg_path, encoding="utf-8") as f:
+    record = json.load(f)
+  data_dir = args.data or (record.get("data") or {}).get("folder")
+  if not data_dir or not os.path.isfile(os.path.join(data_dir, "manifest.json")):
+    raise FileNotFoundError(f"--calibrate: no dataset at {data_dir!r}; pass --data DIR (the run's data)")
+  dataset = MapDataset(data_dir)
+  spec = observation.data_spec(dataset)
+  _, val = observation.split_scenes(dataset, float((record.get("data") or {}).get("val_fraction", 0.1)))
+  if not len(val):
+    raise ValueError("--calibrate: the run has no validation scenes (val_fraction 0)")
+  step_dir = run if args.step is None else os.path.join(run_dir, CHECKPOINTS_DIR, f"step_{args.step:08d}")
+  pred, params = LearnedPredictor.load(step_dir)
+  views = (record.get("observation") or {}).get("views")
+  keys = ("depth", "labels", "poses", "occupancy")
+  examples = []
+  for i in val:
+    e = dataset.example(int(i), keys)
+    cut = slice(None) if views is None else slice(0, int(views))
+    examples.append(dict(e, depth=e["depth"][cut], labels=e["labels"][cut], poses=e["poses"][cut]))
+  fit = calibration.fit_occupancy_temperature(pred, params, examples, spec["grid"], spec["intrinsics"],
+                                              spec["obs_stride"], progress=True)
+  fit["data"] = dict(folder=os.path.abspath(data_dir), seed=dataset.seed, scene_indices=[int(i) for i in val])
+  print(f"occupancy temperature {fit['temperature']:g}: validation ECE {fit['ece']:.4f} (uncalibrated "
+        f"{fit['uncalibrated_ece']:.4f}) on {fit['scenes']} held-out scenes")
+  return fit
 
 
 def _train_export(args, argv) -> int:
@@ -293,7 +342,9 @@ def _train_export(args, argv) -> int:
   from msmem_jax.train import export
 
   try:
-    path = export.export_checkpoint(args.run, args.out, step=args.step, command=shlex.join(["msmem"] + argv))
+    calibration = _fit_calibration(args) if args.calibrate else None
+    path = export.export_checkpoint(args.run, args.out, step=args.step, command=shlex.join(["msmem"] + argv),
+                                    calibration=calibration)
   except (FileNotFoundError, ValueError) as e:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
     return 2

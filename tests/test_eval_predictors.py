@@ -1,6 +1,7 @@
 """Choosing σ_o (msmem_jax.eval.predictors), exporting weights for shipping (msmem_jax.train.export), and the
 checkpoint that ships with the package."""
 
+import dataclasses
 import json
 import os
 
@@ -126,3 +127,112 @@ def test_msmem_run_refuses_a_checkpoint_for_the_geometric_predictor_and_a_missin
 
 def test_geometric_default_predictor_is_the_episode_one():
   assert configs.get("small").episode.predictor == EPISODE_PREDICTOR
+
+
+def test_the_shipped_checkpoint_is_the_small_grid_default_and_loads():
+  small = configs.get("small")
+  path = P.shipped_checkpoint(small.grid)
+  assert path == cnabu.DEFAULT_CHECKPOINT and P.default_predictor(small.grid) == "learned"
+  size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(path) for n in names)
+  assert size <= export.MAX_BYTES
+  notes = open(os.path.join(path, export.TRAINING_MD)).read()
+  assert "msmem train observation" in notes and "Wall time" in notes
+  pred, params = cnabu.LearnedPredictor.load()
+  assert pred.module(params).config.nz == small.grid.shape[2]
+  # one view of the empty shelf (depth from a plane) gives a finite belief with every evidence above 1
+  from msmem_jax.belief import uniform_prior
+  ep = small.episode
+  pose = ep.pools().views.poses[ep.initial_view]
+  h, w = ep.intrinsics.height // ep.obs_stride, ep.intrinsics.width // ep.obs_stride
+  depth, labels = np.full((h, w), 0.6, np.float32), np.zeros((h, w), np.int32)
+  out = jax.jit(lambda p, b: pred.observe(p, b, depth, labels, ep.intrinsics, pose, ep.grid, ep.obs_stride))(
+      params, uniform_prior(ep.grid, 15))
+  for x in (out.occupancy, out.semantic):
+    assert np.all(np.isfinite(np.asarray(x))) and float(np.min(np.asarray(x))) > 1.0
+
+
+# ------------------------------------------------------------------------------------------- calibration
+def test_calibrate_occupancy_by_hand_and_its_inverse():
+  occ = np.array([[3.0, 1.0], [1.0, 1.0], [1.5, 6.0], [40.0, 1.001]], np.float32)
+  out = np.asarray(cnabu.calibrate_occupancy(occ, 0.5))
+  # p = 3/4 → logit ln 3 → ×2 → q = 9/10; S = 4 → (3.6, 0.4); p = ½ stays; the side of ½ never changes
+  np.testing.assert_allclose(out[0], [3.6, 0.4], rtol=1e-6)
+  np.testing.assert_allclose(out[1], [1.0, 1.0], rtol=1e-6)
+  np.testing.assert_allclose(out.sum(-1), occ.sum(-1), rtol=1e-6)
+  assert np.all((out[:, 0] > out[:, 1]) == (occ[:, 0] > occ[:, 1]))
+  q = out[2, 0] / out[2].sum()
+  assert abs(q - 1 / (1 + (6.0 / 1.5)**2)) < 1e-6  # (β/α)^(1/T)
+  back = np.asarray(cnabu.calibrate_occupancy(out, 2.0))
+  np.testing.assert_allclose(back, occ, rtol=2e-4)
+  np.testing.assert_allclose(np.asarray(cnabu.calibrate_occupancy(occ, 1.0)), occ, rtol=1e-6)
+
+
+def test_occupancy_ece_equals_the_evaluation_metric():
+  from msmem_jax.eval.metrics import beta_ece
+  from msmem_jax.train.calibration import occupancy_ece
+
+  rng = np.random.default_rng(5)
+  for _ in range(3):
+    a = rng.gamma(2.0, 3.0, (9, 7, 5)).astype(np.float32) + 0.2
+    b = rng.gamma(2.0, 3.0, (9, 7, 5)).astype(np.float32) + 0.2
+    truth = rng.random((9, 7, 5)) < a / (a + b)
+    assert abs(occupancy_ece(a, b, truth) - float(beta_ece(a, b, truth))) < 1e-5
+
+
+def _views(ep, n):
+  pool = ep.pools().views.poses
+  h, w = ep.intrinsics.height // ep.obs_stride, ep.intrinsics.width // ep.obs_stride
+  ys = np.linspace(0.45, 0.75, w, dtype=np.float32)
+  depth = np.stack([np.broadcast_to(ys[None] + 0.05 * k, (h, w)) for k in range(n)]).astype(np.float32)
+  labels = np.stack([(np.arange(w)[None] // 7 % 3 * np.ones((h, 1), int)) for _ in range(n)]).astype(np.int32)
+  return depth, labels, np.asarray(pool, np.float32)[[ep.initial_view, 10, 200][:n]]
+
+
+def test_temperature_fit_matches_a_loop_over_the_predictor(tiny):
+  from msmem_jax.belief import uniform_prior
+  from msmem_jax.train.calibration import fit_occupancy_temperature, occupancy_ece
+
+  ep = tiny.episode
+  spec = cnabu.CNABUConfig.preset("tiny", grid=ep.grid)
+  pred, params = cnabu.learned_predictor(cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(4)))
+  examples = []
+  for k in range(2):
+    depth, labels, poses = _views(ep, 3)
+    truth = np.zeros(ep.grid.shape, bool)
+    truth[..., :2 + k] = True
+    examples.append(dict(depth=depth, labels=labels, poses=poses, occupancy=truth))
+  temps = (0.5, 1.0, 1.5)
+  fit = fit_occupancy_temperature(pred, params, examples, ep.grid, ep.intrinsics, ep.obs_stride, temps)
+  want = []
+  for t in temps:
+    p_t = dataclasses.replace(pred, occupancy_temperature=t)
+    step = jax.jit(lambda b, d, l, P, p_t=p_t: p_t.observe(params, b, d, l, ep.intrinsics, P, ep.grid, ep.obs_stride))
+    eces = []
+    for e in examples:
+      b = uniform_prior(ep.grid, spec.n_classes)
+      for v in range(3):
+        b = step(b, e["depth"][v], e["labels"][v], e["poses"][v])
+      eces.append(occupancy_ece(b.occupancy[..., 0], b.occupancy[..., 1], e["occupancy"]))
+    want.append(np.mean(eces))
+  np.testing.assert_allclose([r["ece"] for r in fit["table"]], want, rtol=1e-4, atol=1e-6)
+  assert fit["temperature"] == temps[int(np.argmin(want))] and fit["uncalibrated_ece"] == pytest.approx(want[1])
+  assert fit["scenes"] == 2
+  with pytest.raises(ValueError, match="temperatures"):
+    fit_occupancy_temperature(pred, params, examples, ep.grid, ep.intrinsics, ep.obs_stride, (0.0,))
+
+
+def test_exported_calibration_is_applied_by_the_loader(tmp_path, tiny):
+  ep = tiny.episode
+  _train_like_checkpoint(str(tmp_path / "run"), ep.grid, ep.intrinsics, ep.obs_stride)
+  cal = dict(temperature=0.7, ece=0.01, uncalibrated_ece=0.05, table=[], scenes=3)
+  written = export.export_checkpoint(str(tmp_path / "run"), str(tmp_path / "ship"), calibration=cal)
+  assert ckpt.load_config(written)["calibration"] == {"occupancy_temperature": 0.7}
+  pred, _ = cnabu.LearnedPredictor.load(str(tmp_path / "ship"))
+  assert pred.occupancy_temperature == 0.7
+  assert "occupancy temperature T = 0.7" in (tmp_path / "ship" / export.TRAINING_MD).read_text()
+  raw, _ = cnabu.LearnedPredictor.load(str(tmp_path / "run"))
+  assert raw.occupancy_temperature == 1.0
+  bad = dict(ckpt.load_config(written), calibration={"occupancy_temperature": -1})
+  ckpt.save(str(tmp_path / "bad"), 1, {"params": nnx.state(raw.module(_), nnx.Param)}, bad)
+  with pytest.raises(ValueError, match="occupancy_temperature"):
+    cnabu.LearnedPredictor.load(str(tmp_path / "bad"))

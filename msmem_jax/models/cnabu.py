@@ -74,9 +74,9 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
-    "CHECKPOINT_MODEL", "CNABUConfig", "CNABU_PRESETS", "ConvBlock", "DEFAULT_CHECKPOINT", "LearnedPredictor",
-    "ObservationCNABU", "UNet2D", "count_params", "learned_predictor", "load_learned_predictor", "normalize_evidence",
-    "pack_heights", "unpack_heights"
+    "CHECKPOINT_MODEL", "CNABUConfig", "CNABU_PRESETS", "ConvBlock", "DEFAULT_CHECKPOINT",
+    "LearnedPredictor", "ObservationCNABU", "UNet2D", "calibrate_occupancy", "count_params", "learned_predictor",
+    "load_learned_predictor", "normalize_evidence", "pack_heights", "unpack_heights"
 ]
 
 ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu, "silu": jax.nn.silu}
@@ -489,6 +489,25 @@ class ObservationCNABU(nnx.Module):
     return Belief(occ, sem)
 
 
+def calibrate_occupancy(occupancy, temperature, epsilon: float = 1e-6):
+  r"""Temperature scaling of a Beta occupancy belief ``(..., 2)`` (α, β), exactly invertible.
+
+  The expected occupancy ``p = α / (α + β)`` becomes ``q = σ(logit(p) / T)``; the total evidence ``S = α + β`` is
+  kept: ``α' = q·S``, ``β' = (1 − q)·S`` (Guo et al. 2017's temperature scaling, on the Beta mean). ``T < 1``
+  sharpens, ``T > 1`` softens; ``T`` then ``1 / T`` gives the input back (up to rounding), ``T = 1`` changes
+  nothing, and which side of ½ a voxel is on (the occupied / free prediction) never changes. ``q`` is kept
+  in ``[epsilon, 1 − epsilon]``, so both evidences stay positive; one of them may fall below 1 (a sharper
+  Beta than the network's floor of 1 + ε), which every consumer of a belief accepts (they read ``p`` and ``S``).
+  ``temperature`` may be traced.
+  """
+  occ = jnp.asarray(occupancy, jnp.float32)
+  a, b = occ[..., 0], occ[..., 1]
+  total = a + b
+  logit = jnp.log(a) - jnp.log(b)
+  q = jnp.clip(jax.nn.sigmoid(logit / jnp.asarray(temperature, jnp.float32)), epsilon, 1.0 - epsilon)
+  return jnp.stack([q * total, (1.0 - q) * total], axis=-1)
+
+
 def count_params(module: nnx.Module) -> int:
   """Number of scalars in the module's `nnx.Param` variables (also of an abstract one, from `nnx.eval_shape`)."""
   return int(sum(math.prod(x.shape) for x in jax.tree.leaves(nnx.state(module, nnx.Param))))
@@ -507,11 +526,27 @@ class LearnedPredictor(NNXPredictor):
   """
 
   geometric: GeometricPredictor = GeometricPredictor()
+  occupancy_temperature: float = 1.0
 
   def observe(self, params, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
               stride: int = 1) -> Belief:
-    """σ_o: `ObservationCNABU.observe` of the module rebuilt from ``params``."""
-    return self.module(params).observe(belief, depth, labels, intrinsics, pose, grid, stride=stride)
+    """σ_o: `ObservationCNABU.observe` of the module rebuilt from ``params``, calibrated with
+    ``occupancy_temperature`` (1: none; `observe_calibrated`)."""
+    if self.occupancy_temperature == 1.0:
+      return self.module(params).observe(belief, depth, labels, intrinsics, pose, grid, stride=stride)
+    return self.observe_calibrated(params, belief, depth, labels, intrinsics, pose, grid, self.occupancy_temperature,
+                                   stride)
+
+  def observe_calibrated(self, params, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
+                         temperature, stride: int = 1) -> Belief:
+    """σ_o with an occupancy temperature ``T`` (may be traced). The stored belief is calibrated
+    (`calibrate_occupancy` with ``T``), while the network keeps seeing the beliefs it was trained on: its input is
+    the stored belief mapped back with ``1 / T`` (the inverse, up to rounding), its output is calibrated with
+    ``T``."""
+    module = self.module(params)
+    raw = Belief(calibrate_occupancy(belief.occupancy, 1.0 / jnp.asarray(temperature, jnp.float32)), belief.semantic)
+    out = module.observe(raw, depth, labels, intrinsics, pose, grid, stride=stride)
+    return Belief(calibrate_occupancy(out.occupancy, temperature), out.semantic)
 
   @staticmethod
   def load(
@@ -588,7 +623,15 @@ def load_learned_predictor(
   abstract = nnx.eval_shape(lambda: ObservationCNABU(cnabu, rngs=nnx.Rngs(0)))
   graphdef, params_like = nnx.split(abstract, nnx.Param)
   params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
-  return learned_predictor(nnx.merge(graphdef, params), geometric)
+  calibration = config.get("calibration") or {}
+  try:
+    temperature = float(calibration.get("occupancy_temperature", 1.0))
+  except (AttributeError, TypeError, ValueError):
+    raise ValueError(f"{where}: bad \"calibration\" entry {calibration!r} (want {{\"occupancy_temperature\": T}})") from None
+  if not (math.isfinite(temperature) and temperature > 0):
+    raise ValueError(f"{where}: calibration.occupancy_temperature must be finite and > 0, got {temperature!r}")
+  pred, state = learned_predictor(nnx.merge(graphdef, params), geometric)
+  return dataclasses.replace(pred, occupancy_temperature=temperature), state
 
 
 def learned_predictor(

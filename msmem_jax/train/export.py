@@ -97,11 +97,20 @@ def _markdown(rec: dict, command: str) -> str:
       f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
       "The last logged training metrics and the last validation metrics are in `training.json`."
   ]
+  cal = rec.get("calibration")
+  if cal:
+    lines += [
+        "", f"Calibration: occupancy temperature T = {cal['temperature']:g} (`models.cnabu.calibrate_occupancy`), "
+        f"fitted on the run's {cal.get('scenes')} validation scenes by their mean 10-bin ECE after all views, with "
+        f"the calibration applied after every view: {cal['ece']:.4f} (uncalibrated "
+        f"{'n/a' if cal.get('uncalibrated_ece') is None else format(cal['uncalibrated_ece'], '.4f')})."
+    ]
   return "\n".join(lines) + "\n"
 
 
 def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: int | None = None,
-                      max_bytes: int = MAX_BYTES, command: str | None = None) -> str:
+                      max_bytes: int = MAX_BYTES, command: str | None = None,
+                      calibration: dict | None = None) -> str:
   """Write the weights of a training run's checkpoint to ``out`` (module docstring); returns the step folder.
 
   Args:
@@ -110,6 +119,9 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
     step: the checkpoint step to export (default: the newest).
     max_bytes: refuse an export larger than this many bytes.
     command: the command line recorded in ``TRAINING.md``.
+    calibration: a post-hoc calibration to ship with the weights (`train.calibration.fit_occupancy_temperature`'s
+      result): its ``temperature`` goes into ``config.json`` as ``calibration.occupancy_temperature`` (the
+      loaders apply it), the whole record into ``training.json``.
 
   Raises:
     FileNotFoundError: no checkpoint found.
@@ -137,6 +149,8 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
     full = os.path.join(out, name)
     if name.startswith("step_") and os.path.isdir(full):
       shutil.rmtree(full)
+  if calibration is not None:
+    config = dict(config, calibration=dict(occupancy_temperature=float(calibration["temperature"])))
   written = ckpt.save(out, step_num, {"params": params}, config, metadata=dict(exported_from=_display(folder)))
   size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(written) for n in names)
   if size > max_bytes:
@@ -144,6 +158,7 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
     raise ValueError(f"the export is {size} bytes, over the limit of {max_bytes}")
   rec = training_record(run_dir, folder)
   rec["exported_bytes"] = int(size)
+  rec["calibration"] = calibration
   command = command or f"msmem train export --run {run} --out {out}"
   with open(os.path.join(out, TRAINING_JSON), "w", encoding="utf-8") as f:
     json.dump(dict(rec, export_command=command), f, indent=2, sort_keys=True)
