@@ -52,7 +52,9 @@ was trained without it); it is an option for new runs.
 static part and its `nnx.State` the traced ``params`` (`models.seam`), so one compiled program serves every
 checkpoint. Its σ_o is the network; σ_p / σ_g delegate to the `GeometricPredictor` until the learned push and grasp
 CNABUs exist (a later issue). `LearnedPredictor.load` rebuilds one from a training run's checkpoint
-(`msmem_jax.train.observation`, ``msmem train observation``); no trained weights ship with the package yet.
+(`msmem_jax.train.observation`, ``msmem train observation``); without a path, the checkpoint shipped in the
+package for the ``small`` grid (``models/checkpoints/sigma_o_small``, made by ``msmem train export``).
+Its occupancy temperature (``calibration`` in its ``config.json``) is applied (`LearnedPredictor.observe_calibrated`).
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ SEMANTIC_HEADS = ("shared", "unet")
 
 #: The ``model`` entry of an `ObservationCNABU` checkpoint's ``config.json`` (`load_learned_predictor`).
 CHECKPOINT_MODEL = "ObservationCNABU"
-#: Where `LearnedPredictor.load` looks without a path: a σ_o checkpoint shipped inside the package (none yet).
+#: Where `LearnedPredictor.load` looks without a path: the σ_o checkpoint shipped inside the package (small grid).
 DEFAULT_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "checkpoints", "sigma_o_small")
 #: How to train one (`LearnedPredictor.load`'s error message).
 TRAIN_COMMAND = ("msmem generate maps --out data/maps --preset small, then "
@@ -553,7 +555,7 @@ class LearnedPredictor(NNXPredictor):
       path: str | os.PathLike | None = None, geometric: GeometricPredictor = GeometricPredictor()
   ) -> tuple["LearnedPredictor", nnx.State]:
     """``(predictor, params)`` of a trained checkpoint: `load_learned_predictor` (``path=None``: the shipped
-    default, none yet — it raises `FileNotFoundError` saying how to train one)."""
+    default; without one it raises `FileNotFoundError` saying how to train one)."""
     return load_learned_predictor(path, geometric)
 
   def push(self, params, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
@@ -592,7 +594,7 @@ def load_learned_predictor(
   Args:
     path: a checkpoint step folder (``…/checkpoints/step_XXXXXXXX``), a ``checkpoints/`` folder or a training
       run's folder (``msmem train observation --out``; both: the newest complete checkpoint). None: the
-      checkpoint shipped with the package, `DEFAULT_CHECKPOINT` (none ships yet).
+      checkpoint shipped with the package, `DEFAULT_CHECKPOINT`.
     geometric: the σ_p / σ_g of the predictor.
 
   Returns:
@@ -607,7 +609,7 @@ def load_learned_predictor(
 
   if path is None:
     if not os.path.isdir(DEFAULT_CHECKPOINT):
-      raise FileNotFoundError(f"no trained σ_o checkpoint ships with msmem_jax yet (looked in {DEFAULT_CHECKPOINT}). "
+      raise FileNotFoundError(f"no trained σ_o checkpoint ships with this installation (looked in {DEFAULT_CHECKPOINT}). "
                               f"Train one: {TRAIN_COMMAND}; then load it with LearnedPredictor.load('runs/sigma_o')")
     path = DEFAULT_CHECKPOINT
   found = _checkpoint_folder(path)

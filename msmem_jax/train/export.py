@@ -68,8 +68,20 @@ def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
   speed = [r["samples_per_s"] for r in train_rows[1:] if r.get("samples_per_s")]
   last = train_rows[-1] if train_rows else {}
   last_val = val_rows[-1] if val_rows else {}
+  data = dict(run_cfg.get("data") or {})
+  folder = data.get("folder")
+  man_path = os.path.join(folder, "manifest.json") if folder else None
+  if man_path and os.path.isfile(man_path):  # the data job's identity: its seed, config and hash
+    with open(man_path, encoding="utf-8") as f:
+      man = json.load(f)
+    job = (man.get("config") or {}).get("data") or {}
+    data.update(config_hash=man.get("config_hash"), created=man.get("created"), job=dict(
+        preset=(man.get("config") or {}).get("preset"), num_scenes=job.get("num_scenes"),
+        num_views=job.get("num_views"), vpp_fraction=job.get("vpp_fraction"), depth_dtype=job.get("depth_dtype"),
+        seed=man.get("seed")))
+    data["folder"] = _display(folder)
   return dict(
-      step=step, commands=run_cfg.get("commands", []), data=run_cfg.get("data"), model=run_cfg.get("model"),
+      step=step, commands=run_cfg.get("commands", []), data=data, model=run_cfg.get("model"),
       observation=run_cfg.get("observation"), parameters=run_cfg.get("parameters"),
       wall_time_s=float(last["wall_time_s"]) if "wall_time_s" in last else None,
       samples_per_s=float(np.median(speed)) if speed else None,
@@ -92,6 +104,8 @@ def _markdown(rec: dict, command: str) -> str:
       "", f"Data: {data.get('scenes')} scenes of `msmem generate maps` (seed {data.get('seed')}; "
       f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation), "
       f"{data.get('views_per_scene')} views each.",
+      *([f"The data job: `{_data_command(data)}` (config hash `{data.get('config_hash')}`, made "
+         f"{data.get('created')})."] if data.get("job") else []),
       f"Parameters: {rec.get('parameters')}. Steps: {rec['step']}. Wall time: "
       f"{'n/a' if wall is None else f'{wall:.0f} s ({wall / 3600:.2f} h)'}; median samples/s: "
       f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
@@ -106,6 +120,13 @@ def _markdown(rec: dict, command: str) -> str:
         f"{'n/a' if cal.get('uncalibrated_ece') is None else format(cal['uncalibrated_ece'], '.4f')})."
     ]
   return "\n".join(lines) + "\n"
+
+
+def _data_command(data: dict) -> str:
+  job = data["job"]
+  return (f"msmem generate maps --out {data.get('folder')} --preset {job.get('preset')} --scenes {job.get('num_scenes')} "
+          f"--views {job.get('num_views')} --seed {job.get('seed')} --vpp-fraction {job.get('vpp_fraction')} "
+          f"--depth-dtype {job.get('depth_dtype')}")
 
 
 def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: int | None = None,
