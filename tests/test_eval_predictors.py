@@ -139,7 +139,8 @@ def test_the_shipped_checkpoint_is_the_small_grid_default_and_loads():
   assert "msmem train observation" in notes and "Wall time" in notes
   pred, params = cnabu.LearnedPredictor.load()
   assert pred.module(params).config.nz == small.grid.shape[2]
-  # one view of the empty shelf (depth from a plane) gives a finite belief with every evidence above 1
+  # one view of the empty shelf (depth from a plane) gives a finite belief: Dirichlet evidence above 1, positive
+  # Beta evidence with α + β above 2 (the network's floor; the calibration keeps the total)
   from msmem_jax.belief import uniform_prior
   ep = small.episode
   pose = ep.pools().views.poses[ep.initial_view]
@@ -147,8 +148,11 @@ def test_the_shipped_checkpoint_is_the_small_grid_default_and_loads():
   depth, labels = np.full((h, w), 0.6, np.float32), np.zeros((h, w), np.int32)
   out = jax.jit(lambda p, b: pred.observe(p, b, depth, labels, ep.intrinsics, pose, ep.grid, ep.obs_stride))(
       params, uniform_prior(ep.grid, 15))
-  for x in (out.occupancy, out.semantic):
-    assert np.all(np.isfinite(np.asarray(x))) and float(np.min(np.asarray(x))) > 1.0
+  occ, sem = np.asarray(out.occupancy), np.asarray(out.semantic)
+  assert np.all(np.isfinite(occ)) and np.all(np.isfinite(sem))
+  assert occ.min() > 0 and occ.sum(-1).min() > 2.0 and sem.min() > 1.0
+  assert pred.occupancy_temperature == json.load(open(os.path.join(path, export.TRAINING_JSON)))["calibration"][
+      "temperature"]
 
 
 # ------------------------------------------------------------------------------------------- calibration
