@@ -7,38 +7,26 @@ import sys
 
 import pytest
 
+import cli_probe  # tests/: msmem in a fresh interpreter, with the heavy modules it loaded
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-HEAVY = ("jax", "jaxlib", "mujoco", "mujoco.mjx", "flax", "optax", "orbax", "trimesh", "scipy", "matplotlib")
-# calls the parser as the entry point does, then reports the exit code and which heavy modules got imported
-_PROBE = f"""
-import sys
-from msmem_jax import cli
-try:
-  cli.main(sys.argv[1:])
-  code = 'returned'
-except SystemExit as e:
-  code = e.code
-print('PROBE', code, sorted(m for m in {HEAVY!r} if m in sys.modules))
-"""
+HEAVY = cli_probe.HEAVY
 
 
 def _env():
-  env = dict(os.environ, JAX_PLATFORMS="cpu")
-  env.pop("PYTHONSTARTUP", None)
-  return env
+  return cli_probe.env()
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["generate", "--help"],
                                   ["generate", "grasps", "--help"]], ids=" ".join)
 def test_help_imports_neither_jax_nor_mujoco(argv):
-  proc = subprocess.run([sys.executable, "-c", _PROBE] + argv, cwd=ROOT, env=_env(), capture_output=True, text=True,
-                        check=False)
+  proc, last = cli_probe.probe(argv)
   assert proc.returncode == 0, proc.stderr
   assert proc.stdout.startswith("usage: msmem"), proc.stdout
   if argv[:-1] in (["run"], ["generate", "grasps"]):  # the commands with options show their defaults
     assert "(default: " in proc.stdout
   assert "``" not in proc.stdout and ":func:" not in proc.stdout  # plain text, no reST markup
-  assert proc.stdout.strip().splitlines()[-1] == "PROBE 0 []"
+  assert last == "PROBE 0 []"
 
 
 def test_installed_entry_point_help_imports_no_jax():

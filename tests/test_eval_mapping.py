@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
+import cli_probe  # tests/: msmem in a fresh interpreter, with the heavy modules it loaded
+
 from msmem_jax import cli, configs
 from msmem_jax.belief import integrate_observation, uniform_prior
 from msmem_jax.eval import mapping as M
@@ -33,7 +35,6 @@ from msmem_jax.sim.scene import sample_scene
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENES, SEED, VIEWS = 2, 0, 3
 TOP = ("command", "preset", "predictor", "scenes", "seed", "views", "checkpoint", "mean", "per_scene")
-HEAVY = ("jax", "jaxlib", "mujoco", "flax", "optax", "orbax", "trimesh", "scipy", "matplotlib")
 
 
 def _env():
@@ -230,15 +231,11 @@ def test_cli_refuses_learned_without_a_checkpoint(tmp_path, where):
 
 
 def test_help_lists_the_options_with_defaults_and_imports_no_jax():
-  probe = ("import sys\nfrom msmem_jax import cli\ntry:\n  cli.main(sys.argv[1:])\n  code = 'returned'\n"
-           "except SystemExit as e:\n  code = e.code\n"
-           f"print('PROBE', code, sorted(m for m in {HEAVY!r} if m in sys.modules))\n")
   for argv in (["evaluate", "--help"], ["evaluate", "mapping", "--help"]):
-    proc = subprocess.run([sys.executable, "-c", probe] + argv, cwd=ROOT, env=_env(), capture_output=True, text=True,
-                          check=False)
+    proc, last = cli_probe.probe(argv)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("usage: msmem evaluate"), proc.stdout
-    assert proc.stdout.strip().splitlines()[-1] == "PROBE 0 []"
+    assert last == "PROBE 0 []"
   text = " ".join(proc.stdout.split())
   for option, default in (("--predictor", "geometric"), ("--preset", "small"), ("--scenes", "10"), ("--seed", "0"),
                           ("--views", "10")):

@@ -6,12 +6,12 @@ import dataclasses
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import jax
 import numpy as np
 import pytest
+
+import cli_probe  # tests/: msmem in a fresh interpreter, with the heavy modules it loaded
 
 from msmem_jax import cli, configs
 from msmem_jax.belief import expected_occupancy, integrate_observation, uniform_prior
@@ -24,28 +24,14 @@ from msmem_jax.sim.groundtruth import ground_truth
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.render import render
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED = md.TRAIN_SEED_START
 # scene 0 random, scene 1 VPP, scene 2 random (vpp_fraction 0.5 alternates); shards {0, 1} and {2}
 CFG = md.MapDataConfig.from_preset(configs.get("tiny"), num_scenes=3, shard_size=2, num_views=3)
 LIB = default_library()
-HEAVY = ("jax", "jaxlib", "mujoco", "flax", "optax", "trimesh", "scipy")
-_PROBE = f"""
-import sys
-from msmem_jax import cli
-try:
-  code = cli.main(sys.argv[1:])
-except SystemExit as e:
-  code = e.code
-print('PROBE', code, sorted(m for m in {HEAVY!r} if m in sys.modules))
-"""
 
 
 def _probe(argv):
-  env = dict(os.environ, JAX_PLATFORMS="cpu")
-  env.pop("PYTHONSTARTUP", None)
-  proc = subprocess.run([sys.executable, "-c", _PROBE] + argv, cwd=ROOT, env=env, capture_output=True, text=True,
-                        check=False)
+  proc, _ = cli_probe.probe(argv)
   assert proc.returncode == 0, proc.stderr
   return proc
 

@@ -7,14 +7,14 @@ import dataclasses
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+
+import cli_probe  # tests/: msmem in a fresh interpreter, with the heavy modules it loaded
 
 from msmem_jax import cli, configs
 from msmem_jax.belief import Belief, ObservationParams, uniform_prior
@@ -27,19 +27,8 @@ from msmem_jax.train import checkpoint as ckpt
 from msmem_jax.train import loop
 from msmem_jax.train import observation as T
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: One third of the 3 scenes: scene 2 validates, scenes 0 and 1 train (the tiny batch of 2).
 VAL = 1 / 3
-HEAVY = ("jax", "jaxlib", "mujoco", "flax", "optax", "orbax", "trimesh", "scipy")
-_PROBE = f"""
-import sys
-from msmem_jax import cli
-try:
-  code = cli.main(sys.argv[1:])
-except SystemExit as e:
-  code = e.code
-print('PROBE', code, sorted(m for m in {HEAVY!r} if m in sys.modules))
-"""
 
 
 @pytest.fixture(scope="module")
@@ -311,11 +300,7 @@ def test_load_without_a_checkpoint_says_how_to_train_one(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------------------------------- CLI
 def _probe(argv):
-  env = dict(os.environ, JAX_PLATFORMS="cpu")
-  env.pop("PYTHONSTARTUP", None)
-  proc = subprocess.run([sys.executable, "-c", _PROBE] + argv, cwd=ROOT, env=env, capture_output=True, text=True,
-                        check=False)
-  return proc, proc.stdout.strip().splitlines()[-1]
+  return cli_probe.probe(argv)
 
 
 @pytest.mark.parametrize("argv", [["train", "--help"], ["train", "observation", "--help"]], ids=" ".join)
