@@ -22,9 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
@@ -33,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
+from experiments.bench_decide import timed  # noqa: E402
 from experiments.bench_info_gain import device_name  # noqa: E402
 from msmem_jax import configs  # noqa: E402
 from msmem_jax.belief import uniform_prior  # noqa: E402
@@ -44,18 +43,6 @@ from msmem_jax.sim.library import default_library  # noqa: E402
 from msmem_jax.sim.render import render  # noqa: E402
 from msmem_jax.sim.scene import sample_scene  # noqa: E402
 from msmem_jax.train.observation import ObservationLoss, ObservationTrainConfig  # noqa: E402
-
-
-def timed(fn, repeats: int):
-  t = time.perf_counter()
-  jax.block_until_ready(fn())
-  first = time.perf_counter() - t
-  times = []
-  for _ in range(repeats):
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    times.append(time.perf_counter() - t)
-  return statistics.median(times), first
 
 
 def setup(preset: str, seed: int, views: int):

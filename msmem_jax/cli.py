@@ -296,15 +296,10 @@ def _fit_calibration(args) -> dict:
   from msmem_jax.data.map_data import MapDataset
   from msmem_jax.models.cnabu import LearnedPredictor
   from msmem_jax.train import calibration, observation
-  from msmem_jax.train.loop import CHECKPOINTS_DIR
+  from msmem_jax.train.loop import find_checkpoint, run_folder
 
-  run = os.path.abspath(args.run)
-  if os.path.isfile(os.path.join(run, "manifest.json")):  # a step folder: <run>/checkpoints/step_X
-    run_dir = os.path.dirname(os.path.dirname(run))
-  elif os.path.basename(run) == CHECKPOINTS_DIR:
-    run_dir = os.path.dirname(run)
-  else:
-    run_dir = run
+  step_dir = find_checkpoint(args.run, args.step)
+  run_dir = run_folder(step_dir)
   cfg_path = os.path.join(run_dir, "config.json")
   if not os.path.isfile(cfg_path):
     raise FileNotFoundError(f"{args.run}: no training run's config.json found (needed for --calibrate)")
@@ -318,7 +313,6 @@ def _fit_calibration(args) -> dict:
   _, val = observation.split_scenes(dataset, float((record.get("data") or {}).get("val_fraction", 0.1)))
   if not len(val):
     raise ValueError("--calibrate: the run has no validation scenes (val_fraction 0)")
-  step_dir = run if args.step is None else os.path.join(run_dir, CHECKPOINTS_DIR, f"step_{args.step:08d}")
   pred, params = LearnedPredictor.load(step_dir)
   views = (record.get("observation") or {}).get("views")
   keys = ("depth", "labels", "poses", "occupancy")

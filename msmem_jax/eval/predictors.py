@@ -85,17 +85,14 @@ def params_sha256(params) -> str | None:
 
 # ------------------------------------------------------------------------------------------- checkpoints
 def _step_folder(path: str) -> str:
-  """The checkpoint step folder the loader reads for ``path``: ``path`` itself when it holds a manifest, else the
-  newest complete checkpoint under it or under its ``checkpoints/`` (``path`` when there is none)."""
-  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
-  from msmem_jax.train.loop import CHECKPOINTS_DIR  # pylint: disable=import-outside-toplevel
+  """The checkpoint step folder the loader reads for ``path`` (`train.loop.find_checkpoint`); ``path`` itself when
+  it holds none (the loader then says what is missing)."""
+  from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
 
-  if os.path.isdir(path) and not os.path.isfile(os.path.join(path, ckpt.MANIFEST_NAME)):
-    for folder in (path, os.path.join(path, CHECKPOINTS_DIR)):
-      found = ckpt.latest(folder) if os.path.isdir(folder) else None
-      if found is not None:
-        return found
-  return path
+  try:
+    return find_checkpoint(path)
+  except FileNotFoundError:
+    return path
 
 
 def checkpoint_grid(path: str) -> GridSpec | None:

@@ -567,25 +567,6 @@ class LearnedPredictor(NNXPredictor):
     return self.geometric.grasp(None, belief, center_xy, swept, grid)
 
 
-def _checkpoint_folder(path) -> str:
-  """The step folder of ``path``: itself (a step folder), or the newest under it or its ``checkpoints/``."""
-  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
-  from msmem_jax.train.loop import CHECKPOINTS_DIR  # pylint: disable=import-outside-toplevel
-
-  path = os.fspath(path)
-  if not os.path.isdir(path):
-    raise FileNotFoundError(f"{path}: no such checkpoint folder")
-  if os.path.isfile(os.path.join(path, ckpt.MANIFEST_NAME)):
-    return path
-  for folder in (path, os.path.join(path, CHECKPOINTS_DIR)):
-    found = ckpt.latest(folder)
-    if found is not None:
-      return found
-  raise FileNotFoundError(f"{path}: no complete checkpoint here (a step_XXXXXXXX folder with a "
-                          f"{ckpt.MANIFEST_NAME}, a folder of them, or a training run's folder holding "
-                          f"{CHECKPOINTS_DIR}/)")
-
-
 def load_learned_predictor(
     path: str | os.PathLike | None = None, geometric: GeometricPredictor = GeometricPredictor()
 ) -> tuple[LearnedPredictor, nnx.State]:
@@ -612,7 +593,9 @@ def load_learned_predictor(
       raise FileNotFoundError(f"no trained σ_o checkpoint ships with this installation (looked in {DEFAULT_CHECKPOINT}). "
                               f"Train one: {TRAIN_COMMAND}; then load it with LearnedPredictor.load('runs/sigma_o')")
     path = DEFAULT_CHECKPOINT
-  found = _checkpoint_folder(path)
+  from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
+
+  found = find_checkpoint(path)
   config = ckpt.load_config(found)
   where = os.path.join(found, ckpt.CONFIG_NAME)
   if not isinstance(config, dict) or config.get("model") != CHECKPOINT_MODEL or "cnabu" not in config:

@@ -25,7 +25,7 @@ from flax import nnx
 
 from msmem_jax.models import cnabu
 from msmem_jax.train import checkpoint as ckpt
-from msmem_jax.train.loop import CHECKPOINTS_DIR, METRICS_NAME
+from msmem_jax.train.loop import METRICS_NAME, find_checkpoint, read_metrics, run_folder
 
 __all__ = ["MAX_BYTES", "TRAINING_JSON", "TRAINING_MD", "export_checkpoint", "training_record"]
 
@@ -43,14 +43,6 @@ def _display(path: str) -> str:
   return full if rel.startswith("..") else rel
 
 
-def _rows(run_dir: str) -> list[dict]:
-  path = os.path.join(run_dir, METRICS_NAME)
-  if not os.path.exists(path):
-    return []
-  with open(path, encoding="utf-8") as f:
-    return [json.loads(line) for line in f if line.strip()]
-
-
 def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
   """What the run that made ``step_folder`` was: its commands, data, model and training configs (the run's
   ``config.json``), the checkpoint's step, the wall time up to it, the median samples/s, the last training and
@@ -62,7 +54,7 @@ def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
       run_cfg = json.load(f)
   manifest = ckpt.read_manifest(step_folder)
   step = int(manifest["step"])
-  rows = [r for r in _rows(run_dir) if int(r.get("step", 0)) <= step]
+  rows = [r for r in read_metrics(os.path.join(run_dir, METRICS_NAME)) if int(r["step"]) <= step]
   train_rows = [r for r in rows if r.get("loss") is not None]
   val_rows = [r for r in rows if r.get("val_loss") is not None]
   speed = [r["samples_per_s"] for r in train_rows[1:] if r.get("samples_per_s")]
@@ -150,15 +142,11 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
   """
   run = os.fspath(run)
   out = os.fspath(out)
-  if os.path.isfile(os.path.join(run, ckpt.MANIFEST_NAME)):
-    folder = run
-    run_dir = os.path.dirname(os.path.dirname(os.path.abspath(run)))
-  else:
-    ck_dir = run if os.path.basename(os.path.normpath(run)) == CHECKPOINTS_DIR else os.path.join(run, CHECKPOINTS_DIR)
-    run_dir = os.path.dirname(os.path.abspath(ck_dir))
-    folder = ckpt.checkpoint_path(ck_dir, step) if step is not None else ckpt.latest(ck_dir)
-    if folder is None or not os.path.isdir(folder):
-      raise FileNotFoundError(f"{run}: no checkpoint{'' if step is None else f' of step {step}'} to export")
+  try:
+    folder = find_checkpoint(run, step)
+  except FileNotFoundError:
+    raise FileNotFoundError(f"{run}: no checkpoint{'' if step is None else f' of step {step}'} to export") from None
+  run_dir = run_folder(folder)
   config = ckpt.load_config(folder)
   manifest = ckpt.read_manifest(folder)
   ckpt.verify(folder)

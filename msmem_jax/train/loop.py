@@ -79,8 +79,8 @@ from msmem_jax.train import checkpoint as ckpt
 
 __all__ = [
     "ArrayBatches", "BatchSource", "CHECKPOINTS_DIR", "CURVES_NAME", "FitResult", "METRICS_NAME", "TrainConfig",
-    "TrainState", "evaluate", "fit", "init_state", "make_eval_step", "make_optimizer", "make_train_step", "plot_curves",
-    "read_metrics"
+    "TrainState", "evaluate", "find_checkpoint", "fit", "init_state", "make_eval_step", "make_optimizer",
+    "make_train_step", "plot_curves", "read_metrics", "run_folder"
 ]
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -405,6 +405,33 @@ def evaluate(eval_step, state: TrainState, source: BatchSource, *, num_batches: 
 
 
 # ---------------------------------------------------------------------------------------------------- metrics
+def find_checkpoint(path: str | os.PathLike, step: int | None = None) -> str:
+  """The checkpoint step folder ``path`` names: ``path`` itself when it is one (it holds a manifest), else the
+  checkpoint of ``step`` (default: the newest complete one) in ``path`` or in its `CHECKPOINTS_DIR` (a training
+  run's folder, as `fit` writes it).
+
+  Raises:
+    FileNotFoundError: ``path`` is not a folder, or holds no such checkpoint.
+  """
+  path = os.fspath(path)
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"{path}: no such checkpoint folder")
+  if os.path.isfile(os.path.join(path, ckpt.MANIFEST_NAME)):
+    return path
+  for folder in (path, os.path.join(path, CHECKPOINTS_DIR)):
+    found = ckpt.latest(folder) if step is None else ckpt.checkpoint_path(folder, step)
+    if found is not None and os.path.isfile(os.path.join(found, ckpt.MANIFEST_NAME)):
+      return found
+  what = "no complete checkpoint" if step is None else f"no complete checkpoint of step {step}"
+  raise FileNotFoundError(f"{path}: {what} here (a step_XXXXXXXX folder with a {ckpt.MANIFEST_NAME}, a folder of "
+                          f"them, or a training run's folder holding {CHECKPOINTS_DIR}/)")
+
+
+def run_folder(step_folder: str | os.PathLike) -> str:
+  """The training run's folder of a checkpoint step folder (``<run>/checkpoints/step_XXXXXXXX``), absolute."""
+  return os.path.dirname(os.path.dirname(os.path.abspath(os.fspath(step_folder))))
+
+
 def read_metrics(path: str | os.PathLike) -> list[dict]:
   """The rows of a ``metrics.jsonl`` ([] if it does not exist; a partly written last line is skipped).
 
