@@ -3,10 +3,13 @@ r"""Post-hoc calibration of a trained σ_o: one occupancy temperature fitted on 
 A σ_o trained with the evidential loss and its KL-to-uniform term tends to be *under*-confident: its expected
 occupancy ``p = α / (α + β)`` sits nearer ½ than the frequency with which such voxels are occupied. Temperature
 scaling (Guo et al. 2017) fixes that with one scalar: `models.cnabu.calibrate_occupancy` maps ``p`` to
-``σ(logit(p) / T)``. `fit_occupancy_temperature` picks ``T`` from a grid. For each candidate it runs the
-validation sequences with the calibration as the planner applies it (`LearnedPredictor.observe_calibrated`: the
-stored belief is calibrated after every view, the network sees it mapped back). It keeps the ``T`` with the lowest mean 10-bin ECE of
-the final beliefs, and the whole table is returned. The scenes must be held out of training. Use the training
+``σ(logit(p) / T)``. `fit_occupancy_temperature` picks ``T`` from a grid: the ``T`` with the lowest mean 10-bin
+ECE of the validation sequences' final beliefs, and the whole table is returned. The planner applies the
+calibration after every view and shows the network the stored belief mapped back with ``1 / T``
+(`LearnedPredictor.observe_calibrated`), the exact inverse; the network's own sequence of beliefs therefore does
+not depend on ``T``, and the calibrated final belief is ``calibrate_occupancy(raw final belief, T)``. So each
+sequence runs through the network once, and every candidate tempers its final belief (the tests check this
+against the predictor's own calibrated loop). The scenes must be held out of training. Use the training
 run's validation split, whose seeds are ≥ 1000 (never the evaluation seeds).
 
 `occupancy_ece` is the ECE that is fitted: it is `eval.metrics.beta_ece`'s definition, written in numpy here
@@ -25,7 +28,7 @@ import numpy as np
 from msmem_jax.belief import uniform_prior
 from msmem_jax.geometry.camera import Intrinsics
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.models.cnabu import LearnedPredictor
+from msmem_jax.models.cnabu import LearnedPredictor, calibrate_occupancy
 
 __all__ = ["TEMPERATURES", "fit_occupancy_temperature", "occupancy_ece"]
 
@@ -78,15 +81,12 @@ def fit_occupancy_temperature(predictor: LearnedPredictor, params, examples: Ite
 
   @jax.jit
   def sequence(params, depth, labels, poses, temps):
-    def one(temp):
-      def step(belief, xs):
-        d, l, p = xs
-        return raw.observe_calibrated(params, belief, d, l, intrinsics, p, grid, temp, stride), None
+    def step(belief, xs):
+      d, l, p = xs
+      return raw.observe(params, belief, d, l, intrinsics, p, grid, stride), None
 
-      final, _ = jax.lax.scan(step, uniform_prior(grid, n_classes), (depth, labels, poses))
-      return final.occupancy
-
-    return jax.lax.map(one, temps)
+    final, _ = jax.lax.scan(step, uniform_prior(grid, n_classes), (depth, labels, poses))
+    return jax.vmap(lambda t: calibrate_occupancy(final.occupancy, t))(temps)
 
   items = list(examples)
   if not items:
