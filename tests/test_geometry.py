@@ -1,5 +1,6 @@
 """GridSpec, intrinsics, look-at poses, the viewpoint pool and camera rays."""
 
+import json
 import math
 import os
 
@@ -174,3 +175,12 @@ def test_view_pool_rays_match_camera_rays():
   np.testing.assert_allclose(np.asarray(pool.depth_factor[123]), np.asarray(f), atol=1e-7)
   sub = pool.subset([3, 5])
   np.testing.assert_allclose(np.asarray(sub.origins[1]), np.asarray(pool.origins[5]))
+
+
+def test_grid_dict_round_trip():
+  g = GridSpec((-0.4, 0.0, 0.0), 0.01, (80, 40, 26))
+  d = g.to_dict()
+  assert d == {"origin": [-0.4, 0.0, 0.0], "voxel_size": 0.01, "shape": [80, 40, 26]}
+  assert GridSpec.from_dict(json.loads(json.dumps(d))) == g
+  with pytest.raises(KeyError):
+    GridSpec.from_dict({"origin": [0, 0, 0], "shape": [1, 1, 1]})

@@ -101,8 +101,7 @@ def checkpoint_grid(path: str) -> GridSpec | None:
   cfg_path = os.path.join(_step_folder(os.fspath(path)), "config.json")
   try:
     with open(cfg_path, encoding="utf-8") as f:
-      g = json.load(f)["grid"]
-    return GridSpec(tuple(float(x) for x in g["origin"]), float(g["voxel_size"]), tuple(int(n) for n in g["shape"]))
+      return GridSpec.from_dict(json.load(f)["grid"])
   except (OSError, KeyError, TypeError, ValueError):
     return None
 

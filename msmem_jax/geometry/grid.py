@@ -57,6 +57,17 @@ class GridSpec:
     object.__setattr__(self, "voxel_size", vs)
     object.__setattr__(self, "shape", tuple(clean))
 
+  # -------------------------------------------------------------------------------------- JSON
+  def to_dict(self) -> dict:
+    """The grid as JSON builtins: ``{"origin": [x, y, z], "voxel_size": s, "shape": [nx, ny, nz]}``."""
+    return dict(origin=list(self.origin), voxel_size=self.voxel_size, shape=list(self.shape))
+
+  @classmethod
+  def from_dict(cls, data) -> "GridSpec":
+    """The inverse of `to_dict` (a mapping with ``origin``, ``voxel_size`` and ``shape``; a missing key is a
+    KeyError, a bad value the constructor's ValueError)."""
+    return cls(data["origin"], data["voxel_size"], data["shape"])
+
   # ----------------------------------------------------------------------------------- presets
   @classmethod
   def from_bounds(cls, lower: Sequence[float], upper: Sequence[float], voxel_size: float) -> "GridSpec":

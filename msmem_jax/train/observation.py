@@ -214,10 +214,6 @@ class ObservationTrainConfig:
 
 
 # -------------------------------------------------------------------------------------------------------- data
-def _dict_grid(d: Mapping) -> GridSpec:
-  return GridSpec(tuple(d["origin"]), float(d["voxel_size"]), tuple(d["shape"]))
-
-
 def data_spec(dataset) -> dict:
   """What training needs of a map dataset's config record: its `GridSpec` (``grid``), `Intrinsics`
   (``intrinsics``), ``obs_stride``, ``num_views`` and ``n_classes`` (the library's classes + background).
@@ -228,7 +224,7 @@ def data_spec(dataset) -> dict:
   record = getattr(dataset, "config", None)
   try:
     data = record["data"]
-    return dict(grid=_dict_grid(data["grid"]), intrinsics=Intrinsics(**data["intrinsics"]),
+    return dict(grid=GridSpec.from_dict(data["grid"]), intrinsics=Intrinsics(**data["intrinsics"]),
                 obs_stride=int(data["obs_stride"]), num_views=int(data["num_views"]),
                 n_classes=len(record["library"]) + 1)
   except (KeyError, TypeError) as e:
@@ -463,8 +459,7 @@ class ObservationLoss:
 def model_config(cnabu: CNABUConfig, grid: GridSpec, intrinsics: Intrinsics, stride: int) -> dict:
   """The checkpoints' ``config.json``: ``model`` (`CHECKPOINT_MODEL`), ``cnabu`` (`CNABUConfig.to_dict`, what
   `LearnedPredictor.load` rebuilds the module from) and the grid, camera and stride the network was trained for."""
-  grid_dict = dict(origin=list(grid.origin), voxel_size=grid.voxel_size, shape=list(grid.shape))
-  return dict(model=CHECKPOINT_MODEL, cnabu=cnabu.to_dict(), grid=grid_dict, intrinsics=dataclasses.asdict(intrinsics),
+  return dict(model=CHECKPOINT_MODEL, cnabu=cnabu.to_dict(), grid=grid.to_dict(), intrinsics=dataclasses.asdict(intrinsics),
               obs_stride=int(stride))
 
 
