@@ -3,8 +3,10 @@
 msmem run runs closed-loop MS-MEM episodes on the CPU path (C MuJoCo shelf, ray-cast camera, the learned σ_o
 where a checkpoint ships for the preset (else the geometric one) with geometric σ_p / σ_g, UPS pushes, UGS
 grasps from the geometric proposer, one jitted MMAS decide per step),
-prints a per-step progress bar and a final metrics table, and writes summary.json, steps.jsonl and
-PNG figures (belief slices and top-down semantics before/after, metric-vs-step curves) to --out.
+prints a per-step progress bar, a per-step table (the action of every step: view index, push or grasp, with the
+executed push segment or grasp pose, and a count of views, pushes and grasps) and a final metrics table, and writes
+summary.json, steps.jsonl and PNG figures (belief slices and top-down semantics before/after with the executed
+pushes and grasps drawn on them, metric-vs-step curves with the action of every step) to --out.
 msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
 msmem evaluate is the group of evaluations: msmem evaluate mapping scores the belief a σ_o builds from views alone
 (IoU, calibration) on seeded scenes (msmem_jax.eval.mapping). msmem train observation trains σ_o on the maps data
@@ -40,6 +42,50 @@ METRICS = (("occupancy_miou", "occ mIoU"), ("occupancy_iou_occupied", "occ IoU(o
            ("displacement", "disp (m)"), ("drops", "drops"), ("removed", "grasped"))
 
 
+def action_label(step) -> str:
+  """A `StepLog`'s action for the per-step table: ``view <index>``, ``push`` or ``grasp`` (``failed`` if so)."""
+  if step.action == "view":
+    return f"view {step.index}"
+  return step.action + ("" if step.success else " (failed)")
+
+
+def action_detail(step) -> str:
+  """The executed push segment or grasp pose of a `StepLog` (empty for views and logs without geometry)."""
+  if step.action == "push" and getattr(step, "push_start", None) is not None:
+    (x0, y0), (x1, y1) = step.push_start[:2], step.push_end[:2]
+    return f"({x0:.3f}, {y0:.3f}) -> ({x1:.3f}, {y1:.3f}) m"
+  if step.action == "grasp" and getattr(step, "grasp_center", None) is not None:
+    x, y, z = step.grasp_center[:3]
+    return f"at ({x:.3f}, {y:.3f}, {z:.3f}) m, width {100 * float(step.grasp_width or 0.0):.1f} cm"
+  return ""
+
+
+def action_counts(steps) -> str:
+  """The summary line of a list of `StepLog` records: how many views, pushes and grasps (and grasps that held)."""
+  acts = [s.action for s in steps]
+  n = {a: acts.count(a) for a in ("view", "push", "grasp")}
+  ok = sum(1 for s in steps if s.action == "grasp" and s.success)
+  words = {"view": ("view", "views"), "push": ("push", "pushes"), "grasp": ("grasp", "grasps")}
+  text = ", ".join(f"{n[a]} {words[a][n[a] != 1]}" for a in words)
+  return f"{len(acts)} actions: {text}" + (f" ({ok} succeeded)" if n["grasp"] else "")
+
+
+def _cell(v) -> str:
+  return f"{v:>12d}" if isinstance(v, int) and not isinstance(v, bool) else f"{float(v):>12.3f}"
+
+
+def step_table(result) -> str:
+  """The per-step table of one `EpisodeResult`: step, action, decision value, metrics, the push / grasp
+  geometry, and a summary line counting views, pushes and grasps (step 0, the initial view, not counted)."""
+  head = (f"{'step':>4}  {'action':<16} {'value':>8} " + " ".join(f"{h:>12}" for _, h in METRICS) + "  executed")
+  lines = [head]
+  for s in result.steps:
+    lines.append(f"{s.step:>4}  {action_label(s):<16} {s.value:>8.3f} "
+                 + " ".join(_cell(getattr(s, k)) for k, _ in METRICS) + f"  {action_detail(s)}".rstrip())
+  lines.append(f"{result.policy}: " + action_counts(result.steps[1:]) + " (after the initial view)")
+  return "\n".join(lines)
+
+
 def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed: int = 0, preset: str = "small",
                  out: str | None = "runs/msmem", quiet: bool = False, hard: bool = False, predictor: str | None = None,
                  checkpoint: str | None = None) -> dict:
@@ -56,6 +102,7 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   from msmem_jax.eval import figures
   from msmem_jax.eval import predictors as P
   from msmem_jax.eval.episodes import run_episode
+  from msmem_jax.sim.library import default_library
 
   chosen = configs.get(preset, scene=dict(hard=hard))
   if predictor is None:
@@ -93,6 +140,8 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
                         for k, _ in METRICS},
                  decide_compiles=[r.compiles for r in results])
   if not quiet:
+    for i, r in enumerate(results):
+      print(f"\nscene {i} (seed {seed + i}):\n" + step_table(r))
     print(f"\n{'scene':>5} " + " ".join(f"{h:>12}" for _, h in METRICS) + "   actions (view/push/grasp)")
     for i, (r, row) in enumerate(zip(results, rows)):
       acts = [s.action for s in r.steps[1:]]
@@ -105,7 +154,7 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   if out:
     with open(os.path.join(out, "summary.json"), "w") as f:
       json.dump(summary, f, indent=2)
-    figures.belief_figure(os.path.join(out, "belief.png"), results[0], config.grid)
+    figures.belief_figure(os.path.join(out, "belief.png"), results[0], config.grid, default_library().names)
     figures.curves_figure(os.path.join(out, "curves.png"), {policy: results}, f"{policy}, {scenes} scene(s)")
     if not quiet:
       print(f"wrote {out}/summary.json, steps.jsonl, belief.png, curves.png")
@@ -127,8 +176,9 @@ def _parser() -> argparse.ArgumentParser:
              "  msmem train observation --data data/maps --out runs/sigma_o   # train sigma_o (see its --help)")
   sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)", formatter_class=fmt,
-                     description="Run seeded closed-loop episodes; print the final metrics and write summary.json,\n"
-                                 "steps.jsonl, belief.png and curves.png to --out.")
+                     description="Run seeded closed-loop episodes; print each step's action (view / push / grasp)\n"
+                                 "and metrics, and the final metrics; write summary.json, steps.jsonl, belief.png\n"
+                                 "and curves.png to --out.")
   r.add_argument("--policy", default="ms-mem", choices=("ms-mem", "push-only", "grasp-only", "no-cdc"),
                  help="planner policy; push-only is MEM (default: %(default)s)")
   r.add_argument("--scenes", type=int, default=1,

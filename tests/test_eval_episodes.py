@@ -61,6 +61,9 @@ def test_executed_push_moves_objects_and_forces_the_follow_up_view(push_episodes
   moved = [s for s in a.steps if s.action == "push" and s.success]
   assert moved and all(s.moved > 0 for s in moved)  # seed 3's eager push succeeds and displaces its object
   assert a.steps[-1].displacement > 0
+  # the executed push's segment is logged for the figures (world x, y; None on the other steps)
+  assert all(len(s.push_start) == 2 and len(s.push_end) == 2 and s.push_start != s.push_end for s in moved)
+  assert all(s.push_start is None and s.grasp_center is None for s in a.steps if s.action == "view")
   # every metric is a finite number in its range
   for s in a.steps:
     assert 0 <= s.occupancy_miou <= 1 and 0 <= s.semantic_miou <= 1 and s.displacement >= 0

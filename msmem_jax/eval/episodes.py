@@ -28,7 +28,7 @@ Where the work runs:
 
 Logged per step (`StepLog`):
 
-- the action and its scores;
+- the action and its scores, and the executed push segment or grasp pose (for the figures);
 - occupancy IoU: the 2-class mIoU, and the IoU of occupied voxels only. Voxels the belief has not resolved
   (E[occupancy] = 0.5) count as occupied, so only space seen free is free;
 - semantic mIoU, and the objects moved by the action;
@@ -200,6 +200,12 @@ class StepLog(NamedTuple):
   t_decide: float
   t_execute: float
   t_observe: float
+  # the executed manipulation's geometry (world frame, metres; None on other steps), for the figures:
+  push_start: tuple[float, float] | None = None  # the push segment's start and end (x, y)
+  push_end: tuple[float, float] | None = None
+  grasp_center: tuple[float, float, float] | None = None  # the grasp-frame origin (midway between the pads)
+  grasp_baseline: tuple[float, float, float] | None = None  # unit closing direction, finger to finger
+  grasp_width: float | None = None  # the opening before closing
 
 
 @dataclasses.dataclass
@@ -349,19 +355,33 @@ def _metrics(belief: Belief, gt, n_classes: int):
 
 def _log_step(world: _World, belief: Belief, n_classes: int, shelf: ShelfSpec, step, action, index, next_view,
               value=0.0, view_u=0.0, best_p=-np.inf, best_g=-np.inf, cdc=0.0, success=True, allowed=False, tc=0.0,
-              td=0.0, te=0.0, to=0.0, moved=0) -> StepLog:
+              td=0.0, te=0.0, to=0.0, moved=0, geometry=None) -> StepLog:
   """The step's `StepLog` (the action's fields, the belief's metrics against the ground truth, drops and the
-  displacement since the start of objects not removed by grasps), appended to the world's log."""
+  displacement since the start of objects not removed by grasps), appended to the world's log. ``geometry``:
+  the executed manipulation's `StepLog` geometry fields (`_manipulation_geometry`)."""
   occ_miou, occ_occ, sem_miou = _metrics(belief, world.gt, n_classes)
   drops = np.asarray(dropped_objects(world.scene, shelf, world.start)) & ~world.grasped
   still = np.asarray(world.scene.valid) & ~world.grasped
   disp = float(object_displacement(world.start, world.scene, still))
   rec = StepLog(int(step), action, int(index), int(next_view), float(value), float(view_u), float(best_p),
                 float(best_g), float(cdc), bool(success), int(moved), occ_miou, occ_occ, sem_miou, disp,
-                int(drops.sum()), int(world.grasped.sum()), bool(allowed), tc, td, te, to)
+                int(drops.sum()), int(world.grasped.sum()), bool(allowed), tc, td, te, to, **(geometry or {}))
   world.dropped = world.dropped or rec.drops > 0
   world.log.append(rec)
   return rec
+
+
+def _manipulation_geometry(skill: int, act, b: int) -> dict:
+  """The `StepLog` geometry fields of scene ``b``'s executed push or grasp (``act``: the host action tuple)."""
+  def floats(x):
+    return tuple(float(v) for v in np.asarray(x).ravel())
+
+  if skill == PUSH:
+    return dict(push_start=floats(act[3][b]), push_end=floats(act[4][b]))
+  if skill == GRASP:
+    return dict(grasp_center=floats(act[6][b]), grasp_baseline=floats(np.asarray(act[7][b])[:, 0]),
+                grasp_width=float(act[8][b]))
+  return {}
 
 
 def _row(tree, b: int):
@@ -532,7 +552,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
       else:
         (moved, cdc, te), to = outcome[b], 0.0
       log(b, step, SKILLS[s], dec.index[b], dec.next_view[b], dec.value[b], dec.view_utility[b], best_p, best_g, cdc,
-          bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved)
+          bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved, geometry=_manipulation_geometry(s, act, b))
     if bar is not None:
       bar.update(1)
       bar.set_postfix(occ=f"{np.mean([w.log[-1].occupancy_miou for w in worlds]):.3f}",
