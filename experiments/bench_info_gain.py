@@ -129,7 +129,8 @@ def main(argv=None):
   for strategy in args.strategies.split(","):
     params = IGParams(strategy=strategy, unroll=args.unroll, lanes=args.lanes, block=args.block,
                       kernel_unroll=args.kernel_unroll,
-                      view_chunk=args.view_chunk or None, early_exit=not args.fixed_trip)
+                      view_chunk=args.view_chunk or None, early_exit=not args.fixed_trip,
+                      reference_rays=None, reference_voxel=None)  # raw units, as the per-voxel reference
     one = jax.jit(all_view_gains, static_argnames=("grid", "params"))
     batch = jax.jit(all_view_gains_batch, static_argnames=("grid", "params"))
     for n in sizes:

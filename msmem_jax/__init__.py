@@ -19,8 +19,8 @@ _EXPORTS = dict(
           "expected_semantics", "integrate_observation", "integrate_rays", "occupancy_uncertainty",
           "semantic_uncertainty", "uniform_prior"),
   geometry=("GridSpec", "Intrinsics", "ViewPool", "camera_rays", "look_at", "viewpoint_pool"),
-  info_gain=("DOIGParams", "IGParams", "all_view_gains", "all_view_gains_batch", "doig", "doig_batch", "oig",
-             "view_information_gain", "vpp"),
+  info_gain=("DOIGParams", "IGParams", "all_view_gains", "all_view_gains_batch", "doig", "doig_batch",
+             "grasp_own_cells", "oig", "push_own_cells", "view_information_gain", "vpp"),
 )
 _OWNER = {name: module for module, names in _EXPORTS.items() for name in names}
 
@@ -72,6 +72,8 @@ if TYPE_CHECKING:  # static analysers and IDEs see the eager imports
   from msmem_jax.info_gain import all_view_gains_batch
   from msmem_jax.info_gain import doig
   from msmem_jax.info_gain import doig_batch
+  from msmem_jax.info_gain import grasp_own_cells
   from msmem_jax.info_gain import oig
+  from msmem_jax.info_gain import push_own_cells
   from msmem_jax.info_gain import view_information_gain
   from msmem_jax.info_gain import vpp

@@ -256,12 +256,14 @@ def integrate_observation(belief: Belief, depth, labels, intrinsics: Intrinsics,
   return integrate_rays(belief, origins, dirs, length, labels.reshape(-1), grid, params, free_len)
 
 
-def certain_changed_cells(before: Belief, after: Belief, tau_u: float = 0.5, certain_in: str = "after"):
+def certain_changed_cells(before: Belief, after: Belief, tau_u: float = 0.5, certain_in: str = "after", exclude=None):
   """Mask of top-down cells that are certain and whose estimated class changes (Eq. 5).
 
   A cell counts when its Dirichlet uncertainty K / Σ η is below ``tau_u`` and ρ_after ≠ ρ_before.
   Eq. 5 evaluates the certainty on the post-action belief (``certain_in="after"``, the default);
   the text around it speaks of the current belief λ_t, so ``"before"`` and ``"both"`` are offered.
+  ``exclude`` (optional ``(nx, ny)`` bool) marks cells that never count — the DOIG uses it for the
+  manipulated object's own cells (`msmem_jax.info_gain.grasp_own_cells`, `push_own_cells`).
 
   Returns:
     ``(nx, ny)`` bool.
@@ -272,4 +274,43 @@ def certain_changed_cells(before: Belief, after: Belief, tau_u: float = 0.5, cer
   c_after = semantic_uncertainty(after) < tau_u
   c_before = semantic_uncertainty(before) < tau_u
   certain = {"after": c_after, "before": c_before, "both": c_after & c_before}[certain_in]
-  return certain & changed
+  mask = certain & changed
+  if exclude is not None:
+    if np.shape(exclude) != np.shape(mask):
+      raise ValueError(f"exclude must have shape {np.shape(mask)}, got {np.shape(exclude)}")
+    mask = mask & ~jnp.asarray(exclude, bool)
+  return mask
+
+
+def flood_fill(seed, mask, iterations: int):
+  """Cells of ``mask`` 4-connected to ``seed`` (both ``(nx, ny)`` bool), within ``iterations`` steps."""
+
+  def body(_, comp):
+    grown = comp
+    grown = grown | jnp.pad(comp[1:], ((0, 1), (0, 0))) | jnp.pad(comp[:-1], ((1, 0), (0, 0)))
+    grown = grown | jnp.pad(comp[:, 1:], ((0, 0), (0, 1))) | jnp.pad(comp[:, :-1], ((0, 0), (1, 0)))
+    return grown & mask
+
+  return jax.lax.fori_loop(0, iterations, body, seed & mask)
+
+
+def class_region(belief: Belief, seed, iterations: int):
+  """``(nx, ny)`` bool: the cells of ``belief``'s class map that belong to the object at ``seed``.
+
+  ``seed`` is an ``(nx, ny)`` bool mask of one cell (or none). The region holds the cells whose estimated
+  class ρ is the seed's, connected to the seed (4-connected, grown for at most ``iterations`` steps) through
+  cells of that class and through background cells (ρ = 0) next to one of them (8-neighbourhood), i.e.
+  across gaps of one or two cells that hold no other object. A class map is sampled by rays, so an object's
+  labelled cells have holes — never-observed cells, or cells a ceiling or floor return labelled background —
+  that must not split it; cells of another class and longer gaps do. The region is empty when the seed's ρ
+  is background (class 0, which includes never-observed cells: a uniform Dirichlet's argmax is class 0).
+  Certainty is not required of the region's cells: an uncertain cell labelled with the object's class is
+  still the object's. Objects of one class less than three cells apart are one region (the class map has no
+  instances).
+  """
+  rho = estimated_class(belief)
+  seed = jnp.asarray(seed, bool)
+  c = jnp.max(jnp.where(seed, rho, -1))
+  same = (rho == c) & (c > 0)
+  near = jax.lax.reduce_window(same, False, jax.lax.bitwise_or, (3, 3), (1, 1), "SAME")
+  return flood_fill(seed & same, same | (near & (rho == 0)), iterations) & same

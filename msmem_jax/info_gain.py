@@ -22,12 +22,46 @@ termination probability 1 − T first reaches ½) and fuses it with the geometri
 OIG = ζ_o ΔH + max_v IG(v | Φ̃) with ΔH = H_sem(Φ) − H_sem(Φ̃) (semantic entropy of the Dirichlet mean,
 summed over the cells of an ROI, nats). MEM penalises only entropy *increases* (``one_sided=True``:
 ζ_o · min(0, ΔH)); ``one_sided=False`` uses the signed ΔH of Eq. 4. DOIG = OIG − ζ_CDC |U_diff| (Eq. 7),
-with U_diff from `msmem_jax.belief.certain_changed_cells` (Eq. 5).
+with U_diff from `msmem_jax.belief.certain_changed_cells` (Eq. 5), less the manipulated object's own cells
+(`grasp_own_cells`, `push_own_cells`; `DOIGParams.own_cells`).
+
+**Units: every preset weighs the terms as MEM does at 5 mm and 80×60 rays.** MEM's weights (s = 7/102,
+ζ_o = 0.2) are tuned on a 5 mm grid with 4800 rays per view; a sum over cells or rays means something else on
+another grid or ray count. All three terms are therefore expressed in MEM's units, by conversions that are
+functions of the `GridSpec` and the view's ray count (``None`` in the reference fields gives the raw sums):
+
+* **IG, per ray and per unit length** (`IGParams.reference_rays`, ``reference_voxel``). The view's sum over R
+  rays estimates MEM's sum over 4800 rays of the same image, so it is multiplied by
+  ``ig_ray_weight = reference_rays / R``. Along a ray, MEM's sum is per 5 mm voxel, and its attenuation is per
+  voxel too (T falls by 1 − p̃ per voxel visited), so a coarse voxel is *not* one MEM voxel: it is taken as a
+  run of m = ``ig_voxel_steps = voxel_size / reference_voxel`` MEM voxels of the same p̃, whose entropy and
+  transmittance are the geometric series
+
+  .. math::  h^{(m)} = H(\tilde p)\,\frac{1 - (1 - \tilde p)^m}{\tilde p} \;(= m H \text{ at } \tilde p = 0),
+             \qquad t^{(m)} = (1 - \tilde p)^m.
+
+  This is exact for a ray along a grid axis (it crosses m MEM voxels per voxel) and reduces to MEM's
+  formula at 5 mm (m = 1). Neither "per ray" alone nor "per unit length" alone is right: a ray into unknown
+  space (p̃ = ½) gains Σ_k ln 2 · 2^{−k} = 2 ln 2 whatever the voxel size, a ray through a translucent region
+  (n p̃ ≪ 1) gains ∝ its voxel count. On the same box scene observed from three views (EPISODE_OBSERVATION),
+  the mean gain per ray (before s) is 1.97 / 2.02 / 2.04 nats at 2 cm / 1 cm / 5 mm; the per-voxel sum
+  gave 1.36 / 1.78 / 2.04 (tests/test_doig_convention.py checks 2 cm against 1 cm).
+* **ζ_o ΔH and ζ_CDC |U_diff|, per unit area** (`DOIGParams.reference_cell`). ΔH and |U_diff| are sums over
+  top-down cells, so a cell of edge e counts as ``cell_weight = (e / reference_cell)²`` MEM cells: ζ_o is
+  per nat of a 5 mm cell and ζ_CDC per changed 5 mm cell (per 25 mm²).
+* **τ_u needs no conversion.** It thresholds the per-cell ratio K / Σ η (Eq. 5), which depends on the number
+  of classes K and on the Dirichlet evidence a cell has gathered — with the geometric σ_o, ``w_semantic`` once
+  per observation per cell it is seen in (`belief.integrate_rays`), whatever the cell size or ray count, as
+  long as at least one ray meets the cell (the presets' observation strides give ~2 rays per cell edge). So
+  with the geometric σ_o a cell is certain after the same number of observations in every preset, and the
+  certain *area* is the same. A learned σ_o's evidence per cell is what its checkpoint (one per grid) was
+  trained to output; τ_u is then to be read against that checkpoint's evidence scale.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -36,13 +70,20 @@ import numpy as np
 from flax import struct
 
 from msmem_jax import evidential
-from msmem_jax.belief import Belief, ObservationParams, certain_changed_cells, expected_occupancy, integrate_rays
-from msmem_jax.geometry.camera import ViewPool
+from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, class_region, estimated_class,
+                              expected_occupancy, integrate_rays)
+from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.geometry.raycast import Segment, march, march_wavefront
 
 #: MEM's IG scale factor (``reduce_vi`` in information_gain_utils.py).
 MEM_IG_SCALE = 7.0 / 102.0
+#: MEM's voxel (and top-down cell) edge, metres (mem_reference.md §1): the unit length and area of the weights.
+MEM_VOXEL_SIZE = 0.005
+#: MEM's IG ray stride on its 640×480 camera (mem_reference.md §4.1).
+MEM_IG_STRIDE = 8
+#: MEM's IG rays per view, 80 × 60 = 4800: the unit ray count of the IG.
+MEM_IG_RAYS = math.prod(Intrinsics.mem().ray_grid_shape(MEM_IG_STRIDE))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +94,10 @@ class IGParams:
     opaque: p ≥ opaque is treated as certainly occupied (blocks the ray, no entropy). MEM: 0.95.
     transparent: p ≤ transparent is treated as certainly free. MEM: 0.05.
     scale: overall factor s (MEM: 7/102).
+    reference_rays: the IG is expressed per view of this many rays: a view of R rays is weighted
+      reference_rays / R (`ig_ray_weight`; MEM: 4800). None: the raw sum over the view's rays.
+    reference_voxel: metres; a voxel of edge e counts along a ray as e / reference_voxel MEM voxels of the
+      same p̃ (`ig_voxel_steps`, module docstring; MEM: 5 mm). None: one step per voxel (raw).
     near, far: optical-depth range of the rays (metres).
     transmission_eps: a ray stops once its transmission falls below this (0 = never stop early).
     unroll: voxel steps per loop iteration.
@@ -73,6 +118,8 @@ class IGParams:
   opaque: float = 0.95
   transparent: float = 0.05
   scale: float = MEM_IG_SCALE
+  reference_rays: int | None = MEM_IG_RAYS
+  reference_voxel: float | None = MEM_VOXEL_SIZE
   near: float = 0.07
   far: float = 1.5
   transmission_eps: float = 1e-4
@@ -97,6 +144,25 @@ class IGParams:
       raise ValueError(f"transmission_eps must be in [0, 1), got {self.transmission_eps}")
     if self.view_chunk is not None and int(self.view_chunk) < 1:
       raise ValueError(f"view_chunk must be a positive integer or None, got {self.view_chunk}")
+    if self.reference_rays is not None and (isinstance(self.reference_rays, bool) or int(self.reference_rays) !=
+                                            self.reference_rays or self.reference_rays < 1):
+      raise ValueError(f"reference_rays must be a positive integer or None, got {self.reference_rays!r}")
+    if self.reference_voxel is not None and not (math.isfinite(self.reference_voxel) and self.reference_voxel > 0):
+      raise ValueError(f"reference_voxel must be a positive length or None, got {self.reference_voxel!r}")
+
+
+def ig_ray_weight(rays_per_view: int, params: IGParams = IGParams()) -> float:
+  """Weight of a view's ray sum in MEM units: ``reference_rays / rays_per_view`` (1 when ``reference_rays`` is None)."""
+  if params.reference_rays is None:
+    return 1.0
+  return float(params.reference_rays) / float(rays_per_view)
+
+
+def ig_voxel_steps(grid: GridSpec, params: IGParams = IGParams()) -> float:
+  """MEM voxels per voxel along a ray: ``voxel_size / reference_voxel`` (1 when ``reference_voxel`` is None)."""
+  if params.reference_voxel is None:
+    return 1.0
+  return float(grid.voxel_size) / float(params.reference_voxel)
 
 
 def thresholded_probability(occ_prob, params: IGParams = IGParams()):
@@ -111,14 +177,24 @@ def bernoulli_entropy(p):
   return jax.scipy.special.entr(p) + jax.scipy.special.entr(1.0 - p)
 
 
-def ig_table(occ_prob, params: IGParams = IGParams(), entropy=None):
-  """The per-voxel ``(N, 2)`` table [entropy source H(p̃), transmittance 1 − p̃] the marcher gathers.
+def voxel_transmittance(p, steps: float = 1.0):
+  """Transmittance (1 − p̃)^steps of a voxel that counts as ``steps`` MEM voxels along a ray."""
+  return 1.0 - p if steps == 1.0 else jnp.power(1.0 - p, steps)
 
-  ``entropy`` optionally replaces the entropy source (e.g. zeroed where a view has already looked).
+
+def ig_table(occ_prob, params: IGParams = IGParams(), entropy=None, steps: float = 1.0):
+  """The per-voxel ``(N, 2)`` table [entropy source, transmittance] the marcher gathers.
+
+  With ``steps`` = 1 (one MEM voxel per voxel) it is [H(p̃), 1 − p̃]; a voxel that counts as m = ``steps``
+  MEM voxels (`ig_voxel_steps`) gives [H(p̃)(1 − (1 − p̃)^m)/p̃, (1 − p̃)^m] (module docstring).
+  ``entropy`` optionally replaces H(p̃) (e.g. zeroed where a view has already looked).
   """
   p = thresholded_probability(occ_prob, params)
   h = bernoulli_entropy(p) if entropy is None else jnp.asarray(entropy, jnp.float32)
-  return jnp.stack([h.reshape(-1), (1.0 - p).reshape(-1)], axis=-1)
+  t = voxel_transmittance(p, steps)
+  if steps != 1.0:  # Σ_{i<m} H (1 − p)^i; its p → 0 limit is m H
+    h = h * jnp.where(p > 0, (1.0 - t) / jnp.where(p > 0, p, 1.0), steps)
+  return jnp.stack([h.reshape(-1), t.reshape(-1)], axis=-1)
 
 
 class _IGState(struct.PyTreeNode):
@@ -167,10 +243,12 @@ def _resolve_strategy(params: IGParams) -> str:
 
 def view_information_gain(occ_prob, origins, directions, depth_factor, grid: GridSpec,
                           params: IGParams = IGParams(), entropy=None):
-  """IG of one view from its rays ``(R, 3)``, ``(R, 3)``, ``(R,)`` on ``occ_prob`` ``(nx, ny, nz)``."""
+  """IG of one view from its rays ``(R, 3)``, ``(R, 3)``, ``(R,)`` on ``occ_prob`` ``(nx, ny, nz)`` (MEM units:
+  weighted by `ig_ray_weight` of R and with `ig_voxel_steps`)."""
   _check_prob(occ_prob, grid)
-  table = ig_table(occ_prob, params, entropy)
-  return params.scale * jnp.sum(ray_gains(table, origins, directions, depth_factor, grid, params))
+  table = ig_table(occ_prob, params, entropy, ig_voxel_steps(grid, params))
+  weight = params.scale * ig_ray_weight(np.shape(origins)[0], params)
+  return weight * jnp.sum(ray_gains(table, origins, directions, depth_factor, grid, params))
 
 
 def _pool_gains_from_table(table, pool: ViewPool, grid: GridSpec, params: IGParams):
@@ -194,17 +272,18 @@ def _pool_gains_from_table(table, pool: ViewPool, grid: GridSpec, params: IGPara
     g = one_chunk((o[0], d[0], f[0]))[None]
   else:
     g = jax.lax.map(one_chunk, (o, d, f))
-  return params.scale * g.reshape(-1)[:v]
+  return params.scale * ig_ray_weight(r, params) * g.reshape(-1)[:v]
 
 
 def all_view_gains(occ_prob, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams(), entropy=None):
-  """IG of every view in ``pool`` on ``occ_prob`` ``(nx, ny, nz)`` → ``(V,)``, in one call.
+  """IG of every view in ``pool`` on ``occ_prob`` ``(nx, ny, nz)`` → ``(V,)``, in one call (MEM units, module
+  docstring).
 
   Callers jit it with ``grid`` and ``params`` static: ``jax.jit(all_view_gains, static_argnames=("grid",
   "params"))``.
   """
   _check_prob(occ_prob, grid)
-  return _pool_gains_from_table(ig_table(occ_prob, params, entropy), pool, grid, params)
+  return _pool_gains_from_table(ig_table(occ_prob, params, entropy, ig_voxel_steps(grid, params)), pool, grid, params)
 
 
 def all_view_gains_batch(occ_probs, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams()):
@@ -243,15 +322,15 @@ class _DepthState(struct.PyTreeNode):
 
 
 def expected_return(occ_prob, origins, directions, depth_factor, grid: GridSpec, params: IGParams = IGParams()):
-  """Most likely return of each ray on a belief: the ray length where 1 − T first reaches ½.
+  """Most likely return of each ray on a belief: the ray length where 1 − T first reaches ½ (T as in the IG,
+  with `ig_voxel_steps`).
 
   Returns ``(R,)`` ray lengths (NaN where the ray leaves the grid with T > ½).
   """
-  p = thresholded_probability(occ_prob, params).reshape(-1)
+  t_voxel = voxel_transmittance(thresholded_probability(occ_prob, params), ig_voxel_steps(grid, params)).reshape(-1)
 
   def step(s: _DepthState, seg: Segment):
-    pv = jnp.take(p, seg.flat)
-    new_t = s.trans * (1.0 - pv)
+    new_t = s.trans * jnp.take(t_voxel, seg.flat)
     crossed = seg.inside & (s.trans > 0.5) & (new_t <= 0.5)
     t_hit = jnp.where(crossed, 0.5 * (seg.t_in + seg.t_out), s.t_hit)
     return _DepthState(jnp.where(seg.inside, new_t, s.trans), t_hit)
@@ -342,22 +421,37 @@ def vpp(belief: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGPar
 
 # ---------------------------------------------------------------------------------- OIG / DOIG
 def semantic_entropy(belief: Belief, roi=None):
-  """Σ over cells (optionally an ``(nx, ny)`` bool ROI) of the entropy of E[Φ^S] (nats)."""
+  """Σ over cells (optionally an ``(nx, ny)`` bool ROI) of the entropy of E[Φ^S] (nats, per cell of the grid)."""
   h = evidential.categorical_entropy(evidential.dirichlet_mean(belief.semantic))
   return jnp.sum(h if roi is None else jnp.where(roi, h, 0.0))
 
 
+OWN_CELLS = ("none", "vacated", "moved")
+
+
 @dataclasses.dataclass(frozen=True)
 class DOIGParams:
-  """Weights of OIG (Eq. 4) and DOIG (Eq. 7).
+  """Weights of OIG (Eq. 4) and DOIG (Eq. 7), in MEM's units (module docstring).
 
   Attributes:
-    zeta_o: ζ_o, weight of the semantic entropy change ΔH (MEM: 0.2).
+    zeta_o: ζ_o, weight of the semantic entropy change ΔH, per nat of a ``reference_cell`` cell (MEM: 0.2).
     one_sided: MEM's choice — only an entropy increase is penalised (ζ_o·min(0, ΔH)); False uses the
       signed ΔH of Eq. 4.
-    zeta_cdc: ζ_CDC, IG units per certain cell whose class changes (Lagrange multiplier of Eq. 6).
-    tau_u: τ_u, the Dirichlet-uncertainty threshold K/Σ η of a certain cell (Eq. 5).
+    zeta_cdc: ζ_CDC, IG units per certain ``reference_cell`` cell whose class changes (Lagrange multiplier
+      of Eq. 6).
+    tau_u: τ_u, the Dirichlet-uncertainty threshold K/Σ η of a certain cell (Eq. 5). A per-cell ratio set
+      by the evidence per observation per cell and the class count, not by the cell size or ray count, so
+      one value serves every preset (module docstring).
     certain_in: which belief's certainty Eq. 5 uses: "after" (as printed), "before" or "both".
+    reference_cell: metres; ΔH and |U_diff| are counted in cells of this edge (`cell_weight`; MEM: 5 mm).
+      None: per cell of the grid (raw).
+    own_cells: which cells of the manipulated object are not collateral disturbance (`grasp_own_cells`,
+      `push_own_cells`): ``"moved"`` (default) its cells before the action and, for a push, the
+      background cells it is pushed onto; ``"vacated"`` only its cells before the action; ``"none"``
+      every cell counts (Eq. 5 as printed; the behaviour before this convention).
+    max_object_size: metres; bounds the flood fill that finds the object's cells (iterations = size / cell).
+    target_radius: metres; a grasp centre outside every object cell takes the nearest object cell within
+      this distance (the pads close on the object, so it is within about half the opening).
   """
 
   zeta_o: float = 0.2
@@ -365,32 +459,164 @@ class DOIGParams:
   zeta_cdc: float = 0.05
   tau_u: float = 0.5
   certain_in: str = "after"
+  reference_cell: float | None = MEM_VOXEL_SIZE
+  own_cells: str = "moved"
+  max_object_size: float = 0.25
+  target_radius: float = 0.04
 
   def __post_init__(self):
     if self.certain_in not in ("after", "before", "both"):
       raise ValueError(f"certain_in must be 'after', 'before' or 'both', got {self.certain_in!r}")
     if self.zeta_o < 0 or self.zeta_cdc < 0 or self.tau_u <= 0:
       raise ValueError("zeta_o and zeta_cdc must be ≥ 0 and tau_u > 0")
+    if self.own_cells not in OWN_CELLS:
+      raise ValueError(f"own_cells must be one of {OWN_CELLS}, got {self.own_cells!r}")
+    if self.reference_cell is not None and not (math.isfinite(self.reference_cell) and self.reference_cell > 0):
+      raise ValueError(f"reference_cell must be a positive length or None, got {self.reference_cell!r}")
+    if not (self.max_object_size > 0 and self.target_radius >= 0):
+      raise ValueError("max_object_size must be > 0 and target_radius ≥ 0")
 
 
-def entropy_term(before: Belief, after: Belief, params: DOIGParams = DOIGParams(), roi=None):
-  """ζ_o ΔH with ΔH = H_sem(before) − H_sem(after) (clipped to ≤ 0 when ``one_sided``)."""
+def cell_weight(grid: GridSpec | None, params: DOIGParams = DOIGParams()) -> float:
+  """MEM cells per top-down cell: ``(voxel_size / reference_cell)²`` (1 when ``reference_cell`` is None)."""
+  if params.reference_cell is None:
+    return 1.0
+  if grid is None:
+    raise ValueError("the cell weight needs the grid (pass grid=), or use DOIGParams(reference_cell=None) for "
+                     "per-cell sums")
+  return (float(grid.voxel_size) / float(params.reference_cell)) ** 2
+
+
+def entropy_term(before: Belief, after: Belief, params: DOIGParams = DOIGParams(), roi=None, grid=None):
+  """ζ_o ΔH with ΔH = H_sem(before) − H_sem(after) (clipped to ≤ 0 when ``one_sided``), in MEM cells."""
   dh = semantic_entropy(before, roi) - semantic_entropy(after, roi)
   if params.one_sided:
     dh = jnp.minimum(dh, 0.0)
-  return params.zeta_o * dh
+  return params.zeta_o * cell_weight(grid, params) * dh
 
 
-def cdc_penalty(before: Belief, after: Belief, params: DOIGParams = DOIGParams(), roi=None):
-  """ζ_CDC |U_diff(Φ, Φ̃)| (Eq. 7): the collateral-disturbance penalty of a manipulation."""
-  mask = certain_changed_cells(before, after, params.tau_u, params.certain_in)
+def cdc_penalty(before: Belief, after: Belief, params: DOIGParams = DOIGParams(), roi=None, own=None, grid=None):
+  """ζ_CDC |U_diff(Φ, Φ̃)| (Eq. 7) in MEM cells: the collateral-disturbance penalty of a manipulation.
+
+  ``own`` (optional ``(nx, ny)`` bool): the manipulated object's own cells, which are not counted
+  (`grasp_own_cells`, `push_own_cells`).
+  """
+  mask = certain_changed_cells(before, after, params.tau_u, params.certain_in, exclude=own)
   if roi is not None:
     mask = mask & roi
-  return params.zeta_cdc * jnp.sum(mask).astype(jnp.float32)
+  return params.zeta_cdc * cell_weight(grid, params) * jnp.sum(mask).astype(jnp.float32)
+
+
+# ------------------------------------------------------------------ the manipulated object's own cells
+_OWN_DOC = r"""
+**Convention: the manipulated object's own cells are not collateral disturbance.** Eq. 5 as printed counts
+every certain cell u whose class changes, U_diff = {u | N_cls / Σ_c η_{t+1,u,c} < τ_u, ρ_{t+1,u} ≠ ρ_{t,u}};
+taken literally, grasping an object counts every certain cell it vacates (37–45 cells per grasp at 2 cm).
+The paper's wording says what the term is for: "While manipulation actions inherently alter the map state,
+whose introduced uncertainty is captured by ΔH(Φ_t, Φ̃_{t+1}), the resulting scene change to mapped and
+certain regions shall be additionally penalized for disturbing the scene stability" — a *Collateral*
+Disturbance Constraint, "a localized scene change penalty", so that "the selected optimal action a_t*
+effectively balances targeted occluder reduction with the preservation of previously mapped evidential
+certainty". The change to the manipulated object itself is the intended, "inherent" one (ΔH's part); the
+CDC penalises the change to the rest of the map. So its cells are taken out of U_diff:
+
+* the object is found in the belief *before* the action, without the predictor (σ_g, σ_p, learned or
+  geometric, may predict anything): it is the connected region of the before-belief's class map ρ_t that
+  contains the target cell and has its class (`msmem_jax.belief.class_region`: 4-connected, same ρ,
+  ρ ≠ background, across gaps of one or two cells that hold no other object, grown for at most
+  ``max_object_size`` / cell steps). Certainty is not required for membership, so the exclusion depends
+  neither on τ_u nor on ``certain_in``;
+* grasp: the target cell is the cell under the grasp centre (``center_xy``, between the pads); if that cell is
+  not an object cell (a face never seen from above), the object cell nearest to the centre within
+  ``target_radius``;
+* push: the target cell is the first object cell on the segment ``start_xy`` → ``end_xy`` (the object the tool
+  touches first, as σ_p's contact); with ``own_cells="moved"`` the object's region shifted by the push
+  (end − contact, the tool's travel after contact) is its own too where it covers cells that were
+  background before (floor it now stands on); where it lands on another object, those cells still count;
+* everything else — neighbours the fingers or the tool sweep through, objects a pushed object lands on, other
+  objects of a footprint a predictor merges with the target — still counts.
+
+Objects of one class less than three cells apart are one region (the class map has no instances);
+``max_object_size`` bounds it. ``own_cells="none"`` restores Eq. 5 as printed.
+"""
+
+
+def _object_iterations(grid: GridSpec, params: DOIGParams) -> int:
+  return max(1, int(round(params.max_object_size / grid.voxel_size)))
+
+
+def _cell_of(xy, grid: GridSpec):
+  """Cell indices (i, j) of world points ``(..., 2)`` and whether they lie in the grid."""
+  xy = jnp.asarray(xy, jnp.float32)
+  i = jnp.floor((xy[..., 0] - grid.origin[0]) / grid.voxel_size).astype(jnp.int32)
+  j = jnp.floor((xy[..., 1] - grid.origin[1]) / grid.voxel_size).astype(jnp.int32)
+  ok = (i >= 0) & (i < grid.shape[0]) & (j >= 0) & (j < grid.shape[1])
+  return jnp.clip(i, 0, grid.shape[0] - 1), jnp.clip(j, 0, grid.shape[1] - 1), ok
+
+
+def _shift_cells(mask, di, dj):
+  """``mask`` ``(nx, ny)`` shifted by (di, dj) cells (traced), uncovered cells False."""
+  nx, ny = mask.shape
+  ii = jnp.arange(nx)[:, None] - di
+  jj = jnp.arange(ny)[None, :] - dj
+  inside = (ii >= 0) & (ii < nx) & (jj >= 0) & (jj < ny)
+  return inside & mask[jnp.clip(ii, 0, nx - 1), jnp.clip(jj, 0, ny - 1)]
+
+
+def grasp_own_cells(before: Belief, center_xy, grid: GridSpec, params: DOIGParams = DOIGParams()):
+  """``(nx, ny)`` bool: the cells of the object a grasp at ``center_xy`` removes, in ``before`` (see below).
+
+  Pure and single-candidate; ``jax.vmap`` over ``center_xy`` ``(G, 2)``.
+  """
+  if params.own_cells == "none":
+    return jnp.zeros(grid.shape2d, bool)
+  c = jnp.asarray(center_xy, jnp.float32)
+  nx, ny = grid.shape2d
+  vs = grid.voxel_size
+  cx = grid.origin[0] + (jnp.arange(nx, dtype=jnp.float32) + 0.5) * vs
+  cy = grid.origin[1] + (jnp.arange(ny, dtype=jnp.float32) + 0.5) * vs
+  dx, dy = jnp.abs(cx - c[0])[:, None], jnp.abs(cy - c[1])[None, :]
+  obj = estimated_class(before) > 0
+  centre_d2 = jnp.where(obj, dx ** 2 + dy ** 2, jnp.inf)  # nearest cell centre = the cell holding the point
+  k = jnp.argmin(centre_d2.reshape(-1))
+  gap = jnp.hypot(jnp.maximum(dx - 0.5 * vs, 0.0), jnp.maximum(dy - 0.5 * vs, 0.0)).reshape(-1)[k]
+  ok = jnp.isfinite(centre_d2.reshape(-1)[k]) & (gap <= params.target_radius)
+  seed = (jnp.arange(nx * ny) == k).reshape(nx, ny) & ok
+  return class_region(before, seed, _object_iterations(grid, params))
+
+
+def push_own_cells(before: Belief, start_xy, end_xy, grid: GridSpec, params: DOIGParams = DOIGParams()):
+  """``(nx, ny)`` bool: the cells of the object a push ``start_xy`` → ``end_xy`` moves, in ``before`` (see below).
+
+  Pure and single-candidate; ``jax.vmap`` over the pushes.
+  """
+  if params.own_cells == "none":
+    return jnp.zeros(grid.shape2d, bool)
+  start = jnp.asarray(start_xy, jnp.float32)
+  end = jnp.asarray(end_xy, jnp.float32)
+  nx, ny = grid.shape2d
+  n = 2 * (nx + ny) + 1  # ≥ 2 samples per cell along any segment inside the grid
+  s = jnp.linspace(0.0, 1.0, n)
+  pts = start[None] + s[:, None] * (end - start)[None]
+  i, j, ok = _cell_of(pts, grid)
+  rho = estimated_class(before)
+  touch = ok & (rho[i, j] > 0)
+  first = jnp.argmax(touch)
+  hit = jnp.any(touch)
+  seed = jnp.zeros(grid.shape2d, bool).at[i[first], j[first]].set(hit)
+  region = class_region(before, seed, _object_iterations(grid, params))
+  if params.own_cells == "moved":
+    shift = jnp.where(hit, jnp.round((end - pts[first]) / grid.voxel_size), 0.0).astype(jnp.int32)
+    region = region | (_shift_cells(region, shift[0], shift[1]) & (rho == 0))
+  return region
+
+
+grasp_own_cells.__doc__ += _OWN_DOC
+push_own_cells.__doc__ += _OWN_DOC
 
 
 class DOIGScores(NamedTuple):
-  """Scores of manipulation candidates (each field ``(N,)`` in the batched form).
+  """Scores of manipulation candidates (each field ``(N,)`` in the batched form), in MEM units.
 
   Attributes:
     view_gain: max_v IG(v | Φ̃); best_view: its view index.
@@ -407,15 +633,19 @@ class DOIGScores(NamedTuple):
 
 
 def doig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams(),
-         doig_params: DOIGParams = DOIGParams(), roi=None, exclude=None) -> DOIGScores:
-  """OIG and DOIG of one manipulation with predicted post-action belief ``after``."""
+         doig_params: DOIGParams = DOIGParams(), roi=None, exclude=None, own=None) -> DOIGScores:
+  """OIG and DOIG of one manipulation with predicted post-action belief ``after``.
+
+  ``exclude``: optional ``(V,)`` bool views not to choose. ``own``: optional ``(nx, ny)`` bool, the manipulated
+  object's own cells, left out of U_diff (`grasp_own_cells` / `push_own_cells`; `mmas.decide` passes them).
+  """
   g = all_view_gains(expected_occupancy(after), pool, grid, params)
   if exclude is not None:
     g = jnp.where(exclude, -jnp.inf, g)
   j = jnp.argmax(g)
-  et = entropy_term(before, after, doig_params, roi)
+  et = entropy_term(before, after, doig_params, roi, grid)
   o = et + g[j]
-  c = cdc_penalty(before, after, doig_params, roi)
+  c = cdc_penalty(before, after, doig_params, roi, own, grid)
   return DOIGScores(g[j], j, et, o, c, o - c)
 
 
@@ -426,14 +656,21 @@ def oig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: I
 
 
 def doig_batch(before: Belief, afters: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams(),
-               doig_params: DOIGParams = DOIGParams(), roi=None, valid=None) -> DOIGScores:
+               doig_params: DOIGParams = DOIGParams(), roi=None, valid=None, own=None) -> DOIGScores:
   """Score a stack of candidate post-action beliefs (leading axis N) in one call → `DOIGScores` of ``(N,)``.
 
   ``valid`` ``(N,)`` bool marks real candidates in a padded set; invalid ones get ``doig = −inf``.
+  ``own`` ``(N, nx, ny)`` bool: each candidate's own cells (see `doig`).
   """
   if np.ndim(afters.occupancy) != 5:
     raise ValueError(f"afters.occupancy must have shape (N, nx, ny, nz, 2), got {np.shape(afters.occupancy)}")
-  scores = jax.vmap(lambda a: doig(before, a, pool, grid, params, doig_params, roi))(afters)
+  if own is None:
+    scores = jax.vmap(lambda a: doig(before, a, pool, grid, params, doig_params, roi))(afters)
+  else:
+    n = np.shape(afters.occupancy)[0]
+    if np.shape(own) != (n,) + grid.shape2d:
+      raise ValueError(f"own must have shape {(n,) + grid.shape2d}, got {np.shape(own)}")
+    scores = jax.vmap(lambda a, m: doig(before, a, pool, grid, params, doig_params, roi, own=m))(afters, own)
   if valid is not None:
     scores = scores._replace(doig=jnp.where(valid, scores.doig, -jnp.inf), oig=jnp.where(valid, scores.oig, -jnp.inf))
   return scores

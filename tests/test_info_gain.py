@@ -8,8 +8,9 @@ import pytest
 from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, expected_occupancy,
                               integrate_observation, uniform_prior)
 from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool, ViewPoolLayout, viewpoint_pool
-from msmem_jax.info_gain import (DOIGParams, IGParams, all_view_gains, all_view_gains_batch, cdc_penalty, doig,
-                                 doig_batch, entropy_term, oig, semantic_entropy, view_frustum_mask,
+from msmem_jax.info_gain import (MEM_IG_RAYS, MEM_VOXEL_SIZE, DOIGParams, IGParams, all_view_gains,
+                                 all_view_gains_batch, cdc_penalty, cell_weight, doig, doig_batch, entropy_term,
+                                 ig_ray_weight, ig_voxel_steps, oig, semantic_entropy, view_frustum_mask,
                                  view_information_gain, vpp)
 from msmem_jax.testing.reference_numpy import bernoulli_entropy, brute_force_view_gain, threshold_probs
 from msmem_jax.testing.synthetic import random_box_world, render_depth
@@ -18,7 +19,9 @@ GRID = GridSpec((-0.4, 0.0, 0.0), 0.02, (40, 20, 13))
 K = Intrinsics.from_fov(58.0, 40, 30)
 LAYOUT = ViewPoolLayout(nx=4, nz=3)  # 36 views on MEM's curved grid
 POOL = ViewPool.create(viewpoint_pool(LAYOUT), K, stride=2)  # 20×15 rays per view
-EXACT = IGParams(transmission_eps=0.0)
+#: raw units (MEM's per-voxel sum over the view's own rays), which the brute-force reference computes
+RAW = dict(reference_rays=None, reference_voxel=None)
+EXACT = IGParams(transmission_eps=0.0, **RAW)
 _all_view_gains = jax.jit(all_view_gains, static_argnames=("grid", "params"))
 
 
@@ -41,7 +44,7 @@ def test_all_view_gains_match_brute_force(strategy):
   checked = (0, 5, 17, 35)
   # pallas runs in the Pallas interpreter on CPU (same kernel code, slow), so only the checked views
   pool = POOL.subset(checked) if strategy == "pallas" else POOL
-  params = IGParams(transmission_eps=0.0, strategy=strategy, lanes=512, view_chunk=7, block=64)
+  params = IGParams(transmission_eps=0.0, strategy=strategy, lanes=512, view_chunk=7, block=64, **RAW)
   gains = np.asarray(_all_view_gains(prob, pool, GRID, params))
   assert gains.shape == (pool.num_views,)
   mine = gains if strategy == "pallas" else gains[list(checked)]
@@ -68,7 +71,7 @@ def test_early_stop_error_is_bounded():
   prob = _mixed_prob(1, unknown=0.8)
   exact = np.asarray(_all_view_gains(prob, POOL, GRID, EXACT))
   eps = 1e-3
-  approx = np.asarray(_all_view_gains(prob, POOL, GRID, IGParams(transmission_eps=eps)))
+  approx = np.asarray(_all_view_gains(prob, POOL, GRID, IGParams(transmission_eps=eps, **RAW)))
   bound = eps * np.log(2) * sum(GRID.shape) * POOL.rays_per_view * EXACT.scale
   assert np.all(approx <= exact + 1e-4) and np.all(exact - approx <= bound)
 
@@ -201,14 +204,20 @@ def test_entropy_term_sign_and_clip_hand_computed():
   h_sure = -np.sum(sure / 20 * np.log(sure / 20))
   dh = 2 * h_sure - (np.log(3) + h_sure)  # H(before) − H(after) < 0
   assert float(semantic_entropy(before)) == pytest.approx(2 * h_sure, rel=1e-5)
-  p = DOIGParams(zeta_o=0.2)
+  p = DOIGParams(zeta_o=0.2, reference_cell=None)  # per cell of the grid
   assert float(entropy_term(before, after, p)) == pytest.approx(0.2 * dh, rel=1e-5)
   # an entropy decrease is not rewarded when one-sided (MEM), but is under the signed Eq. 4
   assert float(entropy_term(after, before, p)) == 0.0
-  assert float(entropy_term(after, before, DOIGParams(zeta_o=0.2, one_sided=False))) == pytest.approx(-0.2 * dh,
-                                                                                                      rel=1e-5)
+  assert float(entropy_term(after, before, DOIGParams(zeta_o=0.2, one_sided=False, reference_cell=None))) == \
+      pytest.approx(-0.2 * dh, rel=1e-5)
   roi = jnp.array([[False, True]])
   assert float(entropy_term(before, after, p, roi=roi)) == 0.0
+  # in MEM units (the default) a 2 cm cell is 16 MEM cells of 5 mm; the weight needs the grid
+  grid = GridSpec((0.0, 0.0, 0.0), 0.02, (1, 2, 1))
+  assert cell_weight(grid, DOIGParams()) == pytest.approx(16.0)
+  assert float(entropy_term(before, after, DOIGParams(), grid=grid)) == pytest.approx(16 * 0.2 * dh, rel=1e-5)
+  with pytest.raises(ValueError, match="grid"):
+    entropy_term(before, after, DOIGParams())
 
 
 def test_doig_differs_from_oig_exactly_by_cdc():
@@ -233,13 +242,15 @@ def test_doig_differs_from_oig_exactly_by_cdc():
   np.testing.assert_allclose(np.asarray(scores.oig), np.asarray(no_cdc.doig), rtol=1e-6)
   n_cells = np.array([int(certain_changed_cells(b, a, 0.5).sum()) for a in afters])
   assert n_cells.max() > 0
-  np.testing.assert_allclose(np.asarray(scores.cdc), 0.3 * n_cells, rtol=1e-6)
-  np.testing.assert_allclose(np.asarray(scores.oig - scores.doig), 0.3 * n_cells, rtol=1e-5, atol=1e-5)
+  w = cell_weight(GRID, params)  # 2 cm cells in MEM's 5 mm cells: 16
+  assert w == pytest.approx((GRID.voxel_size / MEM_VOXEL_SIZE) ** 2)
+  np.testing.assert_allclose(np.asarray(scores.cdc), 0.3 * w * n_cells, rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(scores.oig - scores.doig), 0.3 * w * n_cells, rtol=1e-5, atol=1e-4)
   for i, a in enumerate(afters):  # batched == unbatched
     single = doig(b, a, POOL, GRID, EXACT, params)
     assert float(single.doig) == pytest.approx(float(scores.doig[i]), rel=1e-5)
     assert float(oig(b, a, POOL, GRID, EXACT, params)) == pytest.approx(float(scores.oig[i]), rel=1e-5)
-    assert float(cdc_penalty(b, a, params)) == pytest.approx(0.3 * n_cells[i])
+    assert float(cdc_penalty(b, a, params, grid=GRID)) == pytest.approx(0.3 * w * n_cells[i])
     g = np.asarray(all_view_gains(np.asarray(expected_occupancy(a)), POOL, GRID, EXACT))
     assert float(single.view_gain) == pytest.approx(g.max(), rel=1e-5) and int(single.best_view) == int(g.argmax())
   masked = doig_batch(b, stacked, POOL, GRID, EXACT, params, valid=jnp.array([True, False, True]))

@@ -13,7 +13,7 @@ from flax import nnx
 
 from msmem_jax.belief import Belief
 from msmem_jax.geometry import GridSpec, ViewPool
-from msmem_jax.info_gain import DOIGParams, IGParams, doig_batch, vpp
+from msmem_jax.info_gain import DOIGParams, IGParams, doig_batch, grasp_own_cells, push_own_cells, vpp
 from msmem_jax.models.seam import NNXPredictor, nnx_predictor
 from msmem_jax.planner import (GRASP, PUSH, VIEW, Candidates, DecideParams, GeometricPredictor, GraspCandidates,
                                decide, predict_grasps, predict_pushes)
@@ -118,19 +118,35 @@ def test_no_cdc_and_ms_mem_differ_exactly_by_the_cdc_term(wall_decisions):
   assert float(np.max(np.asarray(a.grasp.cdc))) > 0
 
 
+def _own(b, c, params: DOIGParams):
+  """Each candidate's own cells, as `decide` finds them: ``(P, nx, ny)`` pushes, ``(G, nx, ny)`` grasps."""
+  pc, gc = c.pushes, c.grasps
+  own_p = jax.vmap(lambda s, e: push_own_cells(b, s, e, GRID, params))(pc.start_xy, pc.end_xy)
+  own_g = jax.vmap(lambda xy: grasp_own_cells(b, xy, GRID, params))(gc.center_xy)
+  return own_p, own_g
+
+
 def test_scores_equal_doig_batch_on_predicted_beliefs(wall_decisions):
   b, c, out = wall_decisions
   params = DOIGParams(certain_in="before")
   pc, gc = c.pushes, c.grasps
+  own_p, own_g = _own(b, c, params)
   after_p = predict_pushes(PRED, b, pc.start_xy, pc.end_xy, c.push_swept, GRID)
-  ref_p = doig_batch(b, after_p, POOL, GRID, IGParams(), params, valid=pc.valid)
+  ref_p = doig_batch(b, after_p, POOL, GRID, IGParams(), params, valid=pc.valid, own=own_p)
   after_g = predict_grasps(PRED, b, gc.center_xy, gc.swept, GRID)
-  ref_g = doig_batch(b, after_g, POOL, GRID, IGParams(), params, valid=gc.valid)
+  ref_g = doig_batch(b, after_g, POOL, GRID, IGParams(), params, valid=gc.valid, own=own_g)
   d = out["doig"]
   for got, ref, v in ((d.push, ref_p, pc.valid), (d.grasp, ref_g, gc.valid)):
     v = np.asarray(v)
     np.testing.assert_allclose(np.asarray(got.doig)[v], np.asarray(ref.doig)[v], rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(got.best_view)[v], np.asarray(ref.best_view)[v])
+  # the grasped and pushed wall is the manipulated object: its own cells are out of U_diff (Eq. 5 as printed,
+  # own_cells="none", counts them and penalises more)
+  v = np.asarray(gc.valid)
+  assert np.all(np.asarray(own_g).reshape(len(v), -1)[v].any(-1))
+  printed = doig_batch(b, after_g, POOL, GRID, IGParams(), DOIGParams(certain_in="before", own_cells="none"),
+                       valid=gc.valid)
+  assert np.all(np.asarray(printed.cdc)[v] > np.asarray(ref_g.cdc)[v])
 
 
 def test_screening_rescores_the_winner_on_every_view(wall_decisions):
@@ -207,10 +223,11 @@ def test_nnx_predictor_weights_are_traced_and_decide_compiles_once(wall_decision
   # each weight's scores are those of its own predictions, computed eagerly outside `decide`
   pc, gc = c.pushes, c.grasps
   for d, params in ((d1, one), (d2, quarter)):
+    own_p, own_g = _own(b, c, p.doig)
     ref_p = doig_batch(b, predict_pushes(pred, b, pc.start_xy, pc.end_xy, c.push_swept, GRID, params=params), POOL,
-                       GRID, IGParams(), p.doig, valid=pc.valid)
+                       GRID, IGParams(), p.doig, valid=pc.valid, own=own_p)
     ref_g = doig_batch(b, predict_grasps(pred, b, gc.center_xy, gc.swept, GRID, params=params), POOL, GRID,
-                       IGParams(), p.doig, valid=gc.valid)
+                       IGParams(), p.doig, valid=gc.valid, own=own_g)
     for got, ref, v in ((d.push, ref_p, np.asarray(pc.valid)), (d.grasp, ref_g, np.asarray(gc.valid))):
       np.testing.assert_allclose(np.asarray(got.doig)[v], np.asarray(ref.doig)[v], rtol=1e-5, atol=1e-4)
   # and the weights matter: less occupied evidence in the prediction, other scores

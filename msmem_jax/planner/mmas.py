@@ -6,7 +6,10 @@ Given the belief Φ_t and padded candidate sets, `decide` scores
   visited views excluded, as MEM zeroes them);
 * **pushes** and **grasps** by DOIG (Eq. 7) of the belief their predictor σ_p / σ_g predicts:
   DOIG = max_v IG(v | Φ̃) + ζ_o ΔH − ζ_CDC |U_diff(Φ_t, Φ̃)| (``use_cdc=False``: OIG, Eq. 4, the same
-  without the CDC term — the ``no-cdc`` and MEM ``push-only`` policies);
+  without the CDC term — the ``no-cdc`` and MEM ``push-only`` policies). U_diff leaves out the manipulated
+  object's own cells (``DOIGParams.own_cells``): for each candidate, `info_gain.grasp_own_cells` of its grasp
+  centre or `info_gain.push_own_cells` of its push segment, found in Φ_t. All terms are in MEM's units (5 mm,
+  80×60 rays; `msmem_jax.info_gain`), so one `DecideParams` weighs them alike in every preset;
 
 and returns the best action of any skill. The rule is MEM's (mem_reference §4.3): the best manipulation is
 chosen when its utility exceeds ``manipulation_factor`` × the view utility (MEM: 1.0) and manipulation is
@@ -35,7 +38,7 @@ from flax import struct
 from msmem_jax.belief import Belief
 from msmem_jax.geometry.camera import ViewPool
 from msmem_jax.geometry.grid import GridSpec
-from msmem_jax.info_gain import DOIGParams, DOIGScores, IGParams, doig, vpp
+from msmem_jax.info_gain import DOIGParams, DOIGScores, IGParams, doig, grasp_own_cells, push_own_cells, vpp
 from msmem_jax.planner.predictors import GeometricPredictor, Predictor
 from msmem_jax.planner.ugs import GraspCandidates
 from msmem_jax.push.candidates import PushCandidates
@@ -158,8 +161,9 @@ def _empty_scores(n: int) -> DOIGScores:
   return DOIGScores(ninf, jnp.zeros((n,), jnp.int32), z, ninf, z, ninf)
 
 
-def _score(before: Belief, predict, args, valid, pool: ViewPool, grid, params: DecideParams, roi):
-  """Scores of the candidates ``args`` (leading axis N) whose predicted beliefs ``predict`` gives.
+def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, params: DecideParams, roi):
+  """Scores of the candidates ``args`` (leading axis N) whose predicted beliefs ``predict`` gives and whose
+  own cells (left out of U_diff) ``own`` gives.
 
   Returns ``(scores, utility, best)``: `DOIGScores` ``(N,)`` (on the screening views when
   ``params.screen_every > 1``, view indices mapped back to ``pool``), the compared utility (DOIG or OIG,
@@ -169,7 +173,7 @@ def _score(before: Belief, predict, args, valid, pool: ViewPool, grid, params: D
   screen = pool if step == 1 else pool.subset(np.arange(0, pool.num_views, step))
 
   def one(a, views):
-    return doig(before, predict(a), views, grid, params.ig, params.doig, roi)
+    return doig(before, predict(a), views, grid, params.ig, params.doig, roi, own=own(a))
 
   scores = jax.lax.map(lambda a: one(a, screen), args, batch_size=min(params.batch_size, int(valid.shape[0])))
   scores = scores._replace(best_view=scores.best_view * step)
@@ -226,21 +230,23 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
 
   pc, gc = candidates.pushes, candidates.grasps
 
-  def branch(enabled: bool, predict, args, valid):
+  def branch(enabled: bool, predict, own, args, valid):
     """(scores, utility, best row, its utility, its best view) of one manipulation skill."""
     n = int(valid.shape[0])
     if not (enabled and n > 0):
       empty = _empty_scores(n)
       zero = jnp.asarray(0, jnp.int32)
       return empty, empty.doig, zero, jnp.asarray(-jnp.inf, jnp.float32), zero
-    scores, util, best = _score(belief, predict, args, valid, pool, grid, params, roi)
+    scores, util, best = _score(belief, predict, own, args, valid, pool, grid, params, roi)
     return scores, util, best, util[best], scores.best_view[best]
 
   push, push_u, ip, up, vp = branch(params.allow_push,
                                     lambda a: predictor.push(predictor_params, belief, a[0], a[1], a[2], grid),
+                                    lambda a: push_own_cells(belief, a[0], a[1], grid, params.doig),
                                     (pc.start_xy, pc.end_xy, candidates.push_swept), pc.valid)
   grasp, grasp_u, ig_, ug, vg = branch(params.allow_grasp,
                                        lambda a: predictor.grasp(predictor_params, belief, a[0], a[1], grid),
+                                       lambda a: grasp_own_cells(belief, a[0], grid, params.doig),
                                        (gc.center_xy, gc.swept), gc.valid)
 
   grasp_better = ug > up

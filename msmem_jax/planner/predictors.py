@@ -36,7 +36,7 @@ from typing import Protocol
 import jax
 import jax.numpy as jnp
 
-from msmem_jax.belief import Belief, ObservationParams, expected_occupancy, integrate_observation
+from msmem_jax.belief import Belief, ObservationParams, expected_occupancy, flood_fill, integrate_observation
 from msmem_jax.geometry.camera import Intrinsics
 from msmem_jax.geometry.grid import GridSpec
 
@@ -105,18 +105,6 @@ class GeometricPredictorConfig:
 def footprint(belief: Belief, config: GeometricPredictorConfig = GeometricPredictorConfig()):
   """``(nx, ny)`` bool: columns holding at least one object voxel."""
   return jnp.any(expected_occupancy(belief) > config.occupied, axis=-1)
-
-
-def flood_fill(seed, mask, iterations: int):
-  """Cells of ``mask`` 4-connected to ``seed`` (both ``(nx, ny)`` bool), within ``iterations`` steps."""
-
-  def body(_, comp):
-    grown = comp
-    grown = grown | jnp.pad(comp[1:], ((0, 1), (0, 0))) | jnp.pad(comp[:-1], ((1, 0), (0, 0)))
-    grown = grown | jnp.pad(comp[:, 1:], ((0, 0), (0, 1))) | jnp.pad(comp[:, :-1], ((0, 0), (1, 0)))
-    return grown & mask
-
-  return jax.lax.fori_loop(0, iterations, body, seed & mask)
 
 
 def _cell(xy, grid: GridSpec):
