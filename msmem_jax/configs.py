@@ -57,7 +57,8 @@ class Preset:
 
 def _episode(grid: GridSpec, shelf: ShelfSpec, gripper: GripperSpec, skill: SkillConfig, ugs, **kw) -> EpisodeConfig:
   # the executability check walks the same grasp path the robot executes
-  ugs = dataclasses.replace(ugs, collision=CollisionConfig.from_skill(skill, pairs_per_grasp=None))
+  ugs = dataclasses.replace(ugs, collision=CollisionConfig.from_skill(skill, pairs_per_grasp=None,
+                                                                  tolerance=ugs.collision.tolerance))
   return EpisodeConfig(grid=grid, shelf=shelf, gripper=gripper, skill=skill, ugs=ugs, **kw)
 
 

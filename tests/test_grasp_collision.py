@@ -300,3 +300,86 @@ def test_validation():
                               np.eye(3)[None], np.zeros(1))
   empty = SC.scene_grasp_collisions(scene, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0))
   assert empty.free.shape == (0,)
+
+
+# ------------------------------------------------------ the fingers close on their target (issue 14)
+def _gt_belief_and_truth(seed, table, cfg, per_object=24, grid=GRID):
+  """A dense sampled scene, its voxel-centre ground-truth belief on ``grid`` and the data job's candidate
+  grasps with their exact true-scene flags (free at zero tolerance, free with 2 mm inflation, collision
+  deeper than 2 mm)."""
+  import dataclasses
+  from msmem_jax.data import scene_grasps as SG
+  from msmem_jax.sim import antipodal as ap
+  scene = sample_scene(jax.random.key(seed), SceneConfig())
+  cand = SG.draw_candidates(scene, table, {}, per_object, 0.0, np.random.default_rng(seed))
+  pos, rot = (np.asarray(x, np.float32) for x in ap.grasp_poses(cand.contact1, cand.baseline, cand.approach,
+                                                                 cand.width))
+  w = cand.width.astype(np.float32)
+  exact = lambda c: np.asarray(SC.scene_grasp_collisions(scene, pos, rot, w, LIB, SHELF, SPEC, c).free)  # noqa: E731
+  free = exact(dataclasses.replace(cfg, tolerance=0.0))
+  clear_free = exact(dataclasses.replace(cfg, tolerance=0.0, margin=0.002))
+  deep = ~exact(dataclasses.replace(cfg, tolerance=0.002))
+  res = _belief_collisions(gt_belief(scene, grid=grid), grid, pos, rot, w, SHELF, SPEC, cfg)
+  return np.asarray(res.free), free, clear_free, deep
+
+
+def test_belief_check_lets_fingers_close_on_their_target():
+  """Against the exact true-scene check on ground-truth beliefs of dense scenes at 1 cm: without the gap
+  exemption the gripper collides with its own target (almost nothing is accepted); with it, nearly every
+  truly free grasp is accepted and what it accepts wrongly only grazes (≤ 2 mm)."""
+  import dataclasses
+  from msmem_jax.sim import antipodal as ap
+  table = ap.grasp_table(LIB, ap.AntipodalConfig(num_grasps=2000, rays_per_round=2000, backend="polytope"), seed=3)
+  cfg = C.CollisionConfig.from_skill(S.SkillConfig(), pairs_per_grasp=None, tolerance=0.001)
+  old = dataclasses.replace(cfg, exempt_gap=False, tolerance=0.0)
+  n = dict(free=0, clear=0, acc=0, acc_free=0, acc_clear=0, acc_deep=0, old_acc_free=0)
+  for seed in (21, 22, 23, 24, 25, 26):
+    acc, free, clear, deep = _gt_belief_and_truth(seed, table, cfg)
+    old_acc = _gt_belief_and_truth(seed, table, old)[0]
+    n["free"] += free.sum(); n["clear"] += clear.sum(); n["acc"] += acc.sum()
+    n["acc_free"] += (acc & free).sum(); n["acc_clear"] += (acc & clear).sum(); n["acc_deep"] += (acc & deep).sum()
+    n["old_acc_free"] += (old_acc & free).sum()
+  assert n["free"] >= 60 and n["clear"] >= 20, n
+  assert n["old_acc_free"] / n["free"] < 0.5, n  # the bug this guards against
+  print(n)
+  assert n["acc_free"] / n["free"] >= 0.8, n
+  assert n["acc_clear"] / n["clear"] >= 0.95, n
+  assert n["acc_deep"] / n["acc"] <= 0.05, n
+  assert (n["acc"] - n["acc_free"]) / n["acc"] <= 0.15, n
+
+
+def test_gap_exemption_hand_built():
+  """A box held between the pads is not an obstacle; the same box pushed into a finger, or a second box
+  beside the outer face of a finger, or a box behind the palm, still is."""
+  hx, hy, hz = SUGAR
+  x, y, z = 0.0, 0.32, hz + 0.02
+  cfg = C.CollisionConfig(include_forearm=False)
+  centre = np.array([x, y, z])
+  vs = GRID.voxel_size
+
+  def belief_of(boxes):
+    cen = np.asarray(GRID.voxel_centers())
+    occ = np.zeros(GRID.shape, bool)
+    for lo, hi in boxes:
+      occ |= np.all((cen >= lo) & (cen <= hi), -1)
+    return Belief(jnp.where(jnp.asarray(occ)[..., None], jnp.array([20.0, 1.0]), jnp.array([1.0, 20.0])),
+                  jnp.ones(GRID.shape2d + (3,)))
+
+  # top-down grasp of a 4 cm wide block, closing along x, fingers open to 5 cm
+  w = 0.04
+  half = np.array([0.5 * w, 0.03, 0.03])
+  block = (centre - half, centre + half)
+  pose = R.contact_to_pose(np.array([[x - 0.5 * w, y, z + 0.01]]), (1.0, 0, 0), (0, 0, -1.0), np.array([w]))
+  free = lambda boxes, c=cfg: bool(_belief_collisions(belief_of(boxes), GRID, pose.pos, pose.rot, pose.width,  # noqa: E731
+                                                       config=c).free[0])
+  assert free([block])
+  assert not free([block], C.CollisionConfig(include_forearm=False, exempt_gap=False))
+  wide = (centre - half - np.array([3 * vs, 0, 0]), centre + half + np.array([3 * vs, 0, 0]))
+  assert not free([wide])  # wider than the opening: the fingers land on it
+  side = (centre + np.array([0.5 * w + 0.005 + 0.008 + 0.002, -0.03, -0.03]),
+          centre + np.array([0.5 * w + 0.005 + 0.008 + 0.03, 0.03, 0.03]))
+  assert free([side])  # starts 2 mm beyond the outer pad face: no voxel centre at the finger
+  side_in = (side[0] - np.array([0.012, 0, 0]), side[1])
+  assert not free([block, side_in])  # reaches 1 cm into the finger
+  tall = (centre - half, centre + half + np.array([0, 0, 0.08]))
+  assert not free([tall])  # reaches past the palm's top face

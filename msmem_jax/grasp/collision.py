@@ -20,7 +20,15 @@ Two targets share this path and the shelf-board test:
   2/(α+β) > ``unknown_uncertainty``), optionally dilated by ``margin``. The back-off along −a is
   sampled at ``approach_samples`` poses; the straight exit along −y is exact on the grid (a prefix
   count of obstacles along each y column). The shelf boards (`ShelfSpec.boxes`, axis-aligned) are tested
-  analytically; points outside the grid are free space.
+  analytically; points outside the grid are free space. **The fingers may close on their target**
+  (``exempt_gap``): a voxel whose *centre* lies in the open gripper's gap at the grasp pose — between the
+  inner finger faces (|x| < w_open/2 in the grasp frame) and in front of the palm (z > the palm's top) — is
+  what the pads close on, not an obstacle, on the way in and at the grasp. A gripper point is sampled on the
+  pad's inner face, so its voxel is usually one the object shares with the gap (at 1 cm, a surface voxel of
+  the grasped object holds the pad point whenever the finger clearance w_open − w is below a voxel); without
+  the exemption every grasp collides with its own target. Voxels whose centre lies in the fingers, the
+  palm or beside the gap still block, and the boards are tested exactly, so neighbours and the shelf are
+  still obstacles. With a ``margin`` the gap shrinks by it on every side.
 * `msmem_jax.sim.grasp_collisions.scene_grasp_collisions` (simulator side) — a scene's true polytopes,
   exactly along the path.
 
@@ -75,6 +83,13 @@ class CollisionConfig:
     margin: obstacles are inflated by this much (metres): polytope half-spaces are moved outwards, board
       boxes grown, belief obstacles dilated by ``ceil(margin / voxel_size)`` voxels.
     occupancy_threshold: belief voxels with E[occupancy] above this are obstacles.
+    exempt_gap: belief check: voxels whose centre lies in the open gripper's gap at the grasp pose (between
+      the fingers, in front of the palm) are not obstacles — the fingers close on them (module docstring).
+    gap_tolerance: the gap reaches this far (metres) into the fingers' inner faces: a target whose face is
+      slanted within the friction cone has voxel centres a little beyond w_open/2 at the pad edges.
+    tolerance: scene check: penetrations shallower than this (metres) do not count — touching is allowed,
+      as in the antipodal sampler (obstacles are inflated by ``margin − tolerance``). The belief check
+      ignores it (a voxel map cannot resolve it).
     unknown_is_occupied: belief voxels whose uncertainty exceeds ``unknown_uncertainty`` are obstacles.
     unknown_uncertainty: threshold on 2/(α+β) (1 at the Beta(1, 1) prior) above which a voxel is unknown.
     check_shelf: test the shelf boards.
@@ -94,6 +109,9 @@ class CollisionConfig:
   approach_samples: int = 17
   margin: float = 0.0
   occupancy_threshold: float = 0.5
+  exempt_gap: bool = True
+  gap_tolerance: float = 0.002
+  tolerance: float = 0.0
   unknown_is_occupied: bool = False
   unknown_uncertainty: float = 0.9
   check_shelf: bool = True
@@ -106,7 +124,7 @@ class CollisionConfig:
     for name in ("point_spacing", "finger_point_spacing"):
       if not float(getattr(self, name)) > 0:
         raise ValueError(f"CollisionConfig.{name} must be positive, got {getattr(self, name)!r}")
-    for name in ("approach_distance", "open_margin", "front_clearance", "margin"):
+    for name in ("approach_distance", "open_margin", "front_clearance", "margin", "gap_tolerance", "tolerance"):
       if not float(getattr(self, name)) >= 0:
         raise ValueError(f"CollisionConfig.{name} must be ≥ 0, got {getattr(self, name)!r}")
     if not _is_int(self.approach_samples) or int(self.approach_samples) < 2:
@@ -121,6 +139,11 @@ class CollisionConfig:
       raise ValueError(f"CollisionConfig.pairs_per_grasp must be a positive integer or None, got {self.pairs_per_grasp!r}")
     if not _is_int(self.chunk_size) or int(self.chunk_size) < 1:
       raise ValueError(f"CollisionConfig.chunk_size must be a positive integer, got {self.chunk_size!r}")
+
+  @property
+  def scene_margin(self) -> float:
+    """How far the scene check inflates the true obstacles: ``margin − tolerance`` (may be negative)."""
+    return float(self.margin) - float(self.tolerance)
 
   @property
   def path_skill(self) -> SkillConfig:
@@ -281,16 +304,27 @@ def belief_grasp_collisions_unchecked(belief, pos, rot, width, grid, shelf, spec
   rot = jnp.asarray(rot, jnp.float32)
   width = jnp.asarray(width, jnp.float32)
 
-  def lookup(x):  # (..., 3) → bool
+  palm_top = spec.palm_z[1]
+
+  def lookup(x, p, r, w_open):  # (..., 3) → bool: an obstacle voxel (not in the gap of the grasp at p, r)
     ijk = jnp.floor((x - origin) / vs).astype(jnp.int32)
     ok = jnp.all((ijk >= 0) & (ijk < jnp.array(grid.shape)), -1)
     idx = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
-    return ok & jnp.take(flat, jnp.where(ok, idx, 0))
+    hit = ok & jnp.take(flat, jnp.where(ok, idx, 0))
+    if cfg.tolerance > 0:  # voxels shrunk by the tolerance: shallower penetrations do not count
+      f = (x - origin) / vs - ijk.astype(jnp.float32)
+      e = min(float(cfg.tolerance) / vs, 0.5)
+      hit = hit & jnp.all((f > e) & (f < 1.0 - e), -1)
+    if cfg.exempt_gap:
+      local = L.matmul(origin + (ijk.astype(jnp.float32) + 0.5) * vs - p, r)  # voxel centres, grasp frame
+      hit = hit & ~((jnp.abs(local[..., 0]) < 0.5 * w_open + cfg.gap_tolerance - cfg.margin) &
+                    (local[..., 2] > palm_top + cfg.margin))
+    return hit
 
   def one(p, r, w):
     x0, u1, len1, u2, len2 = approach_path(gp, p, r, w, spec, shelf, cfg)
     xs = x0[None] + (fr * len1)[:, None, None] * u1  # (S, Q, 3)
-    occ_s = lookup(xs)
+    occ_s = lookup(xs, p, r, jnp.clip(w + cfg.open_margin, 0.0, spec.max_width))
     at_o = jnp.any(occ_s[0])
     app_o = jnp.any(occ_s[1:])
     x1 = xs[-1]

@@ -101,7 +101,7 @@ class ProposerConfig:
   uncertainty_scale: float = 5.0
   kappa_b: float = 20.0
   kappa_a: float = 10.0
-  collision: CollisionConfig = CollisionConfig()
+  collision: CollisionConfig = CollisionConfig(tolerance=0.001)
 
   def __post_init__(self):
     for name in ("capacity", "num_contacts", "num_partners", "segment_samples", "pad_samples"):

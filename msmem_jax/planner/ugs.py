@@ -94,7 +94,8 @@ class UGSConfig:
     fpp_threshold: E[occupancy] that counts as surface in FPP.
     proposer: `ProposerConfig` of the geometric proposer (its capacity = |G'_t|).
     fusion: `FusionConfig` of FE-UMGF.
-    collision: `CollisionConfig` of the executability check against the belief.
+    collision: `CollisionConfig` of the executability check against the belief (fingers close on their
+      target; 1 mm tolerance: what it then accepts wrongly mostly grazes, see `grasp.collision`).
     min_affordance: executable grasps need E[q] ≥ this.
   """
 
@@ -102,7 +103,7 @@ class UGSConfig:
   fpp_threshold: float = 0.5
   proposer: ProposerConfig = ProposerConfig()
   fusion: FusionConfig = FusionConfig()
-  collision: CollisionConfig = CollisionConfig(pairs_per_grasp=None)
+  collision: CollisionConfig = CollisionConfig(pairs_per_grasp=None, tolerance=0.001)
   min_affordance: float = 0.5
 
   def __post_init__(self):

@@ -102,19 +102,19 @@ def _scene_impl(scene, pos, rot, width, library, shelf, spec, config):
   def shelf_flags(x0, u1, len1, u2, len2):
     if not cfg.check_shelf:
       return jnp.zeros((), bool), jnp.zeros((), bool)
-    at_s, s1, s2 = clip_boxes(lo_b, hi_b, x0, u1, len1, u2, len2, cfg.margin)
+    at_s, s1, s2 = clip_boxes(lo_b, hi_b, x0, u1, len1, u2, len2, cfg.scene_margin)
     return jnp.any(at_s), jnp.any(s1 | s2)
 
   def dense(p, r, w):
     x0, u1, len1, u2, len2 = approach_path(gp, p, r, w, spec, shelf, cfg)
-    at_o, h1, h2 = _clip_polytopes(polys.planes, polys.valid, x0[None], u1, len1, u2, len2, cfg.margin)
+    at_o, h1, h2 = _clip_polytopes(polys.planes, polys.valid, x0[None], u1, len1, u2, len2, cfg.scene_margin)
     return (jnp.any(at_o), jnp.any(h1 | h2)) + shelf_flags(x0, u1, len1, u2, len2)
 
   def boxes(p, r, w):
     """Path, shelf flags and the (cluster, object) pairs whose swept bounding boxes overlap."""
     x0, u1, len1, u2, len2 = approach_path(gp, p, r, w, spec, shelf, cfg)
     xc = x0[clusters]  # (nc, S, 3)
-    lo0, hi0 = xc.min(1) - cfg.margin, xc.max(1) + cfg.margin
+    lo0, hi0 = xc.min(1) - cfg.scene_margin, xc.max(1) + cfg.scene_margin
     d1, d2 = len1 * u1, len2 * u2
     lo1, hi1 = jnp.minimum(lo0, lo0 + d1), jnp.maximum(hi0, hi0 + d1)
     lo2, hi2 = lo0 + d1 + jnp.minimum(d2, 0.0), hi0 + d1 + jnp.maximum(d2, 0.0)
@@ -133,7 +133,7 @@ def _scene_impl(scene, pos, rot, width, library, shelf, spec, config):
     (flat,) = jnp.nonzero(ov.reshape(-1), size=cap, fill_value=0)
     ok = jnp.arange(cap) < count
     gi, ci, mi = flat // (nc * m), (flat // m) % nc, flat % m
-    at_p, h1, h2 = _clip_polytopes(polys.planes[mi], ok, xc[gi, ci], u1[gi], len1[gi], u2[gi], len2[gi], cfg.margin)
+    at_p, h1, h2 = _clip_polytopes(polys.planes[mi], ok, xc[gi, ci], u1[gi], len1[gi], u2[gi], len2[gi], cfg.scene_margin)
     seg = lambda v: jax.ops.segment_max(jnp.any(v, 1).astype(jnp.int32), gi, num_segments=c) > 0  # noqa: E731
     culled = (seg(at_p), seg(h1 | h2), at_s, app_s)
     return jax.lax.cond(count > cap, lambda: jax.vmap(dense)(p, r, w), lambda: culled)
