@@ -3,7 +3,8 @@ r"""UGS — uncertainty-aware grasp sampling (MS-MEM §III-C): grasp candidates 
 One step, pure and jittable with static shapes:
 
 1. **Surface.** Frontier point projection of the current belief (`grasp.fpp`, Eq. 12) from a coarse view
-   pool → ``fpp_points`` front-surface points with normals.
+   pool → ``fpp_points`` observed front-surface points with normals (never-observed prior voxels and
+   voxels on the shelf boards are not surface).
 2. **Hypotheses G'_t.** A grasp proposer on those points. Today the *geometric* antipodal proposer
    (`grasp.proposer.geometric_grasp_proposals`, a named baseline); FE-vMF plugs in through the
    ``proposer`` argument: a static (hashable) callable ``(params, belief, grid, surface, key) → GraspBuffer``
@@ -164,7 +165,7 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
     raise ValueError("proposer_params given without a proposer: the geometric proposer has no parameters")
   k_fpp, k_prop = jax.random.split(key)
   surface = frontier_point_projection(belief, pool, grid, k_fpp, n_points=config.fpp_points,
-                                      threshold=config.fpp_threshold)
+                                      threshold=config.fpp_threshold, shelf=shelf)
   if proposer is None:
     new = geometric_grasp_proposals(belief, grid, surface, k_prop, shelf, spec, config.proposer)
   else:
