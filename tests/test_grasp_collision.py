@@ -349,13 +349,12 @@ def test_belief_check_lets_fingers_close_on_their_target():
 
 
 def test_gap_exemption_hand_built():
-  """A box held between the pads is not an obstacle; the same box pushed into a finger, or a second box
-  beside the outer face of a finger, or a box behind the palm, still is."""
-  hx, hy, hz = SUGAR
-  x, y, z = 0.0, 0.32, hz + 0.02
-  cfg = C.CollisionConfig(include_forearm=False)
+  """A block held between the pads is not an obstacle; a block wider than the opening, a second block
+  reaching into a finger, or the block reaching past the palm's top face still are (1 cm voxels)."""
+  import dataclasses
+  x, y, z = -0.004, 0.32, 0.11  # the block's right face 1 mm beyond a plane of voxel centres
+  cfg = C.CollisionConfig(include_forearm=False, open_margin=0.004)  # 2 mm finger clearance
   centre = np.array([x, y, z])
-  vs = GRID.voxel_size
 
   def belief_of(boxes):
     cen = np.asarray(GRID.voxel_centers())
@@ -365,21 +364,21 @@ def test_gap_exemption_hand_built():
     return Belief(jnp.where(jnp.asarray(occ)[..., None], jnp.array([20.0, 1.0]), jnp.array([1.0, 20.0])),
                   jnp.ones(GRID.shape2d + (3,)))
 
-  # top-down grasp of a 4 cm wide block, closing along x, fingers open to 5 cm
+  # front approach (+y) to a 4 cm wide block, closing along x, pads at the block's depth centre
   w = 0.04
   half = np.array([0.5 * w, 0.03, 0.03])
   block = (centre - half, centre + half)
-  pose = R.contact_to_pose(np.array([[x - 0.5 * w, y, z + 0.01]]), (1.0, 0, 0), (0, 0, -1.0), np.array([w]))
+  pose = R.contact_to_pose(np.array([[x - 0.5 * w, y, z]]), (1.0, 0, 0), (0, 1.0, 0), np.array([w]))
   free = lambda boxes, c=cfg: bool(_belief_collisions(belief_of(boxes), GRID, pose.pos, pose.rot, pose.width,  # noqa: E731
                                                        config=c).free[0])
   assert free([block])
-  assert not free([block], C.CollisionConfig(include_forearm=False, exempt_gap=False))
-  wide = (centre - half - np.array([3 * vs, 0, 0]), centre + half + np.array([3 * vs, 0, 0]))
-  assert not free([wide])  # wider than the opening: the fingers land on it
-  side = (centre + np.array([0.5 * w + 0.005 + 0.008 + 0.002, -0.03, -0.03]),
-          centre + np.array([0.5 * w + 0.005 + 0.008 + 0.03, 0.03, 0.03]))
-  assert free([side])  # starts 2 mm beyond the outer pad face: no voxel centre at the finger
+  assert not free([block], dataclasses.replace(cfg, exempt_gap=False))  # its own target's voxel holds the pad
+  grow = np.array([0.015, 0.0, 0.0])
+  assert not free([(block[0] - grow, block[1] + grow)])  # wider than the opening: the fingers land on it
+  outer = 0.5 * w + 0.002 + max(SPEC.pad_size[0], SPEC.finger_size[0])  # the right finger's outer face
+  side = (centre + np.array([outer + 0.004, -0.03, -0.03]), centre + np.array([outer + 0.03, 0.03, 0.03]))
+  assert free([block, side])  # a neighbour beside the finger, not touching it
   side_in = (side[0] - np.array([0.012, 0, 0]), side[1])
-  assert not free([block, side_in])  # reaches 1 cm into the finger
-  tall = (centre - half, centre + half + np.array([0, 0, 0.08]))
-  assert not free([tall])  # reaches past the palm's top face
+  assert not free([block, side_in])  # the neighbour reaches into the finger
+  long = (block[0] - np.array([0.0, 0.08, 0.0]), block[1])
+  assert not free([long])  # the block reaches past the palm's top face towards the robot

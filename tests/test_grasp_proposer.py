@@ -128,11 +128,14 @@ def test_evidence_follows_observation():
   b_part = _propose(part, GRID, pts, key, config=CFG)
   vf, vp = np.asarray(b_full.valid), np.asarray(b_part.valid)
   assert vf.sum() >= 8 and vp.sum() >= 8
-  # the rule by hand for a fully observed q = 1 grasp: α = 1 + s_e, β = 1 + s_u · 2/21 (evidence 20 + 1)
-  np.testing.assert_allclose(np.asarray(b_full.alpha)[vf][0], 1 + CFG.evidence_scale, rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(b_full.beta)[vf][0], 1 + CFG.uncertainty_scale * 2 / 21, rtol=1e-4)
+  # the rule by hand for a fully observed q ≈ 1 grasp: α = 1 + s_e, β = 1 + s_u · 2/21 (evidence 20 + 1); q is 1
+  # up to the smooth width factor 1 − exp(−spare / width_margin), > 0.999 with ≥ 4 cm of spare stroke
+  np.testing.assert_allclose(np.asarray(b_full.alpha)[vf][0], 1 + CFG.evidence_scale, rtol=1e-3)
+  q = (float(np.asarray(b_full.alpha)[vf][0]) - 1) / CFG.evidence_scale
+  np.testing.assert_allclose(np.asarray(b_full.beta)[vf][0], 1 + CFG.evidence_scale * (1 - q) + CFG.uncertainty_scale * 2 / 21,
+                             rtol=1e-4)
   # half of the surface under the pads unobserved: half the α evidence, more β evidence
-  np.testing.assert_allclose(np.asarray(b_part.alpha)[vp][0], 1 + 0.5 * CFG.evidence_scale, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(b_part.alpha)[vp][0], 1 + 0.5 * CFG.evidence_scale, rtol=1e-3)
   assert np.mean(np.asarray(b_part.affordance)[vp]) < np.mean(np.asarray(b_full.affordance)[vf]) - 0.1
   assert np.mean(np.asarray(b_part.uncertainty)[vp]) > np.mean(np.asarray(b_full.uncertainty)[vf])
   assert np.mean(np.asarray(b_part.kappa_b)[vp]) < np.mean(np.asarray(b_full.kappa_b)[vf])

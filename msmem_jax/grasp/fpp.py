@@ -43,7 +43,8 @@ class _FirstHit(struct.PyTreeNode):
 def board_voxels(grid: GridSpec, shelf) -> np.ndarray:
   """``grid.shape`` bool (numpy): voxels whose cube touches or overlaps a board of ``shelf`` (`ShelfSpec.boxes`)."""
   lo, hi = (np.asarray(v, np.float64) for v in shelf.boxes())
-  c = np.asarray(grid.voxel_centers(), np.float64)[..., None, :]  # (nx, ny, nz, 1, 3)
+  axes = [grid.origin[i] + (np.arange(grid.shape[i]) + 0.5) * grid.voxel_size for i in range(3)]
+  c = np.stack(np.meshgrid(*axes, indexing="ij"), -1)[..., None, :]  # (nx, ny, nz, 1, 3) voxel centres
   h = 0.5 * grid.voxel_size + 1e-6
   return np.any(np.all((c + h >= lo) & (c - h <= hi), -1), -1)
 

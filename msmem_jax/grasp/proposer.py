@@ -10,14 +10,17 @@ a padded `GraspBuffer` with Beta affordance evidence, so the planner can pass th
    its width fits the stroke, and no sample on the segment between them is known free
    (E[occupancy] < ``free_threshold``: the pair must not span a gap between two objects). Each first
    contact keeps its most antipodal partner.
-2. **Contacts.** Surface points are voxel centres just inside the surface, so both contacts are moved
-   out by ``contact_offset`` (default one voxel) along ∓b: c = p₁ − δ b, w = ‖p₂ − p₁‖ + 2δ.
+2. **Contacts.** Surface points are voxel centres, on average half a voxel inside the surface, so both
+   contacts are moved out by ``contact_offset`` (default half a voxel) along ∓b: c = p₁ − δ b,
+   w = ‖p₂ − p₁‖ + 2δ — the width the contacts span, not inflated (the fingers open ``open_margin`` wider on
+   the way in, and the executability check lets them close on what lies between them).
 3. **Approach.** Candidate approaches tilt from the open front (+y) towards straight down (−z) by
    ``approach_elevations``; each is made ⟂ b by Gram–Schmidt (b primary) and skipped when that leaves less
    than half of it (sin∠(â, b) < 0.5). The first collision-free one in that order (`collision`'s belief
    check with ``collision`` config, approach path included) is kept.
 4. **Quality** q ∈ [0, 1] = antipodality × width margin × approach preference, with antipodality
-   (min(−n₁·b, n₂·b) − cos θ)/(1 − cos θ), width margin min(1, (max_width − w)/``width_margin``), and
+   (min(−n₁·b, n₂·b) − cos θ)/(1 − cos θ), width margin 1 − exp(−(max_width − w)/``width_margin``) (smooth:
+   0.63 at one ``width_margin`` of spare stroke, 0.98 at four), and
    approach preference 1 − elevation/180° (front 1, top-down 0.5). Colliding or non-antipodal → invalid.
 5. **Evidence** (the rule, Eq. 10 form α = e_α + 1, β = e_β + 1):
 
@@ -70,8 +73,8 @@ class ProposerConfig:
     friction: μ of the friction cone (half-angle atan μ).
     min_width: smallest contact distance ‖p₂ − p₁‖ (metres).
     contact_offset: how far each contact is moved out of its surface voxel along the baseline (metres;
-      None: one voxel).
-    width_margin: spare stroke (metres) from which the width factor of the quality is 1.
+      None: half a voxel).
+    width_margin: spare-stroke scale (metres) of the smooth width factor of the quality.
     segment_samples: samples between the two contacts that must not be known free.
     free_threshold: E[occupancy] below which a voxel is known free.
     approach_elevations: approach tilts (degrees) from the front (+y, 0) towards top-down (−z, 90), in
@@ -90,7 +93,7 @@ class ProposerConfig:
   friction: float = 0.5
   min_width: float = 0.005
   contact_offset: float | None = None
-  width_margin: float = 0.01
+  width_margin: float = 0.005
   segment_samples: int = 5
   free_threshold: float = 0.5
   approach_elevations: tuple[float, ...] = (0.0, 30.0, 60.0, 90.0)
@@ -143,7 +146,7 @@ def _draw(key, valid, n: int):
 def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   cfg = config
   vs = grid.voxel_size
-  offset = vs if cfg.contact_offset is None else float(cfg.contact_offset)
+  offset = 0.5 * vs if cfg.contact_offset is None else float(cfg.contact_offset)
   cos_t = 1.0 / math.sqrt(1.0 + cfg.friction ** 2)
   prob = expected_occupancy(belief)
   unc = occupancy_uncertainty(belief)
@@ -203,7 +206,7 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   pref = 1.0 - jnp.asarray(np.asarray(cfg.approach_elevations) / 180.0, jnp.float32)[first]
 
   # 3. quality and evidence
-  wfac = jnp.clip((spec.max_width - w) / cfg.width_margin, 0.0, 1.0)
+  wfac = -jnp.expm1(-jnp.maximum(spec.max_width - w, 0.0) / cfg.width_margin)
   q = jnp.where(ok, anti * wfac * pref, 0.0)
   y_ax = jnp.cross(a, bl)
   m = cfg.pad_samples
