@@ -2,6 +2,8 @@
 filter (belief and true scene), the evidence rule on fully / partly / un-observed beliefs, the FPP → proposals →
 FE-UMGF pipeline, and one proposal executed in C MuJoCo."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -139,9 +141,11 @@ def test_evidence_follows_observation():
   assert np.mean(np.asarray(b_part.affordance)[vp]) < np.mean(np.asarray(b_full.affordance)[vf]) - 0.1
   assert np.mean(np.asarray(b_part.uncertainty)[vp]) > np.mean(np.asarray(b_full.uncertainty)[vf])
   assert np.mean(np.asarray(b_part.kappa_b)[vp]) < np.mean(np.asarray(b_full.kappa_b)[vf])
-  # nothing observed: the proposals carry only uncertainty evidence, E[q] < 0.5, so fusion ignores them
+  # nothing observed: no known-free exit, so the march finds no partner; the sampled-partner rule proposes
+  # grasps that carry only uncertainty evidence, E[q] < 0.5, so fusion ignores them
   prior = uniform_prior(GRID, LIB.n_classes)
-  b_none = _propose(prior, GRID, pts, key, config=CFG)
+  assert not np.any(np.asarray(_propose(prior, GRID, pts, key, config=CFG).valid))
+  b_none = _propose(prior, GRID, pts, key, config=dataclasses.replace(CFG, partner_search="sample"))
   vn = np.asarray(b_none.valid)
   assert vn.sum() >= 8 and np.all(np.asarray(b_none.affordance)[vn] < 0.5)
   assert not bool(np.any(fuse(GraspBuffer.empty(16), b_none).valid))

@@ -4,7 +4,12 @@ Antipodal grasps on the belief's front-surface points (FPP, Eq. 12), scored geom
 a padded `GraspBuffer` with Beta affordance evidence, so the planner can pass them through
 `fusion.fuse` exactly like FE-vMF hypotheses. Steps (all static shapes, jittable):
 
-1. **Pairs.** ``num_contacts`` first contacts and ``num_partners`` partner candidates are drawn uniformly
+1. **Pairs.** ``num_contacts`` first contacts are drawn uniformly from the valid surface points; by default
+   (``partner_search="march"``) each one's partner is where the line p₁ − t n₁ leaves the believed object
+   (the first known-free voxel; b = −n₁, so the first contact is exactly antipodal and the far side's
+   occupancy normal must lie in the friction cone around b; width = the far voxel's centre along b plus half
+   a voxel, plus the near contact's offset). The original rule (``"sample"``): ``num_partners`` partner
+   candidates are drawn uniformly
    from the valid surface points (``key``). A pair (p₁, p₂) with baseline b = (p₂ − p₁)/‖·‖ is antipodal
    when both outward normals lie in the friction cone (half-angle atan μ): −n₁·b ≥ cos θ and n₂·b ≥ cos θ,
    its width fits the stroke, and no sample on the segment between them is known free
@@ -53,7 +58,7 @@ from msmem_jax._validate import instance_or_default
 from msmem_jax.belief import Belief, expected_occupancy, occupancy_uncertainty
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.collision import CollisionConfig, belief_grasp_collisions_unchecked
-from msmem_jax.grasp.fpp import SurfacePoints
+from msmem_jax.grasp.fpp import SurfacePoints, occupancy_normals
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.representation import contact_to_pose, orthonormalize
 from msmem_jax.robot.gripper import GripperSpec
@@ -85,6 +90,11 @@ class ProposerConfig:
     evidence_scale, uncertainty_scale: s_e and s_u of the evidence rule (module docstring).
     kappa_b, kappa_a: vMF concentrations at full observation.
     collision: `CollisionConfig` of the belief check.
+    partner_search: ``"march"`` (default): each first contact's partner is found across the object, by
+      marching from p₁ along −n₁ (half-voxel steps, up to the stroke) to the first known-free sample
+      (E[occupancy] < ``free_threshold``; unobserved interior counts as matter, outside the grid is no exit);
+      ``"sample"``: the best of ``num_partners`` surface points drawn at random (the original rule, which
+      needs both faces among the sampled front-surface points).
   """
 
   capacity: int = 64
@@ -105,6 +115,7 @@ class ProposerConfig:
   kappa_b: float = 20.0
   kappa_a: float = 10.0
   collision: CollisionConfig = CollisionConfig(tolerance=0.001)
+  partner_search: str = "march"
 
   def __post_init__(self):
     for name in ("capacity", "num_contacts", "num_partners", "segment_samples", "pad_samples"):
@@ -126,6 +137,8 @@ class ProposerConfig:
     for name in ("free_threshold", "observed_uncertainty"):
       if not 0.0 < float(getattr(self, name)) <= 1.0:
         raise ValueError(f"ProposerConfig.{name} must lie in (0, 1], got {getattr(self, name)!r}")
+    if self.partner_search not in ("march", "sample"):
+      raise ValueError(f"ProposerConfig.partner_search must be 'march' or 'sample', got {self.partner_search!r}")
     if not isinstance(self.collision, CollisionConfig):
       raise ValueError(f"ProposerConfig.collision must be a CollisionConfig, got {type(self.collision).__name__}")
 
@@ -161,30 +174,50 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
 
   k1, k2 = jax.random.split(key)
   i1, ok1 = _draw(k1, valid, cfg.num_contacts)
-  i2, ok2 = _draw(k2, valid, cfg.num_partners)
   p1, n1 = points[i1], normals[i1]
-  p2, n2 = points[i2], normals[i2]
-
-  # 1. antipodal pairs (num_contacts × num_partners)
-  d = p2[None] - p1[:, None]
-  dist = jnp.linalg.norm(d, axis=-1)
-  b = d / jnp.maximum(dist, 1e-9)[..., None]
-  c1 = -jnp.sum(n1[:, None] * b, -1)
-  c2 = jnp.sum(n2[None] * b, -1)
-  width = dist + 2 * offset
-  pair_ok = ok1[:, None] & ok2[None] & (dist >= cfg.min_width) & (width <= spec.max_width) & (c1 >= cos_t) & (c2 >= cos_t)
-  s = (jnp.arange(cfg.segment_samples) + 1.0) / (cfg.segment_samples + 1.0)
-  mids = p1[:, None, None] + s[:, None] * d[:, :, None]  # (n1, n2, S, 3)
-  known_free = voxel_values(prob, mids, 1.0) < cfg.free_threshold
-  pair_ok = pair_ok & ~jnp.any(known_free, -1)
-  anti = (jnp.minimum(c1, c2) - cos_t) / (1.0 - cos_t)
-  score = jnp.where(pair_ok, anti, -1.0)
-  j = jnp.argmax(score, axis=1)
   rows = jnp.arange(cfg.num_contacts)
-  ok = pair_ok[rows, j]
-  anti = jnp.clip(anti[rows, j], 0.0, 1.0)
-  bl = b[rows, j]
-  w = width[rows, j]
+  if cfg.partner_search == "march":
+    # 1. the partner across the object: march from p1 along −n1 to the first known-free sample
+    step = 0.5 * vs
+    t = (jnp.arange(int(math.ceil(spec.max_width / step))) + 1.0) * step  # (T,)
+    norm1 = jnp.linalg.norm(n1, axis=-1)
+    bl = -n1 / jnp.maximum(norm1, 1e-9)[:, None]
+    samples = p1[:, None] + t[None, :, None] * bl[:, None]  # (n1, T, 3)
+    free = voxel_values(prob, samples, 1.0) < cfg.free_threshold  # outside the grid is not an exit
+    exit_i = jnp.argmax(free, axis=1)
+    t_exit = t[exit_i]
+    far = p1 + (t_exit - step)[:, None] * bl  # the last sample inside
+    far_c = origin + (jnp.floor((far - origin) / vs) + 0.5) * vs  # its voxel's centre
+    w = offset + jnp.sum((far_c - p1) * bl, -1) + 0.5 * vs  # both surfaces half a voxel out of the centres
+    nf = occupancy_normals(prob, grid).reshape(-1, 3)
+    n2 = jnp.stack([voxel_values(nf[:, i], far, 0.0) for i in range(3)], -1)  # outward normal at the far side
+    c2 = jnp.sum(n2 * bl, -1)
+    ok = (ok1 & (norm1 > 0.5) & jnp.any(free, axis=1) & (w - 2 * offset >= cfg.min_width) & (w <= spec.max_width) &
+          (c2 >= cos_t))
+    anti = jnp.clip((c2 - cos_t) / (1.0 - cos_t), 0.0, 1.0)
+  else:
+    i2, ok2 = _draw(k2, valid, cfg.num_partners)
+    p2, n2 = points[i2], normals[i2]
+    # 1. antipodal pairs (num_contacts × num_partners)
+    d = p2[None] - p1[:, None]
+    dist = jnp.linalg.norm(d, axis=-1)
+    b = d / jnp.maximum(dist, 1e-9)[..., None]
+    c1 = -jnp.sum(n1[:, None] * b, -1)
+    c2 = jnp.sum(n2[None] * b, -1)
+    width = dist + 2 * offset
+    pair_ok = (ok1[:, None] & ok2[None] & (dist >= cfg.min_width) & (width <= spec.max_width) & (c1 >= cos_t) &
+               (c2 >= cos_t))
+    s = (jnp.arange(cfg.segment_samples) + 1.0) / (cfg.segment_samples + 1.0)
+    mids = p1[:, None, None] + s[:, None] * d[:, :, None]  # (n1, n2, S, 3)
+    known_free = voxel_values(prob, mids, 1.0) < cfg.free_threshold
+    pair_ok = pair_ok & ~jnp.any(known_free, -1)
+    anti = (jnp.minimum(c1, c2) - cos_t) / (1.0 - cos_t)
+    score = jnp.where(pair_ok, anti, -1.0)
+    j = jnp.argmax(score, axis=1)
+    ok = pair_ok[rows, j]
+    anti = jnp.clip(anti[rows, j], 0.0, 1.0)
+    bl = b[rows, j]
+    w = width[rows, j]
   contact = p1 - offset * bl
 
   # 2. approaches, in order of preference; the first collision-free one is kept
@@ -214,7 +247,7 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   patch = (grid_u[:, None, None, None] * spec.pad_size[1] * y_ax[None, None] +
            grid_u[None, :, None, None] * spec.pad_size[2] * a[None, None])  # (m, m, n1, 3) pad footprints
   patch = jnp.moveaxis(patch.reshape(m * m, -1, 3), 0, 1)  # (n1, m², 3)
-  p_far = contact + (w - offset)[:, None] * bl  # the second contact's surface voxel
+  p_far = contact + (w - offset)[:, None] * bl  # (near) the second contact's surface voxel
   under = jnp.concatenate([p1[:, None] + patch, p_far[:, None] + patch], axis=1)  # (n1, 2m², 3)
   u_pads = voxel_values(unc, under, 1.0)
   f_obs = jnp.mean((u_pads < cfg.observed_uncertainty).astype(jnp.float32), -1)
