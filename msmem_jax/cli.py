@@ -62,12 +62,11 @@ def action_detail(step) -> str:
 
 def action_counts(steps) -> str:
   """The summary line of a list of `StepLog` records: how many views, pushes and grasps (and grasps that held)."""
-  acts = [s.action for s in steps]
-  n = {a: acts.count(a) for a in ("view", "push", "grasp")}
-  ok = sum(1 for s in steps if s.action == "grasp" and s.success)
-  words = {"view": ("view", "views"), "push": ("push", "pushes"), "grasp": ("grasp", "grasps")}
-  text = ", ".join(f"{n[a]} {words[a][n[a] != 1]}" for a in words)
-  return f"{len(acts)} actions: {text}" + (f" ({ok} succeeded)" if n["grasp"] else "")
+  from msmem_jax.eval.figures import action_count_text  # matplotlib stays lazy: figures imports it per figure
+
+  grasps = [s for s in steps if s.action == "grasp"]
+  ok = sum(1 for s in grasps if s.success)
+  return f"{len(steps)} actions: {action_count_text(steps)}" + (f" ({ok} succeeded)" if grasps else "")
 
 
 def _cell(v) -> str:

@@ -545,15 +545,6 @@ def _object_iterations(grid: GridSpec, params: DOIGParams) -> int:
   return max(1, int(round(params.max_object_size / grid.voxel_size)))
 
 
-def _cell_of(xy, grid: GridSpec):
-  """Cell indices (i, j) of world points ``(..., 2)`` and whether they lie in the grid."""
-  xy = jnp.asarray(xy, jnp.float32)
-  i = jnp.floor((xy[..., 0] - grid.origin[0]) / grid.voxel_size).astype(jnp.int32)
-  j = jnp.floor((xy[..., 1] - grid.origin[1]) / grid.voxel_size).astype(jnp.int32)
-  ok = (i >= 0) & (i < grid.shape[0]) & (j >= 0) & (j < grid.shape[1])
-  return jnp.clip(i, 0, grid.shape[0] - 1), jnp.clip(j, 0, grid.shape[1] - 1), ok
-
-
 def _shift_cells(mask, di, dj):
   """``mask`` ``(nx, ny)`` shifted by (di, dj) cells (traced), uncovered cells False."""
   nx, ny = mask.shape
@@ -598,7 +589,7 @@ def push_own_cells(before: Belief, start_xy, end_xy, grid: GridSpec, params: DOI
   n = 2 * (nx + ny) + 1  # ≥ 2 samples per cell along any segment inside the grid
   s = jnp.linspace(0.0, 1.0, n)
   pts = start[None] + s[:, None] * (end - start)[None]
-  i, j, ok = _cell_of(pts, grid)
+  i, j, ok = grid.cell_of(pts)
   rho = estimated_class(before)
   touch = ok & (rho[i, j] > 0)
   first = jnp.argmax(touch)

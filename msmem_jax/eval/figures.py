@@ -20,15 +20,23 @@ CURVES = (("occupancy_miou", "occupancy mIoU", "mIoU (free / occupied)"),
           ("drops", "dropped objects", "objects dropped"))
 #: The skills in plotting order and their colour and marker (curves, action strip and top-down overlays).
 ACTIONS = ("view", "push", "grasp")
+_PLURAL = {"view": "views", "push": "pushes", "grasp": "grasps"}
 ACTION_STYLE = {"view": ("#9ecae1", "o"), "push": ("#ff7f0e", ">"), "grasp": ("#d62728", "*")}
 #: Policy line colours, none of them an action colour.
 POLICY_COLOURS = ("black", "tab:green", "tab:purple", "tab:brown", "tab:cyan", "tab:olive", "tab:pink", "tab:gray")
+
 #: Fixed y-ranges: IoUs live in [0, 1]; displacement and drops start at 0 and show at least this range, so an
 #: all-zero series sits on a meaningful axis instead of an autoscaled one around 0.
 BOUNDED = ("occupancy_miou", "occupancy_iou_occupied", "semantic_miou")
 MIN_RANGE = {"displacement": 0.01, "drops": 1.0}
 #: Most episode rows the action strip draws; beyond that it shows one row per policy (the most frequent action).
 MAX_STRIP_ROWS = 24
+
+
+def action_count_text(steps) -> str:
+  """``"8 views, 4 pushes, 1 grasp"``: how many of ``steps`` (`StepLog` records) are of each skill."""
+  counts = {a: sum(s.action == a for s in steps) for a in ACTIONS}
+  return ", ".join(f"{counts[a]} {a if counts[a] == 1 else _PLURAL[a]}" for a in ACTIONS)
 
 
 def _plt():
@@ -171,10 +179,8 @@ def belief_figure(path: str, result, grid, class_names: Sequence[str] | None = N
   handles = [Patch(facecolor=colours[c], edgecolor="black", label=f"{c}: {names[c]}")
              for c in sorted(present) if 0 <= c < n]
   fig.legend(handles=handles + _action_handles(), loc="outside right center", fontsize=8, title="classes / actions")
-  counts = {a: sum(s.action == a for s in steps[1:]) for a in ACTIONS}
-  plural = {"view": "views", "push": "pushes", "grasp": "grasps"}
   fig.suptitle(f"policy {result.policy}: belief after the first view (start) and after the episode (end); actions: "
-               + ", ".join(f"{counts[a]} {a if counts[a] == 1 else plural[a]}" for a in ACTIONS))
+               + action_count_text(steps[1:]))
   fig.savefig(path, dpi=80)
   plt.close(fig)
   return path

@@ -149,11 +149,23 @@ class GridSpec:
       raise ValueError(f"index must have shape (..., 3), got {idx.shape}")
     return jnp.asarray(self.origin, jnp.float32) + (idx.astype(jnp.float32) + 0.5) * self.voxel_size
 
+  def voxel_centers_numpy(self) -> np.ndarray:
+    """All voxel centres, ``(nx, ny, nz, 3)`` float64 numpy (host-side constants, also inside traced code)."""
+    axes = [self.origin[a] + (np.arange(n) + 0.5) * self.voxel_size for a, n in enumerate(self.shape)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
   def voxel_centers(self):
     """All voxel centres, ``(nx, ny, nz, 3)`` float32."""
-    axes = [self.origin[a] + (np.arange(n) + 0.5) * self.voxel_size for a, n in enumerate(self.shape)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    return jnp.asarray(grid, dtype=jnp.float32)
+    return jnp.asarray(self.voxel_centers_numpy(), dtype=jnp.float32)
+
+  def cell_of(self, xy):
+    """Top-down cell ``(i, j, inside)`` of world points ``xy`` ``(..., 2)`` (or more trailing coordinates, of
+    which x and y are used): indices clipped to the map, ``inside`` False where the point lies off it."""
+    xy = jnp.asarray(xy)
+    i = jnp.floor((xy[..., 0] - self.origin[0]) / self.voxel_size).astype(jnp.int32)
+    j = jnp.floor((xy[..., 1] - self.origin[1]) / self.voxel_size).astype(jnp.int32)
+    ok = (i >= 0) & (i < self.shape[0]) & (j >= 0) & (j < self.shape[1])
+    return jnp.clip(i, 0, self.shape[0] - 1), jnp.clip(j, 0, self.shape[1] - 1), ok
 
   def cell_centers_2d(self):
     """Top-down cell centres ``(nx, ny, 2)`` float32 (x, y)."""

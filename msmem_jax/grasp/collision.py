@@ -87,9 +87,9 @@ class CollisionConfig:
       the fingers, in front of the palm) are not obstacles — the fingers close on them (module docstring).
     gap_tolerance: the gap reaches this far (metres) into the fingers' inner faces: a target whose face is
       slanted within the friction cone has voxel centres a little beyond w_open/2 at the pad edges.
-    tolerance: scene check: penetrations shallower than this (metres) do not count — touching is allowed,
-      as in the antipodal sampler (obstacles are inflated by ``margin − tolerance``). The belief check
-      ignores it (a voxel map cannot resolve it).
+    tolerance: penetrations shallower than this (metres) do not count — touching is allowed, as in the
+      antipodal sampler: the scene check inflates the obstacles by ``margin − tolerance``, the belief check
+      shrinks each voxel by it on every side (a gripper point within it of a voxel's faces does not hit).
     unknown_is_occupied: belief voxels whose uncertainty exceeds ``unknown_uncertainty`` are obstacles.
     unknown_uncertainty: threshold on 2/(α+β) (1 at the Beta(1, 1) prior) above which a voxel is unknown.
     check_shelf: test the shelf boards.
@@ -307,12 +307,13 @@ def belief_grasp_collisions_unchecked(belief, pos, rot, width, grid, shelf, spec
   palm_top = spec.palm_z[1]
 
   def lookup(x, p, r, w_open):  # (..., 3) → bool: an obstacle voxel (not in the gap of the grasp at p, r)
-    ijk = jnp.floor((x - origin) / vs).astype(jnp.int32)
+    u = (x - origin) / vs
+    ijk = jnp.floor(u).astype(jnp.int32)
     ok = jnp.all((ijk >= 0) & (ijk < jnp.array(grid.shape)), -1)
     idx = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
     hit = ok & jnp.take(flat, jnp.where(ok, idx, 0))
     if cfg.tolerance > 0:  # voxels shrunk by the tolerance: shallower penetrations do not count
-      f = (x - origin) / vs - ijk.astype(jnp.float32)
+      f = u - ijk.astype(jnp.float32)
       e = min(float(cfg.tolerance) / vs, 0.5)
       hit = hit & jnp.all((f > e) & (f < 1.0 - e), -1)
     if cfg.exempt_gap:

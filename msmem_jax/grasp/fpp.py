@@ -43,8 +43,7 @@ class _FirstHit(struct.PyTreeNode):
 def board_voxels(grid: GridSpec, shelf) -> np.ndarray:
   """``grid.shape`` bool (numpy): voxels whose cube touches or overlaps a board of ``shelf`` (`ShelfSpec.boxes`)."""
   lo, hi = (np.asarray(v, np.float64) for v in shelf.boxes())
-  axes = [grid.origin[i] + (np.arange(grid.shape[i]) + 0.5) * grid.voxel_size for i in range(3)]
-  c = np.stack(np.meshgrid(*axes, indexing="ij"), -1)[..., None, :]  # (nx, ny, nz, 1, 3) voxel centres
+  c = grid.voxel_centers_numpy()[..., None, :]  # (nx, ny, nz, 1, 3)
   h = 0.5 * grid.voxel_size + 1e-6
   return np.any(np.all((c + h >= lo) & (c - h <= hi), -1), -1)
 
@@ -110,11 +109,10 @@ def frontier_point_projection(belief: Belief, pool: ViewPool, grid: GridSpec, ke
   if max_uncertainty is not None and not 0.0 < float(max_uncertainty) <= 1.0:
     raise ValueError(f"max_uncertainty must lie in (0, 1] or be None, got {max_uncertainty!r}")
   prob = expected_occupancy(belief)
-  observed = jnp.ones(grid.shape, bool)
-  if max_uncertainty is not None:
-    observed = occupancy_uncertainty(belief) < max_uncertainty
+  observed = None if max_uncertainty is None else occupancy_uncertainty(belief) < max_uncertainty
   if shelf is not None:
-    observed = observed & ~jnp.asarray(board_voxels(grid, shelf))
+    boards = ~jnp.asarray(board_voxels(grid, shelf))
+    observed = boards if observed is None else observed & boards
   mask = surface_voxels(prob, pool, grid, threshold, views, near, far, observed).reshape(-1)
   n = grid.num_voxels
   k = min(int(n_points), n)

@@ -166,11 +166,13 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   nx, ny, nz = grid.shape
   origin = jnp.asarray(grid.origin, jnp.float32)
 
-  def voxel_values(field, x, outside):
+  def voxel_values(field, x, outside):  # field (nx, ny, nz, ...) at points x (..., 3) → (...) + field's trailing
     ijk = jnp.floor((x - origin) / vs).astype(jnp.int32)
     ok = jnp.all((ijk >= 0) & (ijk < jnp.array(grid.shape)), -1)
     flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
-    return jnp.where(ok, jnp.take(field.reshape(-1), jnp.where(ok, flat, 0)), outside)
+    rest = field.shape[3:]
+    vals = jnp.take(field.reshape((-1,) + rest), jnp.where(ok, flat, 0), axis=0)
+    return jnp.where(ok.reshape(ok.shape + (1,) * len(rest)), vals, outside)
 
   k1, k2 = jax.random.split(key)
   i1, ok1 = _draw(k1, valid, cfg.num_contacts)
@@ -189,8 +191,7 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
     far = p1 + (t_exit - step)[:, None] * bl  # the last sample inside
     far_c = origin + (jnp.floor((far - origin) / vs) + 0.5) * vs  # its voxel's centre
     w = offset + jnp.sum((far_c - p1) * bl, -1) + 0.5 * vs  # both surfaces half a voxel out of the centres
-    nf = occupancy_normals(prob, grid).reshape(-1, 3)
-    n2 = jnp.stack([voxel_values(nf[:, i], far, 0.0) for i in range(3)], -1)  # outward normal at the far side
+    n2 = voxel_values(occupancy_normals(prob, grid), far, 0.0)  # outward normal at the far side
     c2 = jnp.sum(n2 * bl, -1)
     ok = (ok1 & (norm1 > 0.5) & jnp.any(free, axis=1) & (w - 2 * offset >= cfg.min_width) & (w <= spec.max_width) &
           (c2 >= cos_t))

@@ -107,13 +107,6 @@ def footprint(belief: Belief, config: GeometricPredictorConfig = GeometricPredic
   return jnp.any(expected_occupancy(belief) > config.occupied, axis=-1)
 
 
-def _cell(xy, grid: GridSpec):
-  i = jnp.floor((xy[0] - grid.origin[0]) / grid.voxel_size).astype(jnp.int32)
-  j = jnp.floor((xy[1] - grid.origin[1]) / grid.voxel_size).astype(jnp.int32)
-  ok = (i >= 0) & (i < grid.shape[0]) & (j >= 0) & (j < grid.shape[1])
-  return jnp.clip(i, 0, grid.shape[0] - 1), jnp.clip(j, 0, grid.shape[1] - 1), ok
-
-
 def _one_cell(i, j, ok, grid: GridSpec):
   return jnp.zeros(grid.shape2d, bool).at[i, j].set(ok)
 
@@ -190,7 +183,7 @@ class GeometricPredictor:
     foot = footprint(belief, cfg)
     s = jnp.linspace(0.0, 1.0, cfg.segment_samples)
     pts = start[None] + s[:, None] * (end - start)[None]
-    i, j, ok = jax.vmap(lambda p: _cell(p, grid))(pts)
+    i, j, ok = grid.cell_of(pts)
     touch = ok & foot[i, j]
     first = jnp.argmax(touch)
     hit = jnp.any(touch)
@@ -212,7 +205,7 @@ class GeometricPredictor:
   def grasp(self, params, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
     _no_params(params, "GeometricPredictor")
     cfg = self.config
-    i, j, ok = _cell(jnp.asarray(center_xy, jnp.float32), grid)
+    i, j, ok = grid.cell_of(jnp.asarray(center_xy, jnp.float32))
     foot = footprint(belief, cfg)
     seed = _one_cell(i, j, ok, grid)
     # the grasp centre lies between the fingers, usually on the object; else take what the fingers touch
