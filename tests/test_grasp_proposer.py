@@ -79,13 +79,15 @@ def test_isolated_box_proposals_and_execution():
   # the 8.9 × 17.5 cm sides exceed the 8.5 cm stroke: every grasp closes across the 3.8 cm side
   assert np.all(np.abs(b[:, 0]) > 0.95)
   assert np.all((w >= 2 * SUGAR.half_extents[0]) & (w <= SPEC.max_width))
-  # both contacts lie just outside the box faces (within a voxel)
+  # both contacts lie just outside the box faces: the free boundary is within half a voxel of the true face
+  # (a voxel's centre decides it) and found to within an eighth of a voxel, plus the half-voxel contact offset
+  tol = 1.125 * GRID.voxel_size + 1e-6
   lo = np.asarray(scene.pos[0]) - SUGAR.half_extents
   hi = np.asarray(scene.pos[0]) + SUGAR.half_extents
   for c in (c1, c2):
     gap = np.maximum(np.maximum(lo - c, c - hi), 0.0)
-    assert np.all(np.linalg.norm(gap, axis=1) <= GRID.voxel_size + 1e-6)
-    assert np.all(np.abs(np.abs(c[:, 0] - float(scene.pos[0, 0])) - SUGAR.half_extents[0]) <= GRID.voxel_size + 1e-6)
+    assert np.all(np.linalg.norm(gap, axis=1) <= tol)
+    assert np.all(np.abs(np.abs(c[:, 0] - float(scene.pos[0, 0])) - SUGAR.half_extents[0]) <= tol)
   # approach ⟂ baseline, towards the shelf (+y) or downwards
   a = np.asarray(buf.mu_ahat)[v]
   assert np.all(np.abs(np.sum(a * b, 1)) < 1e-5) and np.all(a[:, 1] > -1e-6) and np.all(a[:, 2] < 1e-6)
@@ -186,3 +188,73 @@ def test_validation():
     PR.geometric_grasp_proposals(belief, GridSpec((0, 0, 0), 0.02, (4, 4, 4)), pts, jax.random.key(0))
   out = _propose(belief, GRID, pts, jax.random.key(0), config=CFG)  # no surface points
   assert out.capacity == CFG.capacity and not bool(np.any(out.valid))
+
+
+def test_dense_scene_proposals_are_executable_and_mostly_truly_free():
+  """Dense sampled scenes (test seeds), certain ground-truth belief, FPP front surface: every returned grasp passes
+  the belief check it was filtered by (the buffer's ``valid`` rows are the checked ones), fits the stroke, and
+  most are collision-free in the true scene (exact polytope check)."""
+  from msmem_jax.sim.scene import SceneConfig, sample_scene
+  shelf = RB.ShelfSpec()
+  pool = ViewPool.create(viewpoint_pool(ViewPoolLayout(nx=4, nz=3)), Intrinsics.from_fov(58.0, 64, 48), stride=1)
+  cfg = dataclasses.replace(CFG, num_contacts=256, capacity=64)
+  coll = cfg.collision
+  n_valid = n_true = 0
+  for seed in (21, 22, 23):
+    scene = sample_scene(jax.random.key(seed), SceneConfig())
+    belief, _ = gt_belief(scene)
+    surf = frontier_point_projection(belief, pool, GRID, jax.random.key(seed), n_points=N_POINTS, shelf=shelf)
+    buf = _propose(belief, GRID, surf, jax.random.key(seed), shelf=shelf, config=cfg)
+    v = np.asarray(buf.valid)
+    assert v.sum() >= 5, seed
+    pose = R.buffer_to_pose(buf)
+    res_b = _belief_collisions(belief, GRID, pose.pos, pose.rot, pose.width, shelf, SPEC, coll)
+    assert np.all(np.asarray(res_b.free)[v]), seed
+    w = np.asarray(buf.width)[v]
+    assert np.all((w >= cfg.min_width) & (w <= SPEC.max_width + 1e-6))
+    a = np.asarray(buf.mu_ahat)[v]
+    assert np.all(a[:, 1] > 0.8)  # from the open front, within the approach set's yaw and elevation
+    res_s = SC.scene_grasp_collisions(scene, np.asarray(pose.pos)[v], np.asarray(pose.rot)[v], w, LIB, shelf, SPEC,
+                                      coll)
+    n_valid += int(v.sum())
+    n_true += int(np.asarray(res_s.free).sum())
+  assert n_true >= 0.5 * n_valid, (n_true, n_valid)
+
+
+def test_span_rejects_contacts_on_slanted_faces():
+  """Fully observed hand-built beliefs. A wedge that widens behind its front edge (faces at ±45° to the approach,
+  90° apart: no antipodal pair) gets no grasp from the slant check, but without it the pads' centre line
+  alone looks like a fine 4–5 cm grasp across it. A box turned 45° about z: every proposal closes
+  on a pair of its faces within the friction cone."""
+  c = np.asarray(GRID.voxel_centers())
+  x, y, z = c[..., 0], c[..., 1], c[..., 2]
+  y0 = 0.05
+  wedge = (np.abs(x) <= (y - y0) + 0.01) & (y >= y0) & (y <= y0 + 0.06) & (z >= 0.02) & (z <= 0.15)
+
+  def certain(occ):
+    ev = np.where(occ[..., None], [20.0, 1.0], [1.0, 20.0]).astype(np.float32)
+    return Belief(jnp.asarray(ev), jnp.ones(GRID.shape2d + (LIB.n_classes,)))
+
+  wb = certain(wedge)
+  pts = surface_points(wb, wedge)
+  # the fingers' deeper half would hit the widening wedge too: leave the belief's obstacles out of the
+  # collision check (E = 20/21 stays below the threshold) so that only the slant check decides
+  blind = dataclasses.replace(CFG, collision=dataclasses.replace(CFG.collision, occupancy_threshold=0.99))
+  assert not np.any(np.asarray(_propose(wb, GRID, pts, jax.random.key(5), config=blind).valid))
+  loose = _propose(wb, GRID, pts, jax.random.key(5), config=dataclasses.replace(blind, slant_depth=0.0))
+  assert np.asarray(loose.valid).sum() >= 1
+
+  scene = make_scene([("baking_mix_box", 0.0, 0.15)])
+  yaw = np.deg2rad(45.0)
+  quat = np.asarray(scene.quat).copy()
+  quat[0] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+  scene = scene.replace(quat=jnp.asarray(quat, jnp.float32))
+  belief, occ = gt_belief(scene)
+  buf = _propose(belief, GRID, surface_points(belief, occ), jax.random.key(5), config=CFG)
+  v = np.asarray(buf.valid)
+  assert v.sum() >= 1
+  b = np.asarray(buf.mu_b)[v][:, :2]
+  b = b / np.linalg.norm(b, axis=1, keepdims=True)
+  normals = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])  # the two face-normal axes (xy)
+  angle = np.degrees(np.arccos(np.clip(np.max(np.abs(b @ normals.T), axis=1), -1.0, 1.0)))
+  assert angle.max() <= np.degrees(np.arctan(CFG.friction)) + 3.0, angle
