@@ -187,24 +187,17 @@ def _draw(key, valid, n: int):
 
 def _voxel_values(field, x, outside, grid: GridSpec):
   """``field`` (nx, ny, nz, ...) at points ``x`` (..., 3) → (...) + field's trailing axes; ``outside`` off the grid."""
-  nx, ny, nz = grid.shape
-  origin = jnp.asarray(grid.origin, jnp.float32)
-  ijk = jnp.floor((x - origin) / grid.voxel_size).astype(jnp.int32)
-  ok = jnp.all((ijk >= 0) & (ijk < jnp.array(grid.shape)), -1)
-  flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
+  ijk = grid.world_to_index(x)
+  ok = grid.in_bounds(ijk)
   rest = field.shape[3:]
-  vals = jnp.take(field.reshape((-1,) + rest), jnp.where(ok, flat, 0), axis=0)
+  vals = jnp.take(field.reshape((-1,) + rest), jnp.where(ok, grid.flat_index(ijk), 0), axis=0)
   return jnp.where(ok.reshape(ok.shape + (1,) * len(rest)), vals, outside)
 
 
-def _voxel_centre(x, grid: GridSpec):
-  origin = jnp.asarray(grid.origin, jnp.float32)
-  return origin + (jnp.floor((x - origin) / grid.voxel_size) + 0.5) * grid.voxel_size
-
-
-def _approach_set(cfg: "ProposerConfig"):
-  """Unit approaches (K, 3) of the yaw × elevation set, their horizontal baselines b ⟂ a, and preferences."""
-  yaw, el = np.meshgrid(np.deg2rad(cfg.approach_yaws), np.deg2rad(cfg.approach_elevations), indexing="ij")
+def _approach_set(yaws, elevations):
+  """Unit approaches (K, 3) of the yaw × elevation set (degrees), their horizontal baselines b ⟂ a, and
+  preferences."""
+  yaw, el = np.meshgrid(np.deg2rad(yaws), np.deg2rad(elevations), indexing="ij")
   yaw, el = yaw.reshape(-1), el.reshape(-1)
   a = np.stack([np.sin(yaw) * np.cos(el), np.cos(yaw) * np.cos(el), -np.sin(el)], -1)
   b = np.stack([np.cos(yaw), -np.sin(yaw), np.zeros_like(yaw)], -1)  # horizontal, ⟂ a (b = x at yaw 0)
@@ -221,7 +214,8 @@ def _first_free(prob, start, direction, t, cfg, grid):
 
 def _span(p1, ok1, prob, grid, spec, cfg, offset, cos_t, step):
   """"span" candidates: per surface point the best grasps over the approach set (module docstring, step 1)."""
-  a_k, b_k, pref_k = (jnp.asarray(x, jnp.float32) for x in _approach_set(cfg))  # (K, 3), (K, 3), (K,)
+  a_k, b_k, pref_k = (jnp.asarray(x, jnp.float32)  # (K, 3), (K, 3), (K,)
+                      for x in _approach_set(cfg.approach_yaws, cfg.approach_elevations))
   nk = a_k.shape[0]
   fine = 0.5 * step  # quarter-voxel samples: the known-free boundary to within an eighth of a voxel
   t = (jnp.arange(int(math.ceil(spec.max_width / fine))) + 1.0) * fine  # (T,)
@@ -279,7 +273,8 @@ def _pairs(p1, n1, ok1, k2, points, normals, valid, prob, grid, spec, cfg, offse
     has, exit_i = _first_free(prob, p1, bl, t, cfg, grid)
     t_exit = t[exit_i]
     far = p1 + (t_exit - step)[:, None] * bl  # the last sample inside
-    w = offset + jnp.sum((_voxel_centre(far, grid) - p1) * bl, -1) + 0.5 * grid.voxel_size  # surfaces half a voxel out
+    far_c = grid.index_to_world(grid.world_to_index(far))  # its voxel's centre
+    w = offset + jnp.sum((far_c - p1) * bl, -1) + 0.5 * grid.voxel_size  # surfaces half a voxel out
     n2 = _voxel_values(occupancy_normals(prob, grid), far, 0.0, grid)  # outward normal at the far side
     c2 = jnp.sum(n2 * bl, -1)
     ok = (ok1 & (norm1 > 0.5) & has & (w - 2 * offset >= cfg.min_width) & (w <= spec.max_width) & (c2 >= cos_t))
@@ -309,7 +304,7 @@ def _pairs(p1, n1, ok1, k2, points, normals, valid, prob, grid, spec, cfg, offse
     w = width[rows, j]
   contact = p1 - offset * bl
   # approaches in order of preference (elevations at yaw 0), each made ⟂ b; all are checked, the first free is kept
-  a_k, _, pref_k = (jnp.asarray(x, jnp.float32) for x in _approach_set(dataclasses.replace(cfg, approach_yaws=(0.0,))))
+  a_k, _, pref_k = (jnp.asarray(x, jnp.float32) for x in _approach_set((0.0,), cfg.approach_elevations))
   ne = a_k.shape[0]
   bb = jnp.broadcast_to(bl[:, None], (cfg.num_contacts, ne, 3))
   resid = jnp.linalg.norm(a_k[None] - jnp.sum(a_k[None] * bb, -1, keepdims=True) * bb, axis=-1)
@@ -370,16 +365,15 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   mass = jnp.where(ok, e_a / (e_a + e_b + 2.0), -1.0)
   cap = cfg.capacity
   k = min(cap, cfg.num_contacts)
-  top, idx = jax.lax.top_k(mass, k)
-  keep = top >= 0
+  _, idx = jax.lax.top_k(mass, k)
 
-  def pad(x, fill, ordered=False):  # x per point (or already in top-k order) → (cap, ...) in top-k order
-    x = x if ordered else x[idx]
+  def pad(x, fill):  # per point → (cap, ...) in top-k order
+    x = x[idx]
     if k < cap:
       x = jnp.concatenate([x, jnp.broadcast_to(jnp.asarray(fill, x.dtype), (cap - k,) + x.shape[1:])])
     return x
 
-  v = pad(keep, False, ordered=True)  # keep is in top-k order already
+  v = pad(ok, False)
   mask = lambda x, fill: jnp.where(v.reshape(v.shape + (1,) * (x.ndim - 1)), x, fill)  # noqa: E731
   return GraspBuffer(
       contact=mask(pad(contact, 0.0), 0.0), width=mask(pad(w, 0.0), 0.0),
