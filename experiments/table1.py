@@ -3,8 +3,9 @@
     python experiments/table1.py --scenes 20 --steps 40 --out runs/table1      # the real run
     python experiments/table1.py --tiny --out /tmp/t1                          # seconds-scale smoke run (CI)
 
-Every (policy, scene) episode uses scene key ``seed + scene``, so all policies see the same scenes. Each
-finished episode is appended to ``episodes.jsonl`` at once (``--resume`` skips the ones already there), and
+Every (policy, scene) episode uses scene key ``seed + scene``, so all policies see the same scenes. Per policy,
+the scenes run in lockstep batches of ``--batch`` (one batched agent call per step for the whole batch). Each
+finished batch is appended to ``episodes.jsonl`` at once (``--resume`` skips the episodes already there), and
 ``table1.md`` (Markdown table), ``summary.json`` and ``curves.png`` are written at the end. σ_o is the learned
 observation CNABU where a checkpoint ships for the preset's grid (``--predictor geometric``: the rule-based
 one; ``--checkpoint DIR``: another checkpoint); σ_p / σ_g and the grasp proposer are the geometric ones. The
@@ -33,11 +34,16 @@ COLUMNS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupi
 
 
 def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out: str | None, resume: bool = False,
-        quiet: bool = False, predictor_params=None) -> dict:
-  """Run the grid of episodes; returns ``{policy: [per-episode dict of metric arrays]}``."""
+        quiet: bool = False, predictor_params=None, batch: int = 10) -> dict:
+  """Run the grid of episodes; returns ``{policy: [per-episode dict of metric arrays]}``.
+
+  Per policy, the scenes still to do run in lockstep batches of ``batch`` (`run_episodes`: one batched agent
+  call per step for all of them; the same key gives the same episode alone or in any batch), and each
+  finished batch is appended to ``episodes.jsonl``.
+  """
   import jax
 
-  from msmem_jax.eval.episodes import run_episode
+  from msmem_jax.eval.episodes import run_episodes
 
   done: dict[tuple[str, int], dict] = {}
   path = os.path.join(out, "episodes.jsonl") if out else None
@@ -50,27 +56,34 @@ def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out:
   elif path:
     os.makedirs(out, exist_ok=True)
     open(path, "w").close()
-  total = len(policies) * scenes
   from tqdm import tqdm
 
-  bar = tqdm(total=total, desc="table I episodes", unit="episode", disable=quiet, initial=len(done))
-  for scene in range(scenes):
-    for policy in policies:
-      if (policy, scene) in done:
-        continue
+  todo = [(p, [s for s in range(scenes) if (p, s) not in done]) for p in policies]
+  bar = tqdm(total=sum(len(t) for _, t in todo) * steps, desc="table I steps", unit="step", disable=quiet)
+  for policy, left in todo:
+    for lo in range(0, len(left), batch):
+      chunk = left[lo:lo + batch]
+      bar.set_postfix(policy=policy, scenes=f"{chunk[0]}–{chunk[-1]}")
       t0 = time.time()
-      r = run_episode(jax.random.key(seed + scene), scene_config, policy, steps, config,
-                      predictor_params=predictor_params)
-      rec = dict(policy=policy, scene=scene, seed=seed + scene, seconds=time.time() - t0,
-                 actions=[s.action for s in r.steps], compiles=r.compiles,
-                 **{k: r.metric(k).tolist() for k, _, _ in COLUMNS},
-                 t_decide=r.metric("t_decide").tolist())
-      done[(policy, scene)] = rec
-      if path:
-        with open(path, "a") as f:
-          f.write(json.dumps(rec) + "\n")
-      bar.update(1)
-      bar.set_postfix(policy=policy, scene=scene)
+
+      def tick(b, rec, n=len(chunk)):
+        if rec.step > 0 and b == n - 1:
+          bar.update(n)
+
+      rs = run_episodes([jax.random.key(seed + s) for s in chunk], scene_config, policy, steps, config,
+                        predictor_params=predictor_params, callback=tick)
+      seconds = (time.time() - t0) / len(chunk)
+      for scene, r in zip(chunk, rs):
+        rec = dict(policy=policy, scene=scene, seed=seed + scene, seconds=seconds, batch=len(chunk),
+                   actions=[s.action for s in r.steps], success=[bool(s.success) for s in r.steps],
+                   compiles=r.compiles, **{k: r.metric(k).tolist() for k, _, _ in COLUMNS},
+                   t_decide=r.metric("t_decide").tolist(),
+                   **{k: [None if not np.isfinite(v) else float(v) for v in r.metric(k)]
+                      for k in ("view_utility", "best_push", "best_grasp")})
+        done[(policy, scene)] = rec
+        if path:
+          with open(path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
   bar.close()
   return {p: [done[(p, s)] for s in range(scenes)] for p in policies}
 
@@ -115,9 +128,10 @@ def main(argv=None) -> int:
   ap.add_argument("--resume", action="store_true", help="skip episodes already in out/episodes.jsonl")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   ap.add_argument("--quiet", action="store_true")
+  ap.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch (run_episodes)")
   args = ap.parse_args(argv)
-  if args.scenes < 1 or args.steps < 1:
-    ap.error("--scenes and --steps must be positive")
+  if args.scenes < 1 or args.steps < 1 or args.batch < 1:
+    ap.error("--scenes, --steps and --batch must be positive")
   policies = tuple(p for p in args.policies.split(",") if p)
   from msmem_jax.eval.episodes import POLICIES
 
@@ -145,7 +159,7 @@ def main(argv=None) -> int:
     ap.error(str(e))
   t0 = time.time()
   results = run(policies, args.scenes, args.steps, args.seed, config, scene_config, args.out, args.resume, args.quiet,
-                params)
+                params, args.batch)
   command = "python experiments/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
   md = table(results, args.steps, args.scenes, command, predictor)
   print("\n" + md)

@@ -66,7 +66,7 @@ def _tiny() -> Preset:
   shelf, gripper, skill = ShelfSpec(), GripperSpec(), SkillConfig()
   grid = GridSpec.for_workspace(shelf, GRID_PRESETS["tiny"])
   ugs = dataclasses.replace(EPISODE_UGS, fpp_points=256, proposer=dataclasses.replace(
-      EPISODE_UGS.proposer, capacity=16, num_contacts=96, num_partners=128))
+      EPISODE_UGS.proposer, capacity=16, num_contacts=256, num_partners=128))
   episode = _episode(grid, shelf, gripper, skill, ugs, ig_stride=40, obs_stride=8, fpp_stride=40, grasp_capacity=4,
                      manipulation_steps=(1, None), ups=dataclasses.replace(EPISODE_UPS, n_poi=2, samples_per_poi=2),
                      decide=dataclasses.replace(EPISODE_DECIDE, batch_size=4), settle_time=0.2)

@@ -214,3 +214,21 @@ def test_bad_input_raises(kw, match):
   args.update(kw)
   with pytest.raises(ValueError, match=match):
     run_episodes(**args)
+
+
+def test_grasp_episode_counts_need_a_lift_without_drops():
+  """`experiments/grasp_episodes.py` counts a grasp as successful only when it lifted its object out and the
+  episode's drop count did not grow at that step (hand-built step logs)."""
+  from types import SimpleNamespace as S
+
+  sys.path.insert(0, os.path.join(ROOT, "experiments"))
+  try:
+    from grasp_episodes import grasp_counts
+  finally:
+    sys.path.pop(0)
+  steps = [S(step=0, action="view", success=True, drops=0), S(step=1, action="grasp", success=True, drops=0),
+           S(step=2, action="view", success=True, drops=0), S(step=3, action="grasp", success=False, drops=0),
+           S(step=4, action="grasp", success=True, drops=1), S(step=5, action="push", success=True, drops=1),
+           S(step=6, action="grasp", success=True, drops=1)]
+  got = grasp_counts(S(steps=steps))
+  assert got == dict(executed=4, successful=2, steps=[1, 3, 4, 6], outcomes=[True, False, False, True])

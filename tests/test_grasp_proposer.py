@@ -79,9 +79,10 @@ def test_isolated_box_proposals_and_execution():
   # the 8.9 × 17.5 cm sides exceed the 8.5 cm stroke: every grasp closes across the 3.8 cm side
   assert np.all(np.abs(b[:, 0]) > 0.95)
   assert np.all((w >= 2 * SUGAR.half_extents[0]) & (w <= SPEC.max_width))
-  # both contacts lie just outside the box faces: the free boundary is within half a voxel of the true face
-  # (a voxel's centre decides it) and found to within an eighth of a voxel, plus the half-voxel contact offset
-  tol = 1.125 * GRID.voxel_size + 1e-6
+  # both contacts lie on the box faces: the free boundary is within half a voxel of the true face (in this
+  # ground-truth belief a voxel's centre decides it) and found to within an eighth of a voxel ("span" adds no
+  # contact offset)
+  tol = 0.625 * GRID.voxel_size + 1e-6
   lo = np.asarray(scene.pos[0]) - SUGAR.half_extents
   hi = np.asarray(scene.pos[0]) + SUGAR.half_extents
   for c in (c1, c2):

@@ -89,6 +89,13 @@ def test_manipulation_update(seen, skill, success):
                     zip(jax.tree.leaves(got.belief), jax.tree.leaves(state.belief)))
   assert changed == (skill == PUSH or success)
   assert not got.visited.any() and int(got.forced_view) == 77
+  # only a failed grasp is remembered (UGS does not offer it again), with its centre and closing direction
+  failed = skill == GRASP and not success
+  assert int(got.failed.count) == int(state.failed.count) + failed
+  if failed:
+    slot = int(state.failed.count) % got.failed.valid.shape[0]
+    np.testing.assert_allclose(np.asarray(got.failed.pos[slot]), np.asarray(a.grasp_pos))
+    np.testing.assert_allclose(np.asarray(got.failed.baseline[slot]), np.asarray(a.grasp_rot)[:, 0])
 
 
 def test_pending_follow_up_view_is_taken_and_keeps_the_buffer(seen):

@@ -91,3 +91,62 @@ def test_proposer_seam_validation(belief):
     prop(None, belief, GRID, None, key)
   with pytest.raises(ValueError, match="nnx.Module"):
     nnx_proposer(geometric_grasp_proposals)
+
+
+def test_target_between_pads_matches_a_brute_force_lookup(belief):
+  """Step 4's target test against a numpy lookup of the occupied voxels on the closing segment."""
+  from msmem_jax.planner.ugs import target_between_pads
+  occ = np.asarray(belief.occupancy[..., 0] > belief.occupancy[..., 1])
+  rng = np.random.default_rng(11)
+  lo, hi = GRID.lower, GRID.upper
+  centres = GRID.voxel_centers_numpy()[occ]
+  near = centres[rng.integers(0, len(centres), 200)] + rng.uniform(-0.04, 0.04, (200, 3))
+  pos = np.concatenate([near, rng.uniform(lo, hi, (200, 3))]).astype(np.float32)  # near the objects, anywhere
+  b = rng.normal(size=(400, 3))
+  b = (b / np.linalg.norm(b, axis=1, keepdims=True)).astype(np.float32)
+  w = rng.uniform(0.0, 0.085, 400).astype(np.float32)
+  got = np.asarray(target_between_pads(belief, GRID, jnp.asarray(pos), jnp.asarray(b), jnp.asarray(w), UGS))
+  n = UGS.target_samples
+  want = np.zeros(400, bool)
+  for g in range(400):
+    for i in range(n):
+      p = pos[g] + ((i + 1) / (n + 1) - 0.5) * w[g] * b[g]
+      ijk = np.floor((p - GRID.lower) / GRID.voxel_size).astype(int)
+      if np.all(ijk >= 0) and np.all(ijk < GRID.shape) and occ[tuple(ijk)]:
+        want[g] = True
+  assert 40 < want.sum() < 360  # both outcomes are exercised
+  np.testing.assert_array_equal(got, want)
+
+
+def test_grasps_on_a_removed_object_and_failed_grasps_are_not_offered_again(belief):
+  """After σ_g removed the grasped object, the fused buffer's grasps on it close on free space and are not
+  executable; grasps on the other objects still are. A remembered failure blocks its look-alikes only."""
+  from msmem_jax.planner.predictors import GeometricPredictor
+  from msmem_jax.planner.ugs import FailedGrasps, candidates_from_buffer
+  buf, cand = _ugs_step(GraspBuffer.empty(16), belief, POOL, GRID, jax.random.key(2), UGS)
+  valid = np.asarray(cand.valid)
+  assert valid.sum() >= 2
+  g = int(np.flatnonzero(valid)[0])
+  centre = np.asarray(cand.center_xy)
+  removed = GeometricPredictor().grasp(None, belief, cand.center_xy[g], cand.swept[g], GRID)
+  after = np.asarray(candidates_from_buffer(buf, removed, GRID, TINY.shelf, TINY.gripper, UGS, TINY.skill).valid)
+  assert not after[g]
+  # the object under grasp g: every valid grasp within 3 cm of its centre closed on it
+  same = valid & (np.linalg.norm(centre - centre[g], axis=1) < 0.03)
+  assert not np.any(after & same)
+  assert np.any(after & valid & ~same)  # the other objects' grasps survive
+  # failures: remembered grasps block grasps at the same place with a parallel baseline (either sign)
+  pos, base = np.asarray(cand.pos), np.asarray(cand.baseline)
+  failed = FailedGrasps.empty(2).add(cand.pos[g], -cand.baseline[g], jnp.asarray(True))
+  failed = failed.add(cand.pos[g] + 1.0, cand.baseline[g], jnp.asarray(False))  # not a failure: not recorded
+  assert int(failed.count) == 1 and np.asarray(failed.valid).tolist() == [True, False]
+  blocked = np.asarray(candidates_from_buffer(buf, belief, GRID, TINY.shelf, TINY.gripper, UGS, TINY.skill,
+                                              failed).valid)
+  radius = 1.5 * GRID.voxel_size
+  like = (np.linalg.norm(pos - pos[g], axis=1) <= radius) & (np.abs(base @ base[g]) > UGS.fusion.cos_th)
+  np.testing.assert_array_equal(blocked, valid & ~like)
+  assert not blocked[g] and blocked.sum() >= 1
+  # a ring: the oldest failure is forgotten first
+  far = jnp.asarray([9.0, 9.0, 9.0])
+  ring = failed.add(far, cand.baseline[g], jnp.asarray(True)).add(far, cand.baseline[g], jnp.asarray(True))
+  assert int(ring.count) == 3 and np.allclose(np.asarray(ring.pos), 9.0)

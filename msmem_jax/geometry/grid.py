@@ -187,6 +187,16 @@ class GridSpec:
     _, ny, nz = self.shape
     return (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
 
+  def values_at(self, field, points, outside):
+    """``field`` ``(nx, ny, nz, ...)`` at the voxels holding world points ``(..., 3)`` → ``(...) + field``'s
+    trailing axes; ``outside`` where a point lies off the grid (nearest-voxel lookup, jittable)."""
+    ijk = self.world_to_index(points)
+    ok = self.in_bounds(ijk)
+    field = jnp.asarray(field)
+    rest = field.shape[3:]
+    vals = jnp.take(field.reshape((-1,) + rest), jnp.where(ok, self.flat_index(ijk), 0), axis=0)
+    return jnp.where(ok.reshape(ok.shape + (1,) * len(rest)), vals, outside)
+
   def __repr__(self) -> str:
     o = ", ".join(f"{v:.4g}" for v in self.origin)
     return f"GridSpec(origin=({o}), voxel_size={self.voxel_size:.4g}, shape={self.shape})"

@@ -12,8 +12,12 @@ a padded `GraspBuffer` with Beta affordance evidence, so the planner can pass th
    the horizontal direction ⟂ a, and the line through the centre is marched both ways along ±b in
    quarter-voxel steps to the first known-free samples (E < ``free_threshold``; unobserved space counts as
    matter, so an exit is always observed free space, never a gap nobody has seen). The width is the distance
-   between the two free boundaries plus ``contact_offset`` (default half a voxel) on each side — a voxel's
-   centre decides its occupancy, so the true surface lies within half a voxel of the boundary. The contact
+   between the two free boundaries plus ``contact_offset`` on each side (default 0): the observation update
+   marks a voxel free only when a ray passed all the way through it, so the true surface usually lies on the
+   object's side of the boundary and an offset only adds clearance — at 2 cm a half-voxel offset on each side
+   made the open fingers need more free space than a dense shelf's gaps hold. (A ray grazing a curved face
+   can clear a voxel the face still cuts; the width is then up to a voxel short, the commonest cause of the
+   failed grasps measured at 1 cm.) The contact
    faces must be observed and within the friction cone (half-angle atan μ) around ∓b, measured from the free
    boundaries themselves rather than from occupancy normals (which unobserved neighbours bias): the same
    march half a pad width above and below the centre line, and ``slant_depth`` deeper along a, must find
@@ -90,8 +94,9 @@ class ProposerConfig:
     num_partners: partner candidates drawn from the surface points.
     friction: μ of the friction cone (half-angle atan μ).
     min_width: smallest contact distance ‖p₂ − p₁‖ (metres).
-    contact_offset: how far each contact is moved out of its surface voxel along the baseline (metres;
-      None: half a voxel).
+    contact_offset: how far each contact is moved out along the baseline (metres; None: ``"span"`` 0 — its
+      contacts are the free boundaries —, ``"march"``/``"sample"`` half a voxel — their contacts are surface
+      voxel centres).
     width_margin: spare-stroke scale (metres) of the smooth width factor of the quality.
     segment_samples: samples between the two contacts that must not be known free.
     free_threshold: E[occupancy] below which a voxel is known free.
@@ -185,15 +190,6 @@ def _draw(key, valid, n: int):
   return idx, ok
 
 
-def _voxel_values(field, x, outside, grid: GridSpec):
-  """``field`` (nx, ny, nz, ...) at points ``x`` (..., 3) → (...) + field's trailing axes; ``outside`` off the grid."""
-  ijk = grid.world_to_index(x)
-  ok = grid.in_bounds(ijk)
-  rest = field.shape[3:]
-  vals = jnp.take(field.reshape((-1,) + rest), jnp.where(ok, grid.flat_index(ijk), 0), axis=0)
-  return jnp.where(ok.reshape(ok.shape + (1,) * len(rest)), vals, outside)
-
-
 def _approach_set(yaws, elevations):
   """Unit approaches (K, 3) of the yaw × elevation set (degrees), their horizontal baselines b ⟂ a, and
   preferences."""
@@ -208,7 +204,7 @@ def _approach_set(yaws, elevations):
 def _first_free(prob, start, direction, t, cfg, grid):
   """Along ``start + t·direction`` (T samples): any known-free sample, the first one's index."""
   samples = start[..., None, :] + t[:, None] * direction[..., None, :]
-  free = _voxel_values(prob, samples, 1.0, grid) < cfg.free_threshold  # outside the grid is not an exit
+  free = grid.values_at(prob, samples, 1.0) < cfg.free_threshold  # outside the grid is not an exit
   return jnp.any(free, -1), jnp.argmax(free, -1)
 
 
@@ -220,7 +216,7 @@ def _span(p1, ok1, prob, grid, spec, cfg, offset, cos_t, step):
   fine = 0.5 * step  # quarter-voxel samples: the known-free boundary to within an eighth of a voxel
   t = (jnp.arange(int(math.ceil(spec.max_width / fine))) + 1.0) * fine  # (T,)
   centre = p1[:, None] + cfg.grasp_depth * a_k[None]  # (N, K, 3): the pads' centre line, inside the object
-  inside = _voxel_values(prob, centre, 0.0, grid) >= cfg.free_threshold
+  inside = grid.values_at(prob, centre, 0.0) >= cfg.free_threshold
   bb = jnp.broadcast_to(b_k[None], centre.shape)
   has_p, ip = _first_free(prob, centre, bb, t, cfg, grid)
   has_m, im = _first_free(prob, centre, -bb, t, cfg, grid)
@@ -275,7 +271,7 @@ def _pairs(p1, n1, ok1, k2, points, normals, valid, prob, grid, spec, cfg, offse
     far = p1 + (t_exit - step)[:, None] * bl  # the last sample inside
     far_c = grid.index_to_world(grid.world_to_index(far))  # its voxel's centre
     w = offset + jnp.sum((far_c - p1) * bl, -1) + 0.5 * grid.voxel_size  # surfaces half a voxel out
-    n2 = _voxel_values(occupancy_normals(prob, grid), far, 0.0, grid)  # outward normal at the far side
+    n2 = grid.values_at(occupancy_normals(prob, grid), far, 0.0)  # outward normal at the far side
     c2 = jnp.sum(n2 * bl, -1)
     ok = (ok1 & (norm1 > 0.5) & has & (w - 2 * offset >= cfg.min_width) & (w <= spec.max_width) & (c2 >= cos_t))
     anti = jnp.clip((c2 - cos_t) / (1.0 - cos_t), 0.0, 1.0)
@@ -293,7 +289,7 @@ def _pairs(p1, n1, ok1, k2, points, normals, valid, prob, grid, spec, cfg, offse
                (c2 >= cos_t))
     s = (jnp.arange(cfg.segment_samples) + 1.0) / (cfg.segment_samples + 1.0)
     mids = p1[:, None, None] + s[:, None] * d[:, :, None]  # (n1, n2, S, 3)
-    known_free = _voxel_values(prob, mids, 1.0, grid) < cfg.free_threshold
+    known_free = grid.values_at(prob, mids, 1.0) < cfg.free_threshold
     pair_ok = pair_ok & ~jnp.any(known_free, -1)
     anti = (jnp.minimum(c1, c2) - cos_t) / (1.0 - cos_t)
     score = jnp.where(pair_ok, anti, -1.0)
@@ -318,7 +314,10 @@ def _pairs(p1, n1, ok1, k2, points, normals, valid, prob, grid, spec, cfg, offse
 def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
   cfg = config
   vs = grid.voxel_size
-  offset = 0.5 * vs if cfg.contact_offset is None else float(cfg.contact_offset)
+  if cfg.contact_offset is not None:
+    offset = float(cfg.contact_offset)
+  else:
+    offset = 0.0 if cfg.partner_search == "span" else 0.5 * vs
   cos_t = 1.0 / math.sqrt(1.0 + cfg.friction ** 2)
   step = 0.5 * vs
   prob = expected_occupancy(belief)
@@ -355,7 +354,7 @@ def _propose(belief, points, normals, valid, key, grid, shelf, spec, config):
            grid_u[None, :, None, None] * spec.pad_size[2] * a[None, None])  # (m, m, n1, 3) pad footprints
   patch = jnp.moveaxis(patch.reshape(m * m, -1, 3), 0, 1)  # (n1, m², 3)
   under = jnp.concatenate([pad_near[:, None] + patch, pad_far[:, None] + patch], axis=1)  # (n1, 2m², 3)
-  u_pads = _voxel_values(unc, under, 1.0, grid)
+  u_pads = grid.values_at(unc, under, 1.0)
   f_obs = jnp.mean((u_pads < cfg.observed_uncertainty).astype(jnp.float32), -1)
   u_c = jnp.mean(u_pads, -1)
   e_a = jnp.where(ok, cfg.evidence_scale * q * f_obs, 0.0)

@@ -37,7 +37,7 @@ from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.planner.mmas import GRASP, PUSH, VIEW, Candidates, DecideParams, Decision, decide
 from msmem_jax.planner.predictors import GeometricPredictor, Predictor
-from msmem_jax.planner.ugs import GraspCandidates, UGSConfig, ugs_step
+from msmem_jax.planner.ugs import FailedGrasps, GraspCandidates, UGSConfig, ugs_step
 from msmem_jax.push.candidates import PushCandidates
 from msmem_jax.push.frontier import FrontierConfig, random_frontier_pushes
 from msmem_jax.push.swept import push_swept_volumes_for
@@ -148,12 +148,14 @@ class AgentState:
     buffer: the fused grasp buffer G_t (FE-UMGF).
     visited: ``(V,)`` bool, the pool views observed since the last manipulation.
     forced_view: ``()`` int32, the pending follow-up view v* (−1: none).
+    failed: the `ugs.FailedGrasps` executed without success (UGS does not offer them again).
   """
 
   belief: Belief
   buffer: GraspBuffer
   visited: jax.Array
   forced_view: jax.Array
+  failed: FailedGrasps
 
 
 @struct.dataclass
@@ -204,7 +206,8 @@ class Action:
 def init_state(config: AgentConfig, num_views: int) -> AgentState:
   """The prior belief, an empty grasp buffer, no view visited, nothing pending."""
   return AgentState(uniform_prior(config.grid, config.n_classes), GraspBuffer.empty(config.grasp_capacity),
-                    jnp.zeros((num_views,), bool), jnp.asarray(-1, jnp.int32))
+                    jnp.zeros((num_views,), bool), jnp.asarray(-1, jnp.int32),
+                    FailedGrasps.empty(config.ugs.failure_memory))
 
 
 def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, pools: Pools):
@@ -223,7 +226,7 @@ def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, po
   if pol.grasp:
     buffer, grasps = ugs_step(buffer, state.belief, pools.fpp, grid, k_grasp, config.ugs, config.shelf,
                               config.gripper, proposer=config.proposer, proposer_params=params.proposer,
-                              skill=config.skill)
+                              skill=config.skill, failed=state.failed)
   else:
     grasps = GraspCandidates.empty(config.grasp_capacity, grid)
   # a pending follow-up view keeps the buffer as it was (the step is not a decision)
@@ -284,6 +287,7 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
   is_view = action.skill == VIEW
   belief = state.belief
   visited = state.visited
+  failed = state.failed
   if observe:
     seen = pred.observe(params.predictor, belief, observation.depth, observation.labels, config.intrinsics,
                         observation.pose, grid, stride=config.obs_stride)
@@ -297,10 +301,11 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
       grasped = pred.grasp(params.predictor, state.belief, action.center_xy, action.swept, grid)
       ok = (action.skill == GRASP) & jnp.asarray(observation.success, bool)
       belief = jax.tree.map(lambda n, o: jnp.where(ok, n, o), grasped, belief)
+      failed = failed.add(action.grasp_pos, action.grasp_rot[:, 0], (action.skill == GRASP) & ~ok)
   manip = ~is_view
   visited = jnp.where(manip, jnp.zeros_like(visited), visited)
   forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)
-  return state.replace(belief=belief, visited=visited, forced_view=forced)
+  return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed)
 
 
 def agent_step(state: AgentState, observation: Observation, action: Action, key, allowed, params: AgentParams,

@@ -12,8 +12,15 @@ One step, pure and jittable with static shapes:
    weights reuse the compiled step (`msmem_jax.models.seam.nnx_proposer` makes the pair from an NNX module).
 3. **Fusion.** FE-UMGF (`grasp.fusion.fuse`, Eq. 15) into the persistent `GraspBuffer` G_t.
 4. **Executability.** Every fused grasp is re-checked against the *current* belief (gripper at the grasp and
-   along its approach from outside the shelf, `grasp.collision.belief_grasp_collisions`) and must have
-   E[q] ≥ ``min_affordance``.
+   along its approach from outside the shelf, `grasp.collision.belief_grasp_collisions`), must have
+   E[q] ≥ ``min_affordance``, and must still close on something: of ``target_samples`` points on the closing
+   segment between the pads (through the grasp centre), at least one lies in a voxel with
+   E[occupancy] ≥ ``target_threshold``. Fused hypotheses outlive their objects — after a grasp removed an
+   object (σ_g frees its voxels) or a push moved it — and without this test the buffer's best grasp is the
+   one that just succeeded, now closing on empty space. Grasps like one that was executed and failed
+   (`FailedGrasps`: centre within ``retry_radius``, baseline within the fusion's ``cos_th`` either way) are
+   not offered again: the belief is unchanged by a failure that moved nothing, so the same grasp would win
+   every following step.
 5. **Candidates.** Gripper poses, the grasp centre's x, y (the object σ_g removes) and the grasp swept volume
    (`grasp.swept.grasp_swept_volume`, the simulator's path) → a padded `GraspCandidates` set that
    `mmas.decide` scores by DOIG.
@@ -28,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from msmem_jax.belief import Belief
+from msmem_jax.belief import Belief, expected_occupancy
 from msmem_jax.geometry.camera import ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.collision import CollisionConfig, belief_grasp_collisions
@@ -41,7 +48,7 @@ from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.robot.motion import SkillConfig
 from msmem_jax.robot.workspace import ShelfSpec
 
-__all__ = ["GraspCandidates", "UGSConfig", "ugs_step"]
+__all__ = ["FailedGrasps", "GraspCandidates", "UGSConfig", "target_between_pads", "ugs_step"]
 
 
 @struct.dataclass
@@ -98,6 +105,12 @@ class UGSConfig:
     collision: `CollisionConfig` of the executability check against the belief (fingers close on their
       target; 1 mm tolerance: what it then accepts wrongly mostly grazes, see `grasp.collision`).
     min_affordance: executable grasps need E[q] ≥ this.
+    target_samples: points on the closing segment between the pads where the target is looked for.
+    target_threshold: E[occupancy] at one of them that counts as a target between the pads (0.5: never-observed
+      prior voxels count; an object σ_g removed or σ_p moved away does not).
+    failure_memory: how many failed grasps are remembered (`FailedGrasps`, oldest forgotten first).
+    retry_radius: a grasp whose centre lies within this of a failed one's (metres; None: 1.5 voxels) and whose
+      baseline is parallel to it (``fusion.cos_th``) is not executable.
   """
 
   fpp_points: int = 2048
@@ -106,23 +119,94 @@ class UGSConfig:
   fusion: FusionConfig = FusionConfig()
   collision: CollisionConfig = CollisionConfig(pairs_per_grasp=None, tolerance=0.001)
   min_affordance: float = 0.5
+  target_samples: int = 7
+  target_threshold: float = 0.5
+  failure_memory: int = 8
+  retry_radius: float | None = None
 
   def __post_init__(self):
     if isinstance(self.fpp_points, bool) or int(self.fpp_points) != self.fpp_points or self.fpp_points < 1:
       raise ValueError(f"UGSConfig.fpp_points must be a positive integer, got {self.fpp_points!r}")
     if not 0.0 <= float(self.min_affordance) <= 1.0:
       raise ValueError(f"UGSConfig.min_affordance must lie in [0, 1], got {self.min_affordance!r}")
+    if isinstance(self.target_samples, bool) or int(self.target_samples) != self.target_samples \
+        or self.target_samples < 1:
+      raise ValueError(f"UGSConfig.target_samples must be a positive integer, got {self.target_samples!r}")
+    if isinstance(self.failure_memory, bool) or int(self.failure_memory) != self.failure_memory \
+        or self.failure_memory < 1:
+      raise ValueError(f"UGSConfig.failure_memory must be a positive integer, got {self.failure_memory!r}")
+    if self.retry_radius is not None and not float(self.retry_radius) >= 0:
+      raise ValueError(f"UGSConfig.retry_radius must be ≥ 0 or None, got {self.retry_radius!r}")
+    if not 0.0 <= float(self.target_threshold) <= 1.0:
+      raise ValueError(f"UGSConfig.target_threshold must lie in [0, 1], got {self.target_threshold!r}")
     for name, cls in (("proposer", ProposerConfig), ("fusion", FusionConfig), ("collision", CollisionConfig)):
       if not isinstance(getattr(self, name), cls):
         raise ValueError(f"UGSConfig.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
 
 
+@struct.dataclass
+class FailedGrasps:
+  """A ring of the last M grasps that were executed and failed (their centres and baselines).
+
+  Attributes:
+    pos: ``(M, 3)`` grasp centres; baseline: ``(M, 3)`` unit closing directions; valid: ``(M,)`` bool.
+    count: ``()`` int32, failures recorded so far (the next one goes to slot ``count % M``).
+  """
+
+  pos: jax.Array
+  baseline: jax.Array
+  valid: jax.Array
+  count: jax.Array
+
+  @classmethod
+  def empty(cls, memory: int) -> "FailedGrasps":
+    z3 = jnp.zeros((memory, 3), jnp.float32)
+    return cls(z3, z3.at[:, 0].set(1.0), jnp.zeros((memory,), bool), jnp.asarray(0, jnp.int32))
+
+  def add(self, pos, baseline, failed) -> "FailedGrasps":
+    """Record the grasp (``pos`` (3,), ``baseline`` (3,)) where ``failed`` (a traced bool) holds."""
+    slot = self.count % self.valid.shape[0]
+    new = self.replace(pos=self.pos.at[slot].set(jnp.asarray(pos, jnp.float32)),
+                       baseline=self.baseline.at[slot].set(jnp.asarray(baseline, jnp.float32)),
+                       valid=self.valid.at[slot].set(True), count=self.count + 1)
+    return jax.tree.map(lambda n, o: jnp.where(failed, n, o), new, self)
+
+  def blocks(self, pos, baseline, radius: float, cos_th: float):
+    """``(G,)`` bool: grasps (``pos`` (G, 3), ``baseline`` (G, 3)) like a remembered failure."""
+    near = jnp.linalg.norm(pos[:, None] - self.pos[None], axis=-1) <= radius
+    parallel = jnp.abs(jnp.sum(baseline[:, None] * self.baseline[None], -1)) > cos_th
+    return jnp.any(near & parallel & self.valid[None], -1)
+
+
+def target_between_pads(belief: Belief, grid: GridSpec, pos, baseline, width, config: UGSConfig = UGSConfig()):
+  """``(G,)`` bool: the belief holds matter between the pads of each grasp (step 4 of the module docstring).
+
+  Args:
+    belief: the current `Belief`.
+    grid: its `GridSpec`.
+    pos, baseline, width: ``(G, 3)`` grasp centres, ``(G, 3)`` unit closing directions, ``(G,)`` widths.
+    config: ``target_samples`` interior points of the segment pos ± width/2 · baseline are looked up; one with
+      E[occupancy] ≥ ``target_threshold`` is a target.
+  """
+  n = int(config.target_samples)
+  s = (jnp.arange(n, dtype=jnp.float32) + 1.0) / (n + 1) - 0.5  # interior fractions of the width, (n,)
+  pts = pos[:, None, :] + (s[None, :] * width[:, None])[..., None] * baseline[:, None, :]
+  prob = expected_occupancy(belief)
+  return jnp.any(grid.values_at(prob, pts, 0.0) >= config.target_threshold, -1)
+
+
 def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, shelf: ShelfSpec, spec: GripperSpec,
-                           config: UGSConfig, skill: SkillConfig = SkillConfig()) -> GraspCandidates:
-  """Steps 4–5: executability against ``belief`` and swept volumes of a fused buffer's grasps."""
+                           config: UGSConfig, skill: SkillConfig = SkillConfig(),
+                           failed: FailedGrasps | None = None) -> GraspCandidates:
+  """Steps 4–5: executability against ``belief`` (and unlike the ``failed`` grasps) and swept volumes of a fused
+  buffer's grasps."""
   pose = buffer_to_pose(buffer, spec=spec)
   col = belief_grasp_collisions(belief, grid, pose.pos, pose.rot, pose.width, shelf, spec, config.collision)
-  valid = buffer.valid & col.free & (buffer.affordance >= config.min_affordance)
+  valid = buffer.valid & col.free & (buffer.affordance >= config.min_affordance) & target_between_pads(
+      belief, grid, pose.pos, pose.baseline, pose.width, config)
+  if failed is not None:
+    radius = 1.5 * grid.voxel_size if config.retry_radius is None else float(config.retry_radius)
+    valid = valid & ~failed.blocks(pose.pos, pose.baseline, radius, config.fusion.cos_th)
   swept = grasp_swept_volume(grid, pose.pos, pose.rot, pose.width, shelf=shelf, spec=spec, skill=skill)
   swept = swept & valid[:, None, None, None]
   return GraspCandidates(pose.pos, pose.rot, pose.approach, pose.baseline, pose.width, pose.pos[:, :2],
@@ -132,7 +216,8 @@ def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, 
 def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec, key,
              config: UGSConfig = UGSConfig(), shelf: ShelfSpec = ShelfSpec(), spec: GripperSpec = GripperSpec(),
              proposer: Callable | None = None, proposer_params=None,
-             skill: SkillConfig = SkillConfig()) -> tuple[GraspBuffer, GraspCandidates]:
+             skill: SkillConfig = SkillConfig(),
+             failed: FailedGrasps | None = None) -> tuple[GraspBuffer, GraspCandidates]:
   """One UGS step: FPP → proposals G'_t → FE-UMGF → executable candidates (see the module docstring).
 
   Args:
@@ -148,6 +233,7 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
     proposer_params: the proposer's parameters, any pytree, passed as its ``params`` (traced: new values do
       not recompile); None for the geometric proposer, which has none.
     skill: the robot's `SkillConfig` (static): the swept volumes follow its grasp path.
+    failed: `FailedGrasps` whose look-alikes are not executable (None: none).
 
   Returns:
     ``(G_t, candidates)``.
@@ -171,4 +257,4 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
   else:
     new = proposer(proposer_params, belief, grid, surface, k_prop)
   fused = fuse(buffer, new, config.fusion)
-  return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config, skill)
+  return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config, skill, failed)

@@ -1,0 +1,83 @@
+"""Grasp-only closed-loop episodes: how many grasps fire and how many succeed (issue 14's acceptance).
+
+    python experiments/grasp_episodes.py --preset tiny --seed 7000 --scenes 20 --steps 20 --json runs/g_tiny.json
+
+The scenes (dense `SceneConfig()`, scene i from key ``seed + i``) run in lockstep batches (`run_episodes`). A
+grasp counts as successful when its object was lifted out of the shelf and nothing dropped during it (the
+episode's drop count did not grow at that step). The predictors are the preset's episode defaults (geometric
+σ's and the geometric grasp proposer). Prints one line per scene and the totals; ``--json`` writes both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+  sys.path.insert(0, ROOT)
+
+
+def grasp_counts(result) -> dict:
+  """Executed and successful grasps of one `EpisodeResult` (success: lifted out, no drop at that step)."""
+  drops = [0] + [s.drops for s in result.steps]
+  grasps = [s for s in result.steps if s.action == "grasp"]
+  ok = [s for s in grasps if s.success and s.drops == drops[s.step]]
+  return dict(executed=len(grasps), successful=len(ok), steps=[s.step for s in grasps],
+              outcomes=[bool(s.success and s.drops == drops[s.step]) for s in grasps])
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  ap.add_argument("--preset", default="small")
+  ap.add_argument("--seed", type=int, default=7000)
+  ap.add_argument("--scenes", type=int, default=10)
+  ap.add_argument("--steps", type=int, default=20)
+  ap.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch")
+  ap.add_argument("--json", default=None, help="write the per-scene counts and totals here")
+  ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
+  args = ap.parse_args(argv)
+  if args.scenes < 1 or args.steps < 1 or args.batch < 1:
+    ap.error("--scenes, --steps and --batch must be positive")
+  import jax
+
+  if args.cache:
+    jax.config.update("jax_compilation_cache_dir", args.cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  from msmem_jax import configs
+  from msmem_jax.eval.episodes import run_episodes
+  from msmem_jax.sim.scene import SceneConfig
+
+  try:
+    config = configs.get(args.preset).episode
+  except ValueError as e:
+    ap.error(str(e))
+  t0 = time.time()
+  per_scene = []
+  seeds = list(range(args.seed, args.seed + args.scenes))
+  for lo in range(0, len(seeds), args.batch):
+    chunk = seeds[lo:lo + args.batch]
+    for seed, r in zip(chunk, run_episodes(chunk, SceneConfig(), "grasp-only", args.steps, config, progress=True)):
+      rec = dict(seed=seed, **grasp_counts(r))
+      per_scene.append(rec)
+      print(f"seed {seed}: {rec['successful']}/{rec['executed']} grasps successful at steps {rec['steps']}", flush=True)
+  executed = sum(r["executed"] for r in per_scene)
+  successful = sum(r["successful"] for r in per_scene)
+  total = dict(preset=args.preset, seeds=[seeds[0], seeds[-1]], steps=args.steps, executed=executed,
+               successful=successful, success_rate=successful / executed if executed else None,
+               successful_per_scene=successful / len(per_scene),
+               scenes_without_success=sum(r["successful"] == 0 for r in per_scene),
+               seconds=time.time() - t0, backend=jax.default_backend())
+  print(json.dumps(total))
+  if args.json:
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as f:
+      json.dump(dict(total=total, per_scene=per_scene), f, indent=2)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
