@@ -83,8 +83,10 @@ def test_curves_show_the_action_of_every_step_and_fixed_axes(tmp_path, kept):
   # the action strip: one cell per step, coloured view / push / grasp, with a legend of the three skills
   strip = next(a for a in fig.axes if a.get_title().startswith("action per step"))
   assert _texts(strip.get_legend()) == ["view", "push", "grasp"]
-  codes = strip.images[0].get_array()
-  np.testing.assert_array_equal(codes[0], [0, 0, 1, 2])
+  from matplotlib.colors import to_rgb
+  want = [to_rgb(figures.ACTION_STYLE[a][0]) for a in ("view", "view", "push", "grasp")]
+  np.testing.assert_allclose(np.asarray(strip.images[0].get_array())[0], want)
+  assert not strip.texts  # an episode row needs no counts
   # markers on the curves: the grasp star at step 3, the push triangle at step 2; the legend names both
   assert _texts(fig.legends[0]) == ["ms-mem", "view", "push", "grasp"]
   marks = {ln.get_marker(): ln.get_xdata().tolist() for ln in curves[0].get_lines() if ln.get_linestyle() == "None"}
@@ -162,5 +164,14 @@ def test_action_strip_of_many_episodes_shows_one_row_per_policy(tmp_path, kept):
   figures.curves_figure(str(tmp_path / "many.png"), {"ms-mem": many})
   (fig,) = kept
   strip = next(a for a in fig.axes if a.get_title().startswith("action per step"))
-  assert [t.get_text() for t in strip.get_yticklabels()] == [f"ms-mem (mode of {figures.MAX_STRIP_ROWS + 1})"]
-  np.testing.assert_array_equal(strip.images[0].get_array()[0], [0, 1, 2])
+  n = figures.MAX_STRIP_ROWS + 1
+  assert [t.get_text() for t in strip.get_yticklabels()] == [f"ms-mem (share of {n})"]
+  # each cell mixes the action colours by their share of the episodes; manipulation counts are written in it
+  from matplotlib.colors import to_rgb
+  view, push, grasp = (np.asarray(to_rgb(figures.ACTION_STYLE[a][0])) for a in figures.ACTIONS)
+  pushes = sum(1 for i in range(n) if i % 3)
+  rgb = np.asarray(strip.images[0].get_array())[0]
+  np.testing.assert_allclose(rgb[0], view)
+  np.testing.assert_allclose(rgb[1], (pushes * push + (n - pushes) * view) / n)
+  np.testing.assert_allclose(rgb[2], grasp)
+  assert sorted(t.get_text() for t in strip.texts) == sorted([f"{pushes}p", f"{n}g"])

@@ -204,18 +204,24 @@ def _actions(run) -> list[str] | None:
   return None
 
 
-def _strip_rows(runs) -> list[tuple[str, list[str]]]:
-  """``(label, actions)`` rows of the action strip: one per episode, or one per policy (the most frequent
-  action at each step) when there are more than `MAX_STRIP_ROWS` episodes."""
+def _strip_rows(runs) -> list[tuple[str, np.ndarray, int]]:
+  """``(label, shares, episodes)`` rows of the action strip, ``shares`` ``(T, len(ACTIONS))``: one row per
+  episode (a share of 1 for its action), or one per policy (the fraction of its ``episodes`` taking each action
+  at each step) when there are more than `MAX_STRIP_ROWS` episodes."""
   per = {p: [a for a in map(_actions, rs) if a is not None] for p, rs in runs.items()}
+
+  def shares(acts_list):
+    t = min(len(a) for a in acts_list)
+    out = np.zeros((t, len(ACTIONS)))
+    for acts in acts_list:
+      for i, a in enumerate(acts[:t]):
+        if a in ACTIONS:
+          out[i, ACTIONS.index(a)] += 1.0
+    return out / len(acts_list)
+
   if sum(len(v) for v in per.values()) <= MAX_STRIP_ROWS:
-    return [(p if len(v) == 1 else f"{p} #{i}", a) for p, v in per.items() for i, a in enumerate(v)]
-  rows = []
-  for p, v in per.items():
-    if v:
-      t = min(len(a) for a in v)
-      rows.append((f"{p} (mode of {len(v)})", [max(ACTIONS, key=[a[s] for a in v].count) for s in range(t)]))
-  return rows
+    return [(p if len(v) == 1 else f"{p} #{i}", shares([a]), 1) for p, v in per.items() for i, a in enumerate(v)]
+  return [(f"{p} (share of {len(v)})", shares(v), len(v)) for p, v in per.items() if v]
 
 
 def set_metric_limits(ax, key: str, top: float) -> None:
@@ -235,7 +241,9 @@ def curves_figure(path: str, runs: Mapping[str, Sequence], title: str = "") -> s
   """Metric-vs-step curves (mean ± std over episodes) per policy (Fig. 5 style), with the action of every step.
 
   A policy with one episode gets a marker per step on its curves (view ○, push ▶, grasp ★); below the panels an
-  action strip shows every episode's action per step (one row per policy when there are many episodes). Each
+  action strip shows every episode's action per step (one row per policy when there are many episodes: its
+  colour mixes the actions by their share of the episodes at that step, and the cell names how many pushed (p)
+  and grasped (g)). Each
   panel has a y-label and fixed limits (`set_metric_limits`).
 
   Args:
@@ -243,7 +251,6 @@ def curves_figure(path: str, runs: Mapping[str, Sequence], title: str = "") -> s
     runs: policy name → list of `EpisodeResult` (or of dicts ``metric → (T,) list``, with ``actions``).
     title: figure title.
   """
-  from matplotlib.colors import ListedColormap  # pylint: disable=import-outside-toplevel
   from matplotlib.lines import Line2D  # pylint: disable=import-outside-toplevel
   from matplotlib.patches import Patch  # pylint: disable=import-outside-toplevel
 
@@ -288,15 +295,22 @@ def curves_figure(path: str, runs: Mapping[str, Sequence], title: str = "") -> s
   fig.legend(policy_handles[0] + marker_handles, policy_handles[1] + list(ACTIONS), fontsize=8,
              loc="outside right upper", title="policy / action")
   if strip:
+    from matplotlib.colors import to_rgb  # pylint: disable=import-outside-toplevel
+
     sa = fig.add_subplot(grid[1, :])
-    t = max(len(a) for _, a in strip)
-    codes = np.full((len(strip), t), np.nan)
-    for i, (_, acts) in enumerate(strip):
-      codes[i, :len(acts)] = [ACTIONS.index(a) if a in ACTIONS else np.nan for a in acts]
-    sa.imshow(np.ma.masked_invalid(codes), aspect="auto", interpolation="nearest", vmin=-0.5, vmax=len(ACTIONS) - 0.5,
-              cmap=ListedColormap([ACTION_STYLE[n][0] for n in ACTIONS]), extent=(-0.5, t - 0.5, len(strip) - 0.5,
-                                                                                    -0.5))
-    sa.set_yticks(range(len(strip)), [name for name, _ in strip], fontsize=7)
+    t = max(len(sh) for _, sh, _ in strip)
+    colours = np.asarray([to_rgb(ACTION_STYLE[n][0]) for n in ACTIONS])
+    rgb = np.ones((len(strip), t, 3))  # white: no record
+    for i, (_, sh, n) in enumerate(strip):
+      seen = sh.sum(1) > 0
+      rgb[i, :len(sh)][seen] = (sh[seen] @ colours) / sh[seen].sum(1, keepdims=True)
+      if n > 1:  # a policy row: how many of its episodes pushed / grasped at each step
+        for s_, row in enumerate(sh):
+          text = " ".join(f"{round(row[k] * n)}{ACTIONS[k][0]}" for k in range(1, len(ACTIONS)) if row[k] > 0)
+          if text:
+            sa.text(s_, i, text, ha="center", va="center", fontsize=6)
+    sa.imshow(rgb, aspect="auto", interpolation="nearest", extent=(-0.5, t - 0.5, len(strip) - 0.5, -0.5))
+    sa.set_yticks(range(len(strip)), [name for name, _, _ in strip], fontsize=7)
     sa.set_xticks(range(t) if t <= 40 else np.arange(0, t, 5))
     sa.tick_params(axis="x", labelsize=7)
     sa.set_xlabel("step")
