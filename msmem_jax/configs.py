@@ -65,8 +65,14 @@ def _episode(grid: GridSpec, shelf: ShelfSpec, gripper: GripperSpec, skill: Skil
 def _tiny() -> Preset:
   shelf, gripper, skill = ShelfSpec(), GripperSpec(), SkillConfig()
   grid = GridSpec.for_workspace(shelf, GRID_PRESETS["tiny"])
-  ugs = dataclasses.replace(EPISODE_UGS, fpp_points=256, proposer=dataclasses.replace(
-      EPISODE_UGS.proposer, capacity=16, num_contacts=256, num_partners=128))
+  # a 2 cm voxel that a return landed in may hold matter in only part of it: grazing a quarter of a voxel
+  # (5 mm) does not count as a collision, in the proposer's check and in UGS's
+  graze = grid.voxel_size / 4
+  proposer = EPISODE_UGS.proposer
+  proposer = dataclasses.replace(proposer, capacity=16, num_contacts=256, num_partners=128,
+                                 collision=dataclasses.replace(proposer.collision, tolerance=graze))
+  ugs = dataclasses.replace(EPISODE_UGS, fpp_points=256, proposer=proposer,
+                            collision=dataclasses.replace(EPISODE_UGS.collision, tolerance=graze))
   episode = _episode(grid, shelf, gripper, skill, ugs, ig_stride=40, obs_stride=8, fpp_stride=40, grasp_capacity=4,
                      manipulation_steps=(1, None), ups=dataclasses.replace(EPISODE_UPS, n_poi=2, samples_per_poi=2),
                      decide=dataclasses.replace(EPISODE_DECIDE, batch_size=4), settle_time=0.2)
