@@ -25,9 +25,8 @@ def grasp_counts(result) -> dict:
   """Executed and successful grasps of one `EpisodeResult` (success: lifted out, no drop at that step)."""
   drops = [0] + [s.drops for s in result.steps]
   grasps = [s for s in result.steps if s.action == "grasp"]
-  ok = [s for s in grasps if s.success and s.drops == drops[s.step]]
-  return dict(executed=len(grasps), successful=len(ok), steps=[s.step for s in grasps],
-              outcomes=[bool(s.success and s.drops == drops[s.step]) for s in grasps])
+  outcomes = [bool(s.success and s.drops == drops[s.step]) for s in grasps]
+  return dict(executed=len(grasps), successful=sum(outcomes), steps=[s.step for s in grasps], outcomes=outcomes)
 
 
 def main(argv=None) -> int:

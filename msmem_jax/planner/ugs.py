@@ -125,16 +125,12 @@ class UGSConfig:
   retry_radius: float | None = None
 
   def __post_init__(self):
-    if isinstance(self.fpp_points, bool) or int(self.fpp_points) != self.fpp_points or self.fpp_points < 1:
-      raise ValueError(f"UGSConfig.fpp_points must be a positive integer, got {self.fpp_points!r}")
+    for name in ("fpp_points", "target_samples", "failure_memory"):
+      v = getattr(self, name)
+      if isinstance(v, bool) or int(v) != v or v < 1:
+        raise ValueError(f"UGSConfig.{name} must be a positive integer, got {v!r}")
     if not 0.0 <= float(self.min_affordance) <= 1.0:
       raise ValueError(f"UGSConfig.min_affordance must lie in [0, 1], got {self.min_affordance!r}")
-    if isinstance(self.target_samples, bool) or int(self.target_samples) != self.target_samples \
-        or self.target_samples < 1:
-      raise ValueError(f"UGSConfig.target_samples must be a positive integer, got {self.target_samples!r}")
-    if isinstance(self.failure_memory, bool) or int(self.failure_memory) != self.failure_memory \
-        or self.failure_memory < 1:
-      raise ValueError(f"UGSConfig.failure_memory must be a positive integer, got {self.failure_memory!r}")
     if self.retry_radius is not None and not float(self.retry_radius) >= 0:
       raise ValueError(f"UGSConfig.retry_radius must be ≥ 0 or None, got {self.retry_radius!r}")
     if not 0.0 <= float(self.target_threshold) <= 1.0:
