@@ -1,7 +1,7 @@
 """The pure agent step (`planner.agent`), simulator-free: a synthetic box world supplies the images.
 
-`update` is checked against the predictor's own σ_o / σ_p / σ_g called directly (a failed grasp leaves the
-belief alone, a push always moves it, a manipulation clears the visited views and sets the follow-up view);
+`update` is checked against the predictor's own σ_o / σ_p / σ_g called directly (a failed grasp empties the
+region the fingers closed through, `ugs.empty_grip`; a push always moves it, a manipulation clears the visited views and sets the follow-up view);
 `choose` honours a pending follow-up view; `agent_step` under one `jax.jit` equals the three stages called
 one by one.
 """
@@ -19,7 +19,7 @@ from msmem_jax.planner.mmas import GRASP, PUSH, VIEW
 from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig
 from msmem_jax.belief import ObservationParams
 from msmem_jax.grasp.proposer import ProposerConfig
-from msmem_jax.planner.ugs import UGSConfig
+from msmem_jax.planner.ugs import UGSConfig, closing_region, empty_grip
 from msmem_jax.push.ups import UPSConfig
 from msmem_jax.testing.synthetic import random_box_world, render_depth
 
@@ -57,7 +57,10 @@ def manipulation(skill: int, follow_up: int):
   swept = jnp.zeros(GRID.shape, bool).at[18:22, 2:8, 0:6].set(True)
   return a.replace(skill=jnp.asarray(skill, jnp.int32), view=jnp.asarray(follow_up, jnp.int32), swept=swept,
                    push_start_xy=jnp.array([0.0, 0.05]), push_end_xy=jnp.array([0.0, 0.15]),
-                   push_height=jnp.float32(0.06), center_xy=jnp.array([0.0, 0.12]))
+                   push_height=jnp.float32(0.06), center_xy=jnp.array([0.0, 0.12]),
+                   # from the open front (a = +y), closing along x (b), rot = [b, a × b, a]
+                   grasp_pos=jnp.array([0.004, 0.123, 0.061]), grasp_width=jnp.float32(0.047),  # off voxel-centre ties
+                   grasp_rot=jnp.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]))
 
 
 def test_view_update_is_sigma_o_and_marks_the_view(seen):
@@ -81,13 +84,15 @@ def test_manipulation_update(seen, skill, success):
     want = CFG.predictor.push(None, state.belief, a.push_start_xy, a.push_end_xy, a.swept, GRID)
   elif success:
     want = CFG.predictor.grasp(None, state.belief, a.center_xy, a.swept, GRID)
-  else:  # the robot felt an empty gripper: nothing changed
-    want = state.belief
+  else:  # the robot felt an empty gripper: the fingers closed through the region between the pads
+    want = empty_grip(state.belief, GRID, a.grasp_pos, a.grasp_rot, a.grasp_width, CFG.ugs.empty_grip_evidence,
+                      CFG.gripper, CFG.skill)
+    assert np.asarray(closing_region(GRID, a.grasp_pos, a.grasp_rot, a.grasp_width, CFG.gripper, CFG.skill)).any()
   for x, y in zip(jax.tree.leaves(got.belief), jax.tree.leaves(want)):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
   changed = not all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
                     zip(jax.tree.leaves(got.belief), jax.tree.leaves(state.belief)))
-  assert changed == (skill == PUSH or success)
+  assert changed
   assert not got.visited.any() and int(got.forced_view) == 77
   # only a failed grasp is remembered (UGS does not offer it again), with its centre and closing direction
   failed = skill == GRASP and not success

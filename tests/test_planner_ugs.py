@@ -150,3 +150,41 @@ def test_grasps_on_a_removed_object_and_failed_grasps_are_not_offered_again(beli
   far = jnp.asarray([9.0, 9.0, 9.0])
   ring = failed.add(far, cand.baseline[g], jnp.asarray(True)).add(far, cand.baseline[g], jnp.asarray(True))
   assert int(ring.count) == 3 and np.allclose(np.asarray(ring.pos), 9.0)
+
+
+def test_empty_grip_frees_the_closing_region_and_resets_the_touched_columns(belief):
+  """`closing_region` against a numpy transform of every voxel centre into the grasp frame, for random poses;
+  `empty_grip`: the region is free, the believed-occupied voxels of its columns are back at the prior, every
+  other voxel and the semantics are unchanged."""
+  from scipy.spatial.transform import Rotation
+  from msmem_jax.planner.ugs import closing_region, empty_grip
+  spec, skill = TINY.gripper, TINY.skill
+  centres = GRID.voxel_centers_numpy().reshape(-1, 3)
+  occ = np.asarray(belief.occupancy)
+  prob = occ[..., 0] / occ.sum(-1)
+  rng = np.random.default_rng(5)
+  filled = centres[(prob > 0.5).reshape(-1)]
+  hits = resets = 0
+  for k in range(6):
+    rot = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix().astype(np.float32)
+    pool = filled if k % 2 == 0 else centres  # on an object, or anywhere
+    pos = (pool[rng.integers(len(pool))] + rng.uniform(-0.01, 0.01, 3)).astype(np.float32)
+    width = np.float32(rng.uniform(0.0, spec.max_width))
+    local = (centres - pos) @ rot
+    half = np.array([0.5 * min(width + skill.open_margin, spec.max_width), 0.5 * spec.pad_size[1],
+                     0.5 * spec.pad_size[2]])
+    want = np.all(np.abs(local) <= half, -1).reshape(GRID.shape)
+    got = np.asarray(closing_region(GRID, pos, rot, width, spec, skill))
+    np.testing.assert_array_equal(got, want)
+    after = empty_grip(belief, GRID, pos, rot, width, 7.0, spec, skill)
+    a = np.asarray(after.occupancy)
+    np.testing.assert_array_equal(a[want], np.broadcast_to([1.0, 7.0], a[want].shape))
+    column = np.any(want, -1)[..., None] & ~want
+    reset = column & (prob > 0.5)
+    np.testing.assert_array_equal(a[reset], np.ones_like(a[reset]))
+    keep = ~(want | reset)
+    np.testing.assert_array_equal(a[keep], occ[keep])
+    np.testing.assert_array_equal(np.asarray(after.semantic), np.asarray(belief.semantic))
+    hits += int(want.sum() > 0)
+    resets += int(reset.sum() > 0)
+  assert hits >= 4 and resets >= 2

@@ -37,7 +37,7 @@ from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.planner.mmas import GRASP, PUSH, VIEW, Candidates, DecideParams, Decision, decide
 from msmem_jax.planner.predictors import GeometricPredictor, Predictor
-from msmem_jax.planner.ugs import FailedGrasps, GraspCandidates, UGSConfig, ugs_step
+from msmem_jax.planner.ugs import FailedGrasps, GraspCandidates, UGSConfig, empty_grip, ugs_step
 from msmem_jax.push.candidates import PushCandidates
 from msmem_jax.push.frontier import FrontierConfig, random_frontier_pushes
 from msmem_jax.push.swept import push_swept_volumes_for
@@ -301,7 +301,12 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
       grasped = pred.grasp(params.predictor, state.belief, action.center_xy, action.swept, grid)
       ok = (action.skill == GRASP) & jnp.asarray(observation.success, bool)
       belief = jax.tree.map(lambda n, o: jnp.where(ok, n, o), grasped, belief)
-      failed = failed.add(action.grasp_pos, action.grasp_rot[:, 0], (action.skill == GRASP) & ~ok)
+      miss = (action.skill == GRASP) & ~ok
+      failed = failed.add(action.grasp_pos, action.grasp_rot[:, 0], miss)
+      if config.ugs.empty_grip_evidence is not None:  # the fingers closed through the region between the pads
+        emptied = empty_grip(belief, grid, action.grasp_pos, action.grasp_rot, action.grasp_width,
+                             config.ugs.empty_grip_evidence, config.gripper, config.skill)
+        belief = jax.tree.map(lambda n, o: jnp.where(miss, n, o), emptied, belief)
   manip = ~is_view
   visited = jnp.where(manip, jnp.zeros_like(visited), visited)
   forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)

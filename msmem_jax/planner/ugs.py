@@ -48,7 +48,8 @@ from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.robot.motion import SkillConfig
 from msmem_jax.robot.workspace import ShelfSpec
 
-__all__ = ["FailedGrasps", "GraspCandidates", "UGSConfig", "target_between_pads", "ugs_step"]
+__all__ = ["FailedGrasps", "GraspCandidates", "UGSConfig", "closing_region", "empty_grip", "target_between_pads",
+           "ugs_step"]
 
 
 @struct.dataclass
@@ -111,6 +112,9 @@ class UGSConfig:
     failure_memory: how many failed grasps are remembered (`FailedGrasps`, oldest forgotten first).
     retry_radius: a grasp whose centre lies within this of a failed one's (metres; None: 1.5 voxels) and whose
       baseline is parallel to it (``fusion.cos_th``) is not executable.
+    empty_grip_evidence: after a failed grasp, the voxels whose centres lie in the closing region between the
+      open pads get this free evidence β (α back to 1) — the fingers closed through them — and the rest of the
+      matter in those columns returns to the prior (`empty_grip`). None: a failure leaves the belief unchanged.
   """
 
   fpp_points: int = 2048
@@ -123,6 +127,7 @@ class UGSConfig:
   target_threshold: float = 0.5
   failure_memory: int = 8
   retry_radius: float | None = None
+  empty_grip_evidence: float | None = 10.0
 
   def __post_init__(self):
     for name in ("fpp_points", "target_samples", "failure_memory"):
@@ -133,6 +138,8 @@ class UGSConfig:
       raise ValueError(f"UGSConfig.min_affordance must lie in [0, 1], got {self.min_affordance!r}")
     if self.retry_radius is not None and not float(self.retry_radius) >= 0:
       raise ValueError(f"UGSConfig.retry_radius must be ≥ 0 or None, got {self.retry_radius!r}")
+    if self.empty_grip_evidence is not None and not float(self.empty_grip_evidence) > 0:
+      raise ValueError(f"UGSConfig.empty_grip_evidence must be positive or None, got {self.empty_grip_evidence!r}")
     if not 0.0 <= float(self.target_threshold) <= 1.0:
       raise ValueError(f"UGSConfig.target_threshold must lie in [0, 1], got {self.target_threshold!r}")
     for name, cls in (("proposer", ProposerConfig), ("fusion", FusionConfig), ("collision", CollisionConfig)):
@@ -189,6 +196,50 @@ def target_between_pads(belief: Belief, grid: GridSpec, pos, baseline, width, co
   pts = pos[:, None, :] + (s[None, :] * width[:, None])[..., None] * baseline[:, None, :]
   prob = expected_occupancy(belief)
   return jnp.any(grid.values_at(prob, pts, 0.0) >= config.target_threshold, -1)
+
+
+def closing_region(grid: GridSpec, pos, rot, width, spec: GripperSpec = GripperSpec(),
+                   skill: SkillConfig = SkillConfig()):
+  """``grid.shape`` bool: voxels whose centre lies between the open pads of one grasp.
+
+  The region is the box the pads close through: ``|x| ≤ w_open/2`` (``w_open = min(w + open_margin,
+  max_width)``), ``|y| ≤`` half the pad width and ``|z| ≤`` half the pad length in the grasp frame (``pos`` (3,),
+  ``rot`` (3, 3) = [b, a × b, a], ``width`` ()).
+  """
+  half = jnp.stack([0.5 * jnp.minimum(jnp.asarray(width, jnp.float32) + skill.open_margin, spec.max_width),
+                    jnp.float32(0.5 * spec.pad_size[1]), jnp.float32(0.5 * spec.pad_size[2])])
+  pos = jnp.asarray(pos, jnp.float32)
+  rot = jnp.asarray(rot, jnp.float32)
+  # grasp-frame coordinates of the voxel centres as a sum of per-axis terms (no (nx, ny, nz, 3) constant)
+  local = 0.0
+  for axis in range(3):
+    c = grid.origin[axis] + (jnp.arange(grid.shape[axis], dtype=jnp.float32) + 0.5) * grid.voxel_size - pos[axis]
+    shape = [1, 1, 1, 3]
+    shape[axis] = grid.shape[axis]
+    local = local + (c[:, None] * rot[axis][None]).reshape(shape)
+  return jnp.all(jnp.abs(local) <= half, -1)
+
+
+def empty_grip(belief: Belief, grid: GridSpec, pos, rot, width, evidence: float, spec: GripperSpec = GripperSpec(),
+               skill: SkillConfig = SkillConfig()) -> Belief:
+  """The belief after a grasp that did not hold its object (the robot felt an empty grip).
+
+  A failed grasp is an observation: the fingers closed all the way through the region between the pads
+  (`closing_region`), so nothing is there now, whether the belief's matter was never there or the gripper
+  pushed it away. Those voxels get free evidence β = ``evidence`` (α = 1). What the belief holds as occupied
+  (E > ½) elsewhere in the columns the pads closed through (the target's cells, every height) returns to the
+  Beta(1, 1) prior: the object was touched and may have moved, tipped or been pushed back, so the next view
+  re-observes it instead of trusting the old evidence. The semantics are left alone. Without this the matter
+  the belief still holds there is a target for the next grasps (measured on the tiny preset: a knocked-back
+  box drew two more grasps at other heights of its old place, both closing on nothing).
+  """
+  region = closing_region(grid, pos, rot, width, spec, skill)
+  occ = belief.occupancy
+  cells = jnp.any(region, -1)[..., None]
+  touched = cells & (expected_occupancy(belief) > 0.5) & ~region
+  occ = jnp.where(touched[..., None], jnp.ones((2,), occ.dtype), occ)
+  free = jnp.array([1.0, evidence], occ.dtype)
+  return belief.replace(occupancy=jnp.where(region[..., None], free, occ))
 
 
 def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, shelf: ShelfSpec, spec: GripperSpec,
