@@ -115,3 +115,53 @@ def check_fields(obj, positive=(), non_negative=(), sizes3=()) -> None:
     v = getattr(obj, name)
     if len(v) != 3 or any(not x > 0 for x in v):
       raise ValueError(f"{kind}.{name} must be three positive sizes, got {v!r}")
+
+
+def check_integer_dtype(name: str, x, what: str = "integer ids") -> None:
+  """Raise unless ``x`` has an integer dtype (bool is not one). Static: runs on tracers too."""
+  dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+  if not np.issubdtype(dtype, np.integer):
+    raise ValueError(f"{name} must have an integer dtype ({what}), got dtype {dtype}")
+
+
+def check_int_range(name: str, x, lo: int, hi: int, what: str = "values", note: str = "") -> None:
+  """For a concrete ``x``: raise unless every entry lies in ``[lo, hi)`` (``note`` follows the range in the
+  message). Skipped for tracers (inside jit)."""
+  if not is_concrete(x):
+    return
+  a = np.asarray(x)
+  if a.size == 0:
+    return
+  mn, mx = a.min(), a.max()
+  if lo <= mn and mx < hi:
+    return
+  bad = int(np.count_nonzero((a < lo) | (a >= hi)))
+  raise ValueError(f"{name} must hold {what} in [{lo}, {hi}){note}, got {bad} of {a.size} entries outside "
+                   f"(min {mn}, max {mx})")
+
+
+def check_finite_array(name: str, x, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> None:
+  """For a concrete ``x``: raise unless every entry is finite and lies in ``[lo, hi]`` (``(lo, hi]`` when
+  ``lo_open``; ``None`` bounds are not checked). Skipped for tracers (inside jit), so it costs two host
+  reductions (a min and a max; NaN propagates into both) on concrete arrays and nothing in traced code."""
+  if not is_concrete(x):
+    return
+  a = np.asarray(x)
+  if a.size == 0:
+    return
+  mn, mx = a.min(), a.max()
+  lo_ok = lo is None or (mn > lo if lo_open else mn >= lo)
+  if np.isfinite(mn) and np.isfinite(mx) and lo_ok and (hi is None or mx <= hi):
+    return
+  bad = int(np.count_nonzero(~np.isfinite(a)))
+  if bad:
+    raise ValueError(f"{name} must be finite, got {bad} of {a.size} entries NaN or inf")
+  if not lo_ok:
+    if lo_open:
+      bound = "positive (> 0)" if lo == 0 else f"> {lo}"
+    else:
+      bound = "non-negative (≥ 0)" if lo == 0 else f"≥ {lo}"
+    n = int(np.count_nonzero(a <= lo if lo_open else a < lo))
+    raise ValueError(f"{name} must be {bound}, got {n} of {a.size} entries out of range (min {float(mn):.6g})")
+  n = int(np.count_nonzero(a > hi))
+  raise ValueError(f"{name} must be ≤ {hi}, got {n} of {a.size} entries out of range (max {float(mx):.6g})")

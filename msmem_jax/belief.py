@@ -18,7 +18,7 @@ import numpy as np
 from flax import struct
 
 from msmem_jax import evidential
-from msmem_jax._validate import check_pose, is_concrete
+from msmem_jax._validate import check_finite_array, check_int_range, check_integer_dtype, check_pose, check_shape
 from msmem_jax.geometry.camera import Intrinsics, camera_rays
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.geometry.raycast import Segment, march
@@ -44,20 +44,36 @@ class Belief:
   def grid_shape(self) -> tuple[int, int, int]:
     return tuple(self.occupancy.shape[-4:-1])
 
-  def validate(self, grid: GridSpec | None = None) -> "Belief":
-    """Check shapes (and, for concrete arrays, positivity); returns ``self``."""
+  def validate(self, grid: GridSpec | None = None, name: str = "belief") -> "Belief":
+    """Check the belief; returns ``self``. The public check of a belief before a jitted call.
+
+    Shapes are always checked: ``occupancy`` ``(nx, ny, nz, 2)`` (``grid.shape`` when ``grid`` is given) and
+    ``semantic`` ``(nx, ny, C)``. For concrete (non-traced) arrays every evidence value must moreover be
+    finite and positive (Beta/Dirichlet parameters > 0): one NaN voxel makes the gain of every view whose
+    rays reach it NaN. Inside ``jax.jit`` the arrays are tracers and only the shapes are checked, so the
+    functions of this module and of `msmem_jax.info_gain` that validate their beliefs check values only when
+    called eagerly; a caller that jits them should call ``belief.validate(grid)`` once, outside jit, on each
+    belief it passes in (and `msmem_jax.info_gain.validate_occupancy_probability` on a bare ``occ_prob``).
+
+    Args:
+      grid: optional `GridSpec` the belief must be on.
+      name: the belief's name in error messages (e.g. ``"before"``).
+
+    Raises:
+      ValueError: naming ``{name}.occupancy`` or ``{name}.semantic`` and what is wrong.
+    """
     occ, sem = self.occupancy, self.semantic
     if np.ndim(occ) != 4 or np.shape(occ)[-1] != 2:
-      raise ValueError(f"belief.occupancy must have shape (nx, ny, nz, 2), got {np.shape(occ)}")
+      raise ValueError(f"{name}.occupancy must have shape (nx, ny, nz, 2), got {np.shape(occ)}")
     if np.ndim(sem) != 3:
-      raise ValueError(f"belief.semantic must have shape (nx, ny, n_classes), got {np.shape(sem)}")
+      raise ValueError(f"{name}.semantic must have shape (nx, ny, n_classes), got {np.shape(sem)}")
     if np.shape(sem)[:2] != np.shape(occ)[:2]:
-      raise ValueError(f"belief.semantic {np.shape(sem)} and belief.occupancy {np.shape(occ)} disagree on (nx, ny)")
+      raise ValueError(f"{name}.semantic {np.shape(sem)} and {name}.occupancy {np.shape(occ)} disagree on (nx, ny)")
     if grid is not None and tuple(np.shape(occ)[:3]) != grid.shape:
-      raise ValueError(f"belief.occupancy has grid shape {np.shape(occ)[:3]}, expected grid.shape {grid.shape}")
-    if is_concrete(occ) and is_concrete(sem):
-      if not (np.all(np.asarray(occ) > 0) and np.all(np.asarray(sem) > 0)):
-        raise ValueError("belief evidence must be positive (Beta/Dirichlet parameters > 0)")
+      raise ValueError(f"{name}.occupancy has grid shape {np.shape(occ)[:3]}, expected grid.shape {grid.shape}")
+    # Beta / Dirichlet parameters: finite and positive (value checks skip tracers)
+    check_finite_array(f"{name}.occupancy", occ, lo=0.0, lo_open=True)
+    check_finite_array(f"{name}.semantic", sem, lo=0.0, lo_open=True)
     return self
 
 
@@ -145,6 +161,21 @@ class _ObsState(struct.PyTreeNode):
   done: jax.Array  # (R,) bool
 
 
+def check_labels(labels, n_classes: int, name: str = "labels") -> None:
+  """Raise a ValueError naming ``name`` unless ``labels`` is an integer array of class ids in ``[-1, n_classes)``.
+
+  −1 means "no label" (the renderers' id of a pixel without a return) and gives no semantic evidence; 0 is
+  background, ``1..n_classes-1`` are objects (``n_classes`` = `Belief.n_classes`). The dtype check is static
+  and always runs; the range check runs only on concrete arrays, so `integrate_observation` and
+  `integrate_rays` skip it inside ``jax.jit``: a caller that jits them checks its label images with this
+  function outside jit.
+  """
+  check_integer_dtype(name, labels, "class ids")
+  n = int(n_classes)
+  check_int_range(name, labels, -1, n, "class ids", f" (-1: no label, 0: background, 1..{n - 1}: objects; the belief "
+                  f"has n_classes = {n})")
+
+
 def integrate_rays(belief: Belief, origins, directions, ray_lengths, labels, grid: GridSpec,
                    params: ObservationParams = ObservationParams(), free_lengths=None) -> Belief:
   """Geometric evidence update from a batch of rays with known return lengths.
@@ -153,15 +184,34 @@ def integrate_rays(belief: Belief, origins, directions, ray_lengths, labels, gri
     belief: prior `Belief` on ``grid``.
     origins, directions: ``(R, 3)``; directions unit.
     ray_lengths: ``(R,)`` ray length (metres) to the return; non-finite or ≤ 0 means "no return".
-    labels: ``(R,)`` int class id of each return (ignored where there is none; ids outside
-      ``[0, C)`` give no semantic evidence).
+    labels: ``(R,)`` integer class id of each return in ``[-1, C)`` (`check_labels`; ignored where there is
+      no return; −1 = no label, which gives no semantic evidence).
     grid: the belief's `GridSpec`.
     params: `ObservationParams`.
     free_lengths: optional ``(R,)`` ray length up to which a no-return ray is free (else none).
 
   Returns:
     The updated `Belief`.
+
+  Raises:
+    ValueError: on a bad belief (`Belief.validate`), mismatched ray array shapes, or labels of a non-integer
+      dtype or (for concrete arrays) outside ``[-1, C)``.
   """
+  belief.validate(grid)
+  check_shape("origins", origins, (None, 3))
+  r = np.shape(origins)[0]
+  check_shape("directions", directions, (r, 3))
+  check_shape("ray_lengths", ray_lengths, (r,))
+  check_shape("labels", labels, (r,))
+  if free_lengths is not None:
+    check_shape("free_lengths", free_lengths, (r,))
+  check_labels(labels, belief.n_classes)
+  return _integrate_rays(belief, origins, directions, ray_lengths, labels, grid, params, free_lengths)
+
+
+def _integrate_rays(belief: Belief, origins, directions, ray_lengths, labels, grid: GridSpec, params: ObservationParams,
+                    free_lengths=None) -> Belief:
+  """`integrate_rays` without its input checks (callers have made them)."""
   n_vox = grid.num_voxels
   n_cls = belief.n_classes
   length = jnp.asarray(ray_lengths, jnp.float32)
@@ -223,7 +273,9 @@ def integrate_observation(belief: Belief, depth, labels, intrinsics: Intrinsics,
     depth: ``(H, W)`` optical-axis depth in metres; NaN, 0 or inf mean "no return". With
       ``stride > 1`` either the full image (sampled every ``stride`` pixels) or the already-strided
       ``(H // stride, W // stride)`` image.
-    labels: int class image of the same shape (0 = background/shelf, 1..K objects).
+    labels: integer class image of the same shape: 0 = background/shelf, ``1..C-1`` objects (C =
+      ``belief.n_classes``), −1 = no label (the renderers' id where there is no return; no semantic
+      evidence). Other ids and float dtypes raise (`check_labels`; the id range only outside jit).
     intrinsics: the camera's `Intrinsics`; pose: camera-to-world ``(4, 4)``.
     grid: the belief's `GridSpec`.
     params: `ObservationParams`.
@@ -231,20 +283,26 @@ def integrate_observation(belief: Belief, depth, labels, intrinsics: Intrinsics,
 
   Returns:
     The updated `Belief`.
+
+  Raises:
+    ValueError: naming the bad argument (``belief``, ``depth``, ``labels``, ``pose``, ``stride``), with the
+      shapes as passed.
   """
   belief.validate(grid)
   check_pose("pose", pose)
   rows, cols = intrinsics.ray_grid_shape(stride)
+  full = (intrinsics.height, intrinsics.width)
+  d_shape, l_shape = tuple(np.shape(depth)), tuple(np.shape(labels))
+  if d_shape not in (full, (rows, cols)):
+    raise ValueError(f"depth must have shape {full} (or the strided {(rows, cols)}), got {d_shape}")
+  if l_shape != d_shape:
+    raise ValueError(f"labels must have the shape of depth {d_shape}, got {l_shape}")
+  check_labels(labels, belief.n_classes)
   depth = jnp.asarray(depth, jnp.float32)
   labels = jnp.asarray(labels)
-  full = (intrinsics.height, intrinsics.width)
-  if depth.shape == full and (rows, cols) != full:
+  if d_shape == full and (rows, cols) != full:
     depth = depth[stride // 2::stride, stride // 2::stride][:rows, :cols]
     labels = labels[stride // 2::stride, stride // 2::stride][:rows, :cols]
-  elif depth.shape != (rows, cols):
-    raise ValueError(f"depth must have shape {full} (or the strided {(rows, cols)}), got {depth.shape}")
-  if labels.shape != depth.shape:
-    raise ValueError(f"labels must have the shape of depth {depth.shape}, got {labels.shape}")
   origins, dirs, factor = camera_rays(intrinsics, pose, stride)
   d = depth.reshape(-1)
   usable = jnp.isfinite(d) & (d >= params.near) & (d <= params.far)
@@ -253,7 +311,7 @@ def integrate_observation(belief: Belief, depth, labels, intrinsics: Intrinsics,
   if params.no_return_range is not None:
     no_ret = ~(jnp.isfinite(d) & (d > 0))
     free_len = jnp.where(no_ret, params.no_return_range / factor, -1.0)
-  return integrate_rays(belief, origins, dirs, length, labels.reshape(-1), grid, params, free_len)
+  return _integrate_rays(belief, origins, dirs, length, labels.reshape(-1), grid, params, free_len)
 
 
 def certain_changed_cells(before: Belief, after: Belief, tau_u: float = 0.5, certain_in: str = "after", exclude=None):

@@ -56,6 +56,12 @@ functions of the `GridSpec` and the view's ray count (``None`` in the reference 
   with the geometric σ_o a cell is certain after the same number of observations in every preset, and the
   certain *area* is the same. A learned σ_o's evidence per cell is what its checkpoint (one per grid) was
   trained to output; τ_u is then to be read against that checkpoint's evidence scale.
+
+**Input checks.** The public functions check shapes always and, on concrete (non-traced) inputs, values too:
+``occ_prob`` must be finite and in [0, 1], a `Belief`'s evidence finite and positive (`Belief.validate`) — one
+NaN voxel would otherwise make the gain of every view whose rays reach it NaN. Inside ``jax.jit`` only the
+shapes are checked, so a caller that jits these functions calls `validate_occupancy_probability` /
+``belief.validate(grid)`` on its inputs once, outside jit.
 """
 
 from __future__ import annotations
@@ -70,6 +76,7 @@ import numpy as np
 from flax import struct
 
 from msmem_jax import evidential
+from msmem_jax._validate import check_finite_array, check_shape, is_concrete
 from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, class_region, estimated_class,
                               expected_occupancy, integrate_rays)
 from msmem_jax.geometry.camera import Intrinsics, ViewPool
@@ -244,8 +251,9 @@ def _resolve_strategy(params: IGParams) -> str:
 def view_information_gain(occ_prob, origins, directions, depth_factor, grid: GridSpec,
                           params: IGParams = IGParams(), entropy=None):
   """IG of one view from its rays ``(R, 3)``, ``(R, 3)``, ``(R,)`` on ``occ_prob`` ``(nx, ny, nz)`` (MEM units:
-  weighted by `ig_ray_weight` of R and with `ig_voxel_steps`)."""
-  _check_prob(occ_prob, grid)
+  weighted by `ig_ray_weight` of R and with `ig_voxel_steps`). Inputs are checked as by `all_view_gains`."""
+  validate_occupancy_probability(occ_prob, grid)
+  _check_entropy(entropy, grid)
   table = ig_table(occ_prob, params, entropy, ig_voxel_steps(grid, params))
   weight = params.scale * ig_ray_weight(np.shape(origins)[0], params)
   return weight * jnp.sum(ray_gains(table, origins, directions, depth_factor, grid, params))
@@ -280,22 +288,66 @@ def all_view_gains(occ_prob, pool: ViewPool, grid: GridSpec, params: IGParams = 
   docstring).
 
   Callers jit it with ``grid`` and ``params`` static: ``jax.jit(all_view_gains, static_argnames=("grid",
-  "params"))``.
+  "params"))``. ``occ_prob`` must have ``grid.shape`` and, when concrete, be finite and in [0, 1]; ``entropy``
+  (optional, replaces H(p̃)) must have ``grid.shape`` and, when concrete, be finite and ≥ 0 (ValueError naming
+  the argument otherwise). Under jit the values are not checked: call `validate_occupancy_probability` outside.
   """
-  _check_prob(occ_prob, grid)
+  validate_occupancy_probability(occ_prob, grid)
+  _check_entropy(entropy, grid)
+  return _view_gains(occ_prob, pool, grid, params, entropy)
+
+
+def _view_gains(occ_prob, pool: ViewPool, grid: GridSpec, params: IGParams, entropy=None):
+  """`all_view_gains` without its input checks."""
   return _pool_gains_from_table(ig_table(occ_prob, params, entropy, ig_voxel_steps(grid, params)), pool, grid, params)
 
 
 def all_view_gains_batch(occ_probs, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams()):
-  """IG of every view for a stack of candidate maps ``(B, nx, ny, nz)`` → ``(B, V)``."""
-  if np.ndim(occ_probs) != 4:
-    raise ValueError(f"occ_probs must have shape (B, nx, ny, nz), got {np.shape(occ_probs)}")
-  return jax.vmap(lambda p: all_view_gains(p, pool, grid, params))(occ_probs)
+  """IG of every view for a stack of candidate maps ``(B, nx, ny, nz)`` → ``(B, V)`` (inputs checked as by
+  `all_view_gains`, under the name ``occ_probs``)."""
+  if np.ndim(occ_probs) != 4 or tuple(np.shape(occ_probs)[1:]) != grid.shape:
+    raise ValueError(f"occ_probs must have shape (B, {', '.join(map(str, grid.shape))}) (B maps of grid.shape), "
+                     f"got {np.shape(occ_probs)}")
+  check_finite_array("occ_probs", occ_probs, lo=0.0, hi=1.0)
+  return jax.vmap(lambda p: _view_gains(p, pool, grid, params))(occ_probs)
 
 
-def _check_prob(occ_prob, grid: GridSpec):
-  if tuple(np.shape(occ_prob)) != grid.shape:
-    raise ValueError(f"occ_prob must have shape grid.shape {grid.shape}, got {np.shape(occ_prob)}")
+def validate_occupancy_probability(occ_prob, grid: GridSpec | None = None, name: str = "occ_prob"):
+  """Check an occupancy probability map; returns it. The public check of ``occ_prob`` before a jitted call.
+
+  The shape must be ``grid.shape`` (when ``grid`` is given) and, for a concrete (non-traced) array, every
+  entry finite and in [0, 1]; a ValueError names ``name`` otherwise. Inside ``jax.jit`` only the shape is
+  checked (the values are tracers), which is why `all_view_gains` and its siblings check values only when
+  called eagerly: a caller that jits them calls this (or ``belief.validate(grid)`` on the belief the map
+  comes from) once, outside jit.
+  """
+  if grid is not None and tuple(np.shape(occ_prob)) != grid.shape:
+    raise ValueError(f"{name} must have shape grid.shape {grid.shape}, got {np.shape(occ_prob)}")
+  check_finite_array(name, occ_prob, lo=0.0, hi=1.0)
+  return occ_prob
+
+
+def _check_entropy(entropy, grid: GridSpec):
+  if entropy is None:
+    return
+  if tuple(np.shape(entropy)) != grid.shape:
+    raise ValueError(f"entropy must have shape grid.shape {grid.shape}, got {np.shape(entropy)}")
+  check_finite_array("entropy", entropy, lo=0.0)
+
+
+def _check_view(view, pool: ViewPool):
+  """A concrete scalar view index must index the pool (JAX would clamp an index past the end silently)."""
+  if np.ndim(view) != 0:
+    raise ValueError(f"view must be a scalar view index, got shape {np.shape(view)}")
+  if is_concrete(view):
+    v, n = int(view), pool.num_views
+    if not -n <= v < n:
+      raise ValueError(f"view must index one of the pool's {n} views, got {v}")
+
+
+def _check_view_mask(name: str, mask, pool: ViewPool):
+  if mask is not None:
+    check_shape(name, mask, (pool.num_views,))
 
 
 # ----------------------------------------------------------------------------- frustum / render
@@ -305,6 +357,7 @@ class _MaskState(struct.PyTreeNode):
 
 def view_frustum_mask(pool: ViewPool, view, grid: GridSpec, params: IGParams = IGParams()):
   """Voxels sampled by the rays of view ``view`` (occlusion ignored) → ``(nx, ny, nz)`` bool."""
+  _check_view(view, pool)
   n = grid.num_voxels
   o, d, f = pool.origins[view], pool.directions[view], pool.depth_factor[view]
 
@@ -325,8 +378,14 @@ def expected_return(occ_prob, origins, directions, depth_factor, grid: GridSpec,
   """Most likely return of each ray on a belief: the ray length where 1 − T first reaches ½ (T as in the IG,
   with `ig_voxel_steps`).
 
-  Returns ``(R,)`` ray lengths (NaN where the ray leaves the grid with T > ½).
+  Returns ``(R,)`` ray lengths (NaN where the ray leaves the grid with T > ½). ``occ_prob`` is checked as by
+  `all_view_gains`.
   """
+  validate_occupancy_probability(occ_prob, grid)
+  return _expected_return(occ_prob, origins, directions, depth_factor, grid, params)
+
+
+def _expected_return(occ_prob, origins, directions, depth_factor, grid: GridSpec, params: IGParams):
   t_voxel = voxel_transmittance(thresholded_probability(occ_prob, params), ig_voxel_steps(grid, params)).reshape(-1)
 
   def step(s: _DepthState, seg: Segment):
@@ -346,8 +405,15 @@ def expected_return(occ_prob, origins, directions, depth_factor, grid: GridSpec,
 def simulate_observation(belief: Belief, pool: ViewPool, view, grid: GridSpec, params: IGParams = IGParams(),
                          obs_params: ObservationParams = ObservationParams()) -> Belief:
   """The belief after fusing view ``view``'s most likely observation (occupancy only; no labels)."""
+  belief.validate(grid)
+  _check_view(view, pool)
+  return _simulate_observation(belief, pool, view, grid, params, obs_params)
+
+
+def _simulate_observation(belief: Belief, pool: ViewPool, view, grid: GridSpec, params: IGParams,
+                          obs_params: ObservationParams) -> Belief:
   o, d, f = pool.origins[view], pool.directions[view], pool.depth_factor[view]
-  t_hit = expected_return(expected_occupancy(belief), o, d, f, grid, params)
+  t_hit = _expected_return(expected_occupancy(belief), o, d, f, grid, params)
   labels = jnp.full(t_hit.shape, -1, jnp.int32)
   return integrate_rays(belief, o, d, t_hit, labels, grid, obs_params)
 
@@ -389,14 +455,20 @@ def vpp(belief: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGPar
     mode: ``"frustum"`` (MEM's approximation) or ``"exact"`` (simulated observation); see module doc.
     obs_params: observation update used by ``mode="exact"``.
     exclude: optional ``(V,)`` bool of views not to choose (e.g. already visited): their IG is −inf.
+
+  Raises:
+    ValueError: on a bad ``belief`` (`Belief.validate`: shapes, and finite positive evidence when concrete),
+      ``exclude`` not of shape ``(V,)``, or a bad ``mode`` / ``top_k``.
   """
   if mode not in ("frustum", "exact"):
     raise ValueError(f"mode must be 'frustum' or 'exact', got {mode!r}")
   v = pool.num_views
   if not (1 <= int(top_k) <= v):
     raise ValueError(f"top_k must be in [1, {v}], got {top_k}")
+  belief.validate(grid)
+  _check_view_mask("exclude", exclude, pool)
   prob = expected_occupancy(belief)
-  first = all_view_gains(prob, pool, grid, params)
+  first = _view_gains(prob, pool, grid, params)
   masked = first if exclude is None else jnp.where(exclude, -jnp.inf, first)
   _, cand = jax.lax.top_k(masked, int(top_k))
   p_t = thresholded_probability(prob, params)
@@ -405,10 +477,10 @@ def vpp(belief: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGPar
   def second_step(view):
     if mode == "frustum":
       ent = jnp.where(view_frustum_mask(pool, view, grid, params), 0.0, h)
-      g = all_view_gains(prob, pool, grid, params, entropy=ent)
+      g = _view_gains(prob, pool, grid, params, entropy=ent)
     else:
-      after = simulate_observation(belief, pool, view, grid, params, obs_params)
-      g = all_view_gains(expected_occupancy(after), pool, grid, params)
+      after = _simulate_observation(belief, pool, view, grid, params, obs_params)
+      g = _view_gains(expected_occupancy(after), pool, grid, params)
     g = g if exclude is None else jnp.where(exclude, -jnp.inf, g)
     j = jnp.argmax(g)
     return g[j], j
@@ -629,8 +701,34 @@ def doig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: 
 
   ``exclude``: optional ``(V,)`` bool views not to choose. ``own``: optional ``(nx, ny)`` bool, the manipulated
   object's own cells, left out of U_diff (`grasp_own_cells` / `push_own_cells`; `mmas.decide` passes them).
+  ``roi``: optional ``(nx, ny)`` bool cells the entropy and CDC terms count.
+
+  Raises:
+    ValueError: naming ``before`` / ``after`` (`Belief.validate`: shapes, and finite positive evidence when
+      concrete; both must have the same classes), or ``roi`` / ``exclude`` / ``own`` of the wrong shape.
   """
-  g = all_view_gains(expected_occupancy(after), pool, grid, params)
+  before.validate(grid, "before")
+  after.validate(grid, "after")
+  if np.shape(after.semantic) != np.shape(before.semantic):
+    raise ValueError(f"after.semantic must have the shape of before.semantic {np.shape(before.semantic)}, "
+                     f"got {np.shape(after.semantic)}")
+  _check_doig_masks(pool, grid, roi, exclude, own)
+  return _doig(before, after, pool, grid, params, doig_params, roi, exclude, own)
+
+
+def _check_doig_masks(pool: ViewPool, grid: GridSpec, roi=None, exclude=None, own=None, n=None):
+  """Shapes of `doig`'s masks (``own`` with a leading candidate axis of ``n`` when given)."""
+  if roi is not None:
+    check_shape("roi", roi, grid.shape2d)
+  _check_view_mask("exclude", exclude, pool)
+  if own is not None:
+    check_shape("own", own, grid.shape2d if n is None else (n,) + grid.shape2d)
+
+
+def _doig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: IGParams,
+          doig_params: DOIGParams, roi=None, exclude=None, own=None) -> DOIGScores:
+  """`doig` without its input checks."""
+  g = _view_gains(expected_occupancy(after), pool, grid, params)
   if exclude is not None:
     g = jnp.where(exclude, -jnp.inf, g)
   j = jnp.argmax(g)
@@ -651,17 +749,26 @@ def doig_batch(before: Belief, afters: Belief, pool: ViewPool, grid: GridSpec, p
   """Score a stack of candidate post-action beliefs (leading axis N) in one call → `DOIGScores` of ``(N,)``.
 
   ``valid`` ``(N,)`` bool marks real candidates in a padded set; invalid ones get ``doig = −inf``.
-  ``own`` ``(N, nx, ny)`` bool: each candidate's own cells (see `doig`).
+  ``own`` ``(N, nx, ny)`` bool: each candidate's own cells (see `doig`). Inputs are checked as by `doig`, the
+  stack under the names ``afters.occupancy`` / ``afters.semantic`` (shapes ``(N,) +`` before's; finite,
+  positive evidence when concrete).
   """
+  before.validate(grid, "before")
   if np.ndim(afters.occupancy) != 5:
     raise ValueError(f"afters.occupancy must have shape (N, nx, ny, nz, 2), got {np.shape(afters.occupancy)}")
+  n = np.shape(afters.occupancy)[0]
+  for field in ("occupancy", "semantic"):
+    want, got = (n,) + np.shape(getattr(before, field)), np.shape(getattr(afters, field))
+    if got != want:
+      raise ValueError(f"afters.{field} must have shape {want} (N candidates of before.{field}), got {got}")
+    check_finite_array(f"afters.{field}", getattr(afters, field), lo=0.0, lo_open=True)
+  _check_doig_masks(pool, grid, roi, None, own, n)
+  if valid is not None:
+    check_shape("valid", valid, (n,))
   if own is None:
-    scores = jax.vmap(lambda a: doig(before, a, pool, grid, params, doig_params, roi))(afters)
+    scores = jax.vmap(lambda a: _doig(before, a, pool, grid, params, doig_params, roi))(afters)
   else:
-    n = np.shape(afters.occupancy)[0]
-    if np.shape(own) != (n,) + grid.shape2d:
-      raise ValueError(f"own must have shape {(n,) + grid.shape2d}, got {np.shape(own)}")
-    scores = jax.vmap(lambda a, m: doig(before, a, pool, grid, params, doig_params, roi, own=m))(afters, own)
+    scores = jax.vmap(lambda a, m: _doig(before, a, pool, grid, params, doig_params, roi, own=m))(afters, own)
   if valid is not None:
     scores = scores._replace(doig=jnp.where(valid, scores.doig, -jnp.inf), oig=jnp.where(valid, scores.oig, -jnp.inf))
   return scores

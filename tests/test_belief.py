@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, estimated_class, expected_occupancy,
-                              expected_semantics, integrate_observation, occupancy_uncertainty, semantic_uncertainty,
-                              uniform_prior)
+from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, check_labels, estimated_class,
+                              expected_occupancy, expected_semantics, integrate_observation, integrate_rays,
+                              occupancy_uncertainty, semantic_uncertainty, uniform_prior)
 from msmem_jax.geometry import GridSpec, Intrinsics, camera_rays, look_at
 from msmem_jax.testing.reference_numpy import brute_force_traversal
 from msmem_jax.testing.synthetic import random_box_world, render_depth
@@ -47,6 +47,30 @@ def test_belief_validate_names_bad_fields():
     uniform_prior(GRID, 3).validate(GridSpec((0, 0, 0), 0.02, (4, 4, 4)))
   with pytest.raises(ValueError, match="positive"):
     Belief(jnp.zeros((4, 4, 4, 2)), jnp.ones((4, 4, 3))).validate()
+
+
+def test_belief_validate_rejects_non_finite_evidence():
+  good = uniform_prior(GRID, 4)
+  assert good.validate(GRID) is good
+  occ = np.array(good.occupancy)
+  occ[3, 4, 5, 0] = np.nan
+  with pytest.raises(ValueError, match=r"belief\.occupancy must be finite, got 1 of"):
+    Belief(jnp.asarray(occ), good.semantic).validate(GRID)
+  with pytest.raises(ValueError, match=r"before\.occupancy must be finite"):
+    Belief(jnp.asarray(occ), good.semantic).validate(GRID, name="before")
+  sem = np.array(good.semantic)
+  sem[0, 0, 1] = np.inf
+  with pytest.raises(ValueError, match=r"belief\.semantic must be finite"):
+    Belief(good.occupancy, sem).validate()
+  sem[0, 0, 1] = -2.0
+  with pytest.raises(ValueError, match=r"belief\.semantic must be positive.*min -2"):
+    Belief(good.occupancy, sem).validate()
+  # the observation update validates its belief: a NaN voxel no longer passes through
+  with pytest.raises(ValueError, match=r"belief\.occupancy"):
+    integrate_observation(Belief(jnp.asarray(occ), good.semantic), *_rendered(4), K, POSE, GRID, stride=4)
+  # inside jit the values are tracers: only shapes are checked, and the function still traces
+  total = jax.jit(lambda o, s: jnp.sum(Belief(o, s).validate(GRID).occupancy))(jnp.asarray(occ), good.semantic)
+  assert np.isnan(float(total))
 
 
 def _reference_update(belief, depth, labels, intr, pose, grid, params, stride):
@@ -121,6 +145,84 @@ def test_full_resolution_image_is_strided():
   bad[1, 1] = np.nan
   with pytest.raises(ValueError, match="pose"):
     integrate_observation(prior, sub_d, sub_l, K, bad, GRID, stride=4)
+
+
+def _rendered(stride, seed=5):
+  depth, labels = render_depth(random_box_world(seed, n_objects=4, n_classes=5), K, POSE, stride)
+  return np.asarray(depth), np.asarray(labels)
+
+
+def test_label_shape_error_reports_the_shape_passed():
+  full_d, full_l = _rendered(1)
+  sub_d, sub_l = _rendered(4)
+  prior = uniform_prior(GRID, 5)
+  # full-resolution depth with labels one row short: the message gives the caller's shapes, not strided ones
+  with pytest.raises(ValueError, match=r"labels must have the shape of depth \(48, 64\), got \(47, 64\)"):
+    integrate_observation(prior, full_d, full_l[:-1], K, POSE, GRID, stride=4)
+  with pytest.raises(ValueError, match=r"labels must have the shape of depth \(48, 64\), got \(12, 16\)"):
+    integrate_observation(prior, full_d, sub_l, K, POSE, GRID, stride=4)
+  with pytest.raises(ValueError, match=r"labels must have the shape of depth \(12, 16\), got \(48, 64\)"):
+    integrate_observation(prior, sub_d, full_l, K, POSE, GRID, stride=4)
+  with pytest.raises(ValueError, match=r"depth must have shape \(48, 64\) .*, got \(47, 64\)"):
+    integrate_observation(prior, full_d[:-1], full_l[:-1], K, POSE, GRID, stride=4)
+
+
+def test_labels_outside_the_class_range_or_of_float_dtype_raise():
+  depth, labels = _rendered(2)
+  prior = uniform_prior(GRID, 5)
+  assert labels.min() == -1 and labels.max() < 5  # no-return pixels carry the renderers' −1
+  ok = integrate_observation(prior, depth, labels, K, POSE, GRID, stride=2)
+  assert float(jnp.sum(ok.semantic - prior.semantic)) > 20 and float(jnp.sum(ok.occupancy - prior.occupancy)) > 100
+  hit = np.argwhere(np.isfinite(depth) & (labels >= 0))[0]
+  for bad_id in (99, -3, 5):  # 5 == n_classes is one past the last class
+    bad = labels.copy()
+    bad[tuple(hit)] = bad_id
+    with pytest.raises(ValueError, match=r"labels must hold class ids in \[-1, 5\).*1 of \d+ entries outside"):
+      integrate_observation(prior, depth, bad, K, POSE, GRID, stride=2)
+    with pytest.raises(ValueError, match="labels"):
+      check_labels(bad, prior.n_classes)
+  # a bad id on a pixel that striding skips is still the caller's error
+  full_d, full_l = _rendered(1)
+  full_l = full_l.copy()
+  full_l[0, 0] = 42
+  with pytest.raises(ValueError, match="labels must hold class ids"):
+    integrate_observation(prior, full_d, full_l, K, POSE, GRID, stride=4)
+  for dtype in (np.float32, bool):
+    with pytest.raises(ValueError, match="labels must have an integer dtype"):
+      integrate_observation(prior, depth, labels.astype(dtype), K, POSE, GRID, stride=2)
+  # under jit: the dtype check (static) still runs, the id range (a value) is for the caller to check outside
+  fuse = jax.jit(integrate_observation, static_argnames=("intrinsics", "grid", "params", "stride"))
+  traced = fuse(prior, depth, labels, K, POSE, GRID, stride=2)
+  np.testing.assert_array_equal(np.asarray(traced.semantic), np.asarray(ok.semantic))
+  np.testing.assert_array_equal(np.asarray(traced.occupancy), np.asarray(ok.occupancy))
+  with pytest.raises(ValueError, match="labels must have an integer dtype"):
+    fuse(prior, depth, labels.astype(np.float32), K, POSE, GRID, stride=2)
+  check_labels(labels, prior.n_classes)  # valid: no error
+
+
+def test_integrate_rays_checks_its_ray_arrays():
+  o, d, _ = camera_rays(K, POSE, 8)
+  r = o.shape[0]
+  length = jnp.full((r,), 0.3)
+  labels = jnp.full((r,), 2, jnp.int32)
+  prior = uniform_prior(GRID, 4)
+  post = integrate_rays(prior, o, d, length, labels, GRID)
+  assert float(jnp.sum(post.semantic[..., 2] - prior.semantic[..., 2])) > 0
+  no_label = integrate_rays(prior, o, d, length, jnp.full((r,), -1, jnp.int32), GRID)
+  np.testing.assert_array_equal(np.asarray(no_label.semantic), np.asarray(prior.semantic))
+  np.testing.assert_array_equal(np.asarray(no_label.occupancy), np.asarray(post.occupancy))
+  with pytest.raises(ValueError, match="labels must have shape"):
+    integrate_rays(prior, o, d, length, labels[:, None], GRID)  # would broadcast to (R, R)
+  with pytest.raises(ValueError, match="ray_lengths"):
+    integrate_rays(prior, o, d, length[:-1], labels, GRID)
+  with pytest.raises(ValueError, match="directions"):
+    integrate_rays(prior, o, d[:, :2], length, labels, GRID)
+  with pytest.raises(ValueError, match=r"labels must hold class ids in \[-1, 4\)"):
+    integrate_rays(prior, o, d, length, labels.at[0].set(4), GRID)
+  with pytest.raises(ValueError, match="labels must have an integer dtype"):
+    integrate_rays(prior, o, d, length, labels.astype(jnp.float32), GRID)
+  traced = jax.jit(integrate_rays, static_argnames=("grid", "params"))(prior, o, d, length, labels, GRID)
+  np.testing.assert_array_equal(np.asarray(traced.semantic), np.asarray(post.semantic))
 
 
 def test_no_return_rays():

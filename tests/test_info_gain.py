@@ -10,7 +10,8 @@ from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, 
 from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool, ViewPoolLayout, viewpoint_pool
 from msmem_jax.info_gain import (MEM_IG_RAYS, MEM_VOXEL_SIZE, DOIGParams, IGParams, all_view_gains,
                                  all_view_gains_batch, cdc_penalty, cell_weight, doig, doig_batch, entropy_term,
-                                 ig_ray_weight, ig_voxel_steps, oig, semantic_entropy, view_frustum_mask,
+                                 expected_return, ig_ray_weight, ig_voxel_steps, oig, semantic_entropy,
+                                 simulate_observation, validate_occupancy_probability, view_frustum_mask,
                                  view_information_gain, vpp)
 from msmem_jax.testing.reference_numpy import bernoulli_entropy, brute_force_view_gain, threshold_probs
 from msmem_jax.testing.synthetic import random_box_world, render_depth
@@ -139,6 +140,49 @@ def test_batched_and_unbatched_agree():
     all_view_gains(probs[0][:-1], POOL, GRID)
 
 
+def test_non_finite_or_out_of_range_occupancy_probability_raises():
+  prob = _mixed_prob(6)
+  assert validate_occupancy_probability(prob, GRID) is prob
+  nan = prob.copy()
+  nan[20, 10, 6] = np.nan
+  # jitted, a single NaN voxel spreads to the gain of every view whose rays reach it, without an error ...
+  g = np.asarray(_all_view_gains(nan, POOL, GRID, EXACT))
+  assert 0 < np.isnan(g).sum() < POOL.num_views
+  # ... which is why the eager entry points check values, and validate_occupancy_probability is the check to
+  # call outside jit
+  with pytest.raises(ValueError, match=r"occ_prob must be finite, got 1 of 10400 entries NaN or inf"):
+    validate_occupancy_probability(nan, GRID)
+  with pytest.raises(ValueError, match="occ_prob must be finite"):
+    all_view_gains(nan, POOL, GRID, EXACT)
+  o, d, f = POOL.origins[3], POOL.directions[3], POOL.depth_factor[3]
+  with pytest.raises(ValueError, match="occ_prob must be finite"):
+    view_information_gain(nan, o, d, f, GRID, EXACT)
+  with pytest.raises(ValueError, match="occ_prob must be finite"):
+    expected_return(nan, o, d, f, GRID)
+  with pytest.raises(ValueError, match="occ_probs must be finite"):
+    all_view_gains_batch(np.stack([prob, nan]), POOL, GRID, EXACT)
+  for value, match in ((1.5, r"occ_prob must be ≤ 1.*max 1.5"), (-0.25, r"occ_prob must be non-negative.*min -0.25"),
+                       (np.inf, "occ_prob must be finite")):
+    bad = prob.copy()
+    bad[0, 0, 0] = value
+    with pytest.raises(ValueError, match=match):
+      all_view_gains(bad, POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match="occ_probs must have shape"):
+    all_view_gains_batch(np.stack([prob, prob])[:, :-1], POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match="occ_prob must have shape"):
+    expected_return(prob[:-1], o, d, f, GRID)
+  ent = np.ones(GRID.shape, np.float32)
+  ent[1, 2, 3] = np.nan
+  with pytest.raises(ValueError, match="entropy must be finite"):
+    all_view_gains(prob, POOL, GRID, EXACT, entropy=ent)
+  with pytest.raises(ValueError, match="entropy must have shape"):
+    all_view_gains(prob, POOL, GRID, EXACT, entropy=ent[:-1])
+  # valid input: the eager (checked) and jitted calls agree
+  np.testing.assert_allclose(np.asarray(all_view_gains(prob, POOL, GRID, EXACT)),
+                             np.asarray(_all_view_gains(prob, POOL, GRID, EXACT)), rtol=1e-6)
+  assert np.all(np.isfinite(np.asarray(_all_view_gains(prob, POOL, GRID, EXACT))))
+
+
 def test_ig_params_validate():
   with pytest.raises(ValueError, match="transparent"):
     IGParams(opaque=0.4, transparent=0.6)
@@ -189,6 +233,27 @@ def test_vpp_exact_mode_and_exclusion():
     vpp(b, POOL, GRID, mode="dream")
   with pytest.raises(ValueError, match="top_k"):
     vpp(b, POOL, GRID, top_k=0)
+
+
+def test_vpp_and_simulation_check_their_belief_and_view():
+  b = _observed_belief()
+  occ = np.array(b.occupancy)
+  occ[20, 10, 6, 1] = np.nan
+  nan = Belief(jnp.asarray(occ), b.semantic)
+  with pytest.raises(ValueError, match=r"belief\.occupancy must be finite"):
+    vpp(nan, POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"belief\.occupancy must be finite"):
+    simulate_observation(nan, POOL, 3, GRID)
+  with pytest.raises(ValueError, match="exclude must have shape"):
+    vpp(b, POOL, GRID, EXACT, exclude=jnp.array([3, 7]))  # indices, not a (V,) mask
+  with pytest.raises(ValueError, match=r"view must index one of the pool's 36 views, got 36"):
+    simulate_observation(b, POOL, POOL.num_views, GRID)
+  with pytest.raises(ValueError, match="view must index"):
+    view_frustum_mask(POOL, 40, GRID)
+  # valid input: eager and jitted simulation agree (the view is traced under jit: no range check)
+  sim = jax.jit(simulate_observation, static_argnames=("grid", "params", "obs_params"))(b, POOL, jnp.int32(3), GRID)
+  np.testing.assert_array_equal(np.asarray(sim.occupancy), np.asarray(simulate_observation(b, POOL, 3, GRID).occupancy))
+  assert float(jnp.sum(sim.occupancy - b.occupancy)) > 10
 
 
 # ------------------------------------------------------------------------------------- OIG / DOIG
@@ -287,3 +352,47 @@ def test_simulated_observation_returns_at_the_median_termination():
   assert np.all(gained[..., 0][c[..., 1] <= 0.2] == 0)  # no return before the wall
   assert gained[..., 0][c[..., 1] > 0.2].sum() > 20  # returns on the wall
   assert gained[..., 1][c[..., 1] <= 0.2].sum() > 100  # free space in front of it
+
+
+def test_doig_entry_points_check_their_beliefs_and_masks():
+  b = _observed_belief(views=(0,))
+  occ = np.array(b.occupancy)
+  occ[5, 5, 5, 0] = np.nan
+  nan = Belief(jnp.asarray(occ), b.semantic)
+  sem = np.array(b.semantic)
+  sem[1, 2, 0] = np.inf
+  inf_sem = Belief(b.occupancy, jnp.asarray(sem))
+  with pytest.raises(ValueError, match=r"before\.occupancy must be finite"):
+    doig(nan, b, POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"after\.semantic must be finite"):
+    doig(b, inf_sem, POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"after\.occupancy must be finite"):
+    oig(b, nan, POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"after\.semantic must have the shape of before\.semantic"):
+    doig(b, uniform_prior(GRID, 3), POOL, GRID, EXACT)
+  stack = lambda *bs: jax.tree.map(lambda *x: jnp.stack(x), *bs)
+  with pytest.raises(ValueError, match=r"afters\.occupancy must be finite"):
+    doig_batch(b, stack(b, nan), POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"afters\.semantic must be finite"):
+    doig_batch(b, stack(inf_sem, b), POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"before\.occupancy must be finite"):
+    doig_batch(nan, stack(b, b), POOL, GRID, EXACT)
+  with pytest.raises(ValueError, match=r"afters\.semantic must have shape \(2, 40, 20, 5\)"):
+    doig_batch(b, stack(uniform_prior(GRID, 3), uniform_prior(GRID, 3)), POOL, GRID, EXACT)
+  two = stack(b, b)
+  with pytest.raises(ValueError, match="valid must have shape"):
+    doig_batch(b, two, POOL, GRID, EXACT, valid=jnp.array([True, False, True]))
+  with pytest.raises(ValueError, match="own must have shape"):
+    doig_batch(b, two, POOL, GRID, EXACT, own=jnp.zeros((2, 40, 19), bool))
+  with pytest.raises(ValueError, match="roi must have shape"):
+    doig(b, b, POOL, GRID, EXACT, roi=jnp.ones((40, 1), bool))  # would broadcast over the cells
+  with pytest.raises(ValueError, match="exclude must have shape"):
+    doig(b, b, POOL, GRID, EXACT, exclude=jnp.zeros((POOL.num_views, 1), bool))
+  with pytest.raises(ValueError, match="own must have shape"):
+    doig(b, b, POOL, GRID, EXACT, own=jnp.zeros(GRID.shape2d + (1,), bool))
+  # valid input: eager and jitted scores agree
+  eager = doig_batch(b, two, POOL, GRID, EXACT, valid=jnp.array([True, False]))
+  jitted = jax.jit(doig_batch, static_argnames=("grid", "params", "doig_params"))(
+      b, two, POOL, GRID, EXACT, valid=jnp.array([True, False]))
+  np.testing.assert_allclose(np.asarray(jitted.oig), np.asarray(eager.oig), rtol=1e-6)
+  assert np.isfinite(float(eager.doig[0])) and np.isneginf(float(eager.doig[1]))

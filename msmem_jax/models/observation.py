@@ -120,7 +120,8 @@ def encode_observation(depth, labels, intrinsics: Intrinsics, pose, grid: GridSp
   Args:
     depth: ``(H, W)`` optical-axis depth in metres (NaN, 0 or inf: no return), or the already-strided
       ``(H // stride, W // stride)`` image (as `belief.integrate_observation`).
-    labels: int class image of the same shape (0 = background, ``1..C-1`` objects; others give no class).
+    labels: integer class image of the same shape (0 = background, ``1..C-1`` objects, −1 = no label; other ids
+      raise, `belief.check_labels`).
     intrinsics: the camera's `Intrinsics`; pose: camera-to-world ``(4, 4)``.
     grid: the belief's `GridSpec`.
     n_classes: ``C``, the belief's classes (background included).
