@@ -4,6 +4,7 @@ import fcntl
 import hashlib
 import json
 import os
+import types
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def test_roundtrip_manifest_and_loader(tmp_path):
   np.testing.assert_array_equal(ds.shard(2)["x"], ref["x"])
   ex = list(ds.examples())
   assert len(ex) == 14 and ex[4]["x"].shape == (5,)
-  assert sorted(os.listdir(tmp_path)) == [".lock", S.MANIFEST_NAME] + [S.shard_filename(i) for i in range(5)]
+  assert sorted(os.listdir(tmp_path)) == [S.MANIFEST_NAME] + [S.shard_filename(i) for i in range(5)]  # no .lock
 
 
 def test_bytes_are_deterministic_and_numpy_readable(tmp_path):
@@ -118,11 +119,126 @@ def test_refuses_existing_dataset_and_foreign_jobs(tmp_path):
 
 
 def test_lock_blocks_a_second_writer(tmp_path):
-  make, _ = _make(0)
+  make, calls = _make(0)
   with open(tmp_path / ".lock", "a+") as f:
     fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    with pytest.raises(RuntimeError, match="another process"):
+    with pytest.raises(S.DatasetBusy, match="another process"):
       S.write_shards(str(tmp_path), _job(), make, progress=False)
+    assert os.path.exists(tmp_path / ".lock")  # the refused writer leaves the holder's lock file alone
+    with pytest.raises(RuntimeError, match="still running"):
+      S.merge_parts(str(tmp_path))
+  assert calls == []
+
+
+def test_lock_file_is_removed_after_a_clean_finish_and_after_a_failure(tmp_path):
+  make, _ = _make(0)
+  S.write_shards(str(tmp_path / "ok"), _job(), make, progress=False)
+  assert ".lock" not in os.listdir(tmp_path / "ok")
+
+  def broken(i):
+    if i == 2:
+      raise ZeroDivisionError("shard 2 fails")
+    return make(i)
+
+  with pytest.raises(ZeroDivisionError):
+    S.write_shards(str(tmp_path / "bad"), _job(), broken, progress=False)
+  assert sorted(os.listdir(tmp_path / "bad")) == [S.MANIFEST_NAME, S.shard_filename(0), S.shard_filename(1)]
+  make2, calls = _make(0)
+  man = S.write_shards(str(tmp_path / "bad"), _job(), make2, resume=True, progress=False)
+  assert calls == [2, 3, 4] and man["complete"] and ".lock" not in os.listdir(tmp_path / "bad")
+
+
+@pytest.mark.parametrize("third_writer", [True, False], ids=["new-file-held", "new-file-free"])
+def test_a_writer_that_locked_a_removed_lock_file_locks_the_new_one(tmp_path, monkeypatch, third_writer):
+  """The race of removing ``.lock``: writer B opens it, the holder A finishes and unlinks it, then B's flock
+  succeeds on the dead inode. B must notice and lock the file now at the path: refused if a third writer C
+  created and locked it meanwhile (without the check B and C would both write), else B runs normally."""
+  real, held = fcntl.flock, []
+  lock = str(tmp_path / ".lock")
+
+  def flock(fd, op):
+    if not held:  # B's first flock, on the file it opened: A unlinks it first, C may start
+      os.unlink(lock)
+      held.append(open(lock, "a+") if third_writer else None)
+      if third_writer:
+        real(held[0].fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return real(fd, op)
+
+  monkeypatch.setattr(S, "fcntl", types.SimpleNamespace(flock=flock, LOCK_SH=fcntl.LOCK_SH, LOCK_EX=fcntl.LOCK_EX,
+                                                        LOCK_NB=fcntl.LOCK_NB))
+  make, calls = _make(0)
+  try:
+    if third_writer:
+      with pytest.raises(S.DatasetBusy, match="another process"):
+        S.write_shards(str(tmp_path), _job(), make, progress=False)
+      assert calls == [] and os.path.exists(lock)  # C's file stays
+    else:
+      assert S.write_shards(str(tmp_path), _job(), make, progress=False)["complete"]
+      assert calls == [0, 1, 2, 3, 4] and not os.path.exists(lock)
+  finally:
+    if held and held[0] is not None:
+      held[0].close()
+
+
+def test_part_writers_share_the_lock_and_the_last_one_removes_it(tmp_path):
+  lock = tmp_path / ".lock"
+  S.write_shards(str(tmp_path), _job(), _make(0)[0], progress=False, part=(0, 2))
+  assert sorted(os.listdir(tmp_path)) == [S.part_manifest_name(0, 2), S.shard_filename(0), S.shard_filename(1)]
+  with open(lock, "a+") as other:  # part 1 still running (a shared lock) while part 0 runs again and ends
+    fcntl.flock(other.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+    make, calls = _make(0)
+    S.write_shards(str(tmp_path), _job(), make, resume=True, progress=False, part=(0, 2))
+    assert calls == [] and lock.exists()  # not the last holder: the file stays ...
+    with pytest.raises(S.DatasetBusy):  # ... and still keeps a single writer and a merge out
+      S.write_shards(str(tmp_path), _job(), make, resume=True, progress=False)
+    with pytest.raises(S.DatasetBusy):
+      S.merge_parts(str(tmp_path))
+  S.write_shards(str(tmp_path), _job(), make, progress=False, part=(1, 2))
+  assert not any(n.startswith(".lock") for n in os.listdir(tmp_path))
+  assert S.merge_parts(str(tmp_path))["complete"] and not lock.exists()
+
+
+@pytest.mark.parametrize("part", [(0, 2), None], ids=["part-writer", "single-writer"])
+def test_only_a_part_writer_retries_a_refused_lock(tmp_path, monkeypatch, part):
+  """A finishing part writer holds ``.lock`` exclusively for the instant it takes to remove it: a part writer
+  starting then is refused once and must try again; a single writer is refused at once, as before."""
+  real, tries = fcntl.flock, []
+
+  def flock(fd, op):
+    tries.append(op)
+    if len(tries) == 1:  # the first request finds the lock held
+      raise BlockingIOError(11, "Resource temporarily unavailable")
+    return real(fd, op)
+
+  monkeypatch.setattr(S, "fcntl", types.SimpleNamespace(flock=flock, LOCK_SH=fcntl.LOCK_SH, LOCK_EX=fcntl.LOCK_EX,
+                                                        LOCK_NB=fcntl.LOCK_NB))
+  make, calls = _make(0)
+  if part is None:
+    with pytest.raises(S.DatasetBusy):
+      S.write_shards(str(tmp_path), _job(), make, progress=False)
+    assert tries == [fcntl.LOCK_EX | fcntl.LOCK_NB] and calls == []
+    assert os.listdir(tmp_path) == [".lock"]  # a refused writer never removes a lock file: it is not its holder
+  else:
+    assert S.write_shards(str(tmp_path), _job(), make, progress=False, part=part)["part"]["index"] == 0
+    assert tries[:2] == [fcntl.LOCK_SH | fcntl.LOCK_NB] * 2 and calls == [0, 1]
+    assert not any(n.startswith(".lock") for n in os.listdir(tmp_path))
+
+
+def test_existing_manifests_tells_beforehand_what_a_new_writer_refuses(tmp_path):
+  root = str(tmp_path)
+  assert S.existing_manifests(str(tmp_path / "missing")) == [] and S.existing_manifests(root) == []
+  S.write_shards(root, _job(), _make(0)[0], progress=False, part=(1, 2))
+  part1 = S.part_manifest_name(1, 2)
+  assert S.existing_manifests(root) == [part1] and S.existing_manifests(root, (1, 2)) == [part1]
+  assert S.existing_manifests(root, (0, 2)) == []  # another part's manifest does not stop part 0
+  for part in (None, (1, 2)):
+    with pytest.raises(S.DatasetExists, match="resume=True") as info:
+      S.write_shards(root, _job(), _make(0)[0], progress=False, part=part)
+    assert info.value.root == root and info.value.found == [part1]
+  S.write_shards(root, _job(), _make(0)[0], resume=True, progress=False)
+  assert S.existing_manifests(root) == [S.MANIFEST_NAME] == S.existing_manifests(root, (0, 2))
+  with pytest.raises(ValueError, match="part"):
+    S.existing_manifests(root, (2, 2))
 
 
 def test_inconsistent_arrays_and_bad_jobs_are_refused(tmp_path):
@@ -161,7 +277,7 @@ def test_part_writers_write_disjoint_blocks_and_merge(tmp_path):
   ref = S.read_manifest(str(clean))
   for i in range(5):
     assert man["shards"][str(i)]["sha256"] == ref["shards"][str(i)]["sha256"]
-  assert sorted(os.listdir(multi)) == [".lock", S.MANIFEST_NAME] + [S.shard_filename(i) for i in range(5)]
+  assert sorted(os.listdir(multi)) == [S.MANIFEST_NAME] + [S.shard_filename(i) for i in range(5)]
   assert S.ShardedDataset(str(multi), verify=True).verify() == []
   make, again = _make(0)
   S.write_shards(str(multi), _job(), make, resume=True, progress=False)

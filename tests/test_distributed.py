@@ -262,7 +262,7 @@ def test_two_processes_write_each_shard_once(tmp_path, reference):
   assert man["parts"] == dict(count=2, shards={"0": [0, 1], "1": [2, 3, 4]})
   names = sorted(os.listdir(out))
   assert [n for n in names if n.startswith("shard-")] == [S.shard_filename(i) for i in range(5)]
-  assert not any(n.startswith((".tmp-", "manifest.part-", ".lock.part")) for n in names)
+  assert not any(n.startswith((".tmp-", "manifest.part-", ".lock")) for n in names)  # .lock too: removed at the end
   data = S.ShardedDataset(out, verify=True).load()
   for k in ref:  # a scene depends on (seed, index) only: shard layout and process count do not matter
     np.testing.assert_array_equal(data[k], ref[k], err_msg=k)
@@ -285,6 +285,7 @@ def test_cli_parts_without_jax_distributed_then_merge(tmp_path, reference, capsy
   assert job.main(["--out", out, "--merge"]) == 0
   man = S.read_manifest(out)
   assert man["complete"] and man["parts"]["shards"] == {"0": [0], "1": [1, 2]}
+  assert not any(n.startswith(".lock") for n in os.listdir(out))  # the parts and the merge removed their locks
   data = S.ShardedDataset(out, verify=True).load()
   for k in ref:
     np.testing.assert_array_equal(data[k], ref[k][:3], err_msg=k)

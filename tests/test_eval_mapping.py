@@ -225,7 +225,7 @@ def test_cli_refuses_learned_without_a_checkpoint(tmp_path, where):
   assert proc.returncode != 0
   assert "Traceback" not in proc.stderr
   lines = [l for l in proc.stderr.splitlines() if l.strip()]
-  assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+  assert len(lines) == 1 and lines[0].startswith("msmem evaluate mapping: error: "), proc.stderr
   assert "msmem train observation" in lines[0]
   assert not os.path.exists(tmp_path / "l.json")
 

@@ -56,7 +56,7 @@ def test_layout_and_manifest(dataset):
   for entry in man["shards"].values():
     path = os.path.join(out, entry["file"])
     assert os.path.getsize(path) == entry["bytes"] and S.file_sha256(path) == entry["sha256"]
-  assert sorted(os.listdir(out)) == [".lock", "manifest.json", "shard-00000.npz", "shard-00001.npz"]
+  assert sorted(os.listdir(out)) == ["manifest.json", "shard-00000.npz", "shard-00001.npz"]  # no .lock left
   data = md.MapDataset(out, verify=True)
   assert len(data) == 3 and data.seed == SEED
   v, (h, w), s, grid = 3, CFG.image_shape, CFG.scene.capacity, CFG.grid.shape
@@ -225,7 +225,7 @@ def test_cli_runs_the_job_and_prints_one_summary_line(tmp_path, capsys):
   assert cli.main(argv[:-1] + ["--seed", "5"]) == 2  # refused (exists), before the seed warning
   assert cli.main(argv + ["--resume", "--seed", "1001"]) == 2  # another job: refused, one line
   err = capsys.readouterr().err.strip().splitlines()
-  assert len(err) == 2 and all(e.startswith("error: ") for e in err)
+  assert len(err) == 2 and all(e.startswith("msmem generate maps: error: ") for e in err)
 
 
 def test_cli_help_lists_the_options_with_defaults():

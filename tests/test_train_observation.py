@@ -317,7 +317,7 @@ def test_cli_refusals_before_jax_loads(run, tmp_path):
   proc, last = _probe(["train", "observation", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
   assert last == "PROBE 2 []"
   assert proc.stderr.strip().splitlines() == [
-      f"error: no dataset at --data {tmp_path / 'none'} (no manifest.json); "
+      f"msmem train observation: error: no dataset at --data {tmp_path / 'none'} (no manifest.json); "
       f"make one with msmem generate maps"
   ]
   data = json.load(open(os.path.join(out, "config.json"), encoding="utf-8"))["data"]["folder"]

@@ -23,6 +23,12 @@ config, so a resumed job writes the same bytes a clean run would. The object-fra
 ``--bench`` times the job on a throwaway folder: the antipodal tables and the first (compiling) shard
 are reported separately, then the steady-state scenes/hour with a per-stage breakdown; it prints one
 JSON line per measurement (and appends them to ``--bench-out`` when given).
+
+Before any work (before JAX loads, outside ``--distributed``) the job refuses a ``--out`` that already
+holds the dataset (or, for a part writer, its part) unless ``--resume``, and a ``--out`` or
+``--bench-out`` it cannot write. Errors end with one line, ``msmem generate grasps: error: ...``, and exit
+status 2 (unusable input) or 1 (another failure, e.g. another process writes ``--out``); MSMEM_DEBUG=1
+shows the traceback (`msmem_jax._cli_errors`).
 """
 
 from __future__ import annotations
@@ -37,15 +43,21 @@ import tempfile
 import time
 from typing import Callable, Sequence
 
+from msmem_jax import _cli_errors as errors
+from msmem_jax.data import shards
+
+COMMAND = "msmem generate grasps"
+
 
 def _parser() -> argparse.ArgumentParser:
   """The job's argument parser (standard library only: building it and --help import nothing heavy)."""
   examples = "\n".join(line for line in __doc__.splitlines() if line.startswith("  msmem "))
   p = argparse.ArgumentParser(
-      prog="msmem generate grasps", formatter_class=argparse.RawDescriptionHelpFormatter,
+      prog=COMMAND, formatter_class=argparse.RawDescriptionHelpFormatter,
       description=__doc__.split("\n")[0],
       epilog=f"examples:\n{examples}\n\nShard i is a pure function of (--seed, i) and the config: a resumed, "
-             "sharded or\nmulti-process job writes the same bytes as a clean single-device run.")
+             "sharded or\nmulti-process job writes the same bytes as a clean single-device run. Without --resume an\n"
+             f"existing dataset in --out is refused before any work.\n\n{errors.HELP_EPILOG}")
   p.add_argument("--out", help="dataset folder (required unless --bench)")
   p.add_argument("--scenes", type=int, default=None, help="number of scenes (default: the preset's)")
   p.add_argument("--seed", type=int, default=0, help="job seed (default: %(default)s)")
@@ -64,8 +76,10 @@ def _parser() -> argparse.ArgumentParser:
                  help="scenes rendered and collision-checked together (default: a shard's scenes)")
   p.add_argument("--distributed", action="store_true",
                  help="start jax.distributed from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID")
-  p.add_argument("--process-index", type=int, default=None, help="write part I of --process-count (no jax.distributed)")
-  p.add_argument("--process-count", type=int, default=None, help="number of independent writer processes")
+  p.add_argument("--process-index", type=int, default=None, metavar="I",
+                 help="write part I of --process-count, without jax.distributed (default: none, one writer)")
+  p.add_argument("--process-count", type=int, default=None, metavar="N",
+                 help="number of independent writer processes (default: none, one writer)")
   p.add_argument("--merge", action="store_true", help="merge the part manifests in --out and exit")
   return p
 
@@ -161,46 +175,74 @@ def bench(args, collision_fn: Callable | None = None) -> list[dict]:
 
 
 def main(argv: Sequence[str] | None = None, collision_fn: Callable | None = None) -> int:
-  """Entry point (``msmem generate grasps``); returns the exit status.
+  """Entry point (``msmem generate grasps``); returns the exit status (0; 2 unusable input; 1 another failure:
+  `msmem_jax._cli_errors`, whose MSMEM_DEBUG=1 re-raises instead).
 
   Args:
     argv: command-line arguments (default ``sys.argv[1:]``).
     collision_fn: replace the exact collision check (library use and tests; not on the command line).
   """
-  args = _parser().parse_args(argv)
+  return errors.guarded(COMMAND, _main, argv, collision_fn)
+
+
+def _refuse_existing(out: str, part: tuple[int, int] | None, resume: bool) -> None:
+  """Refuse, before any work, a ``--out`` that holds this job's dataset (or part) without ``--resume``."""
+  found = shards.existing_manifests(out, part)
+  if found and not resume:
+    raise errors.UsageError(errors.dataset_exists(out, found))
+
+
+def _main(argv: Sequence[str] | None, collision_fn: Callable | None) -> int:
+  p = _parser()
+  args = p.parse_args(argv)
+  for name in ("scenes", "shard_size", "devices", "batch_scenes", "process_count"):
+    v = getattr(args, name)
+    if v is not None and v < 1:
+      p.error(f"--{name.replace('_', '-')} must be a positive integer, got {v}")
+  if (args.process_index is None) != (args.process_count is None):
+    p.error("--process-index and --process-count go together")
+  if args.process_index is not None and not 0 <= args.process_index < args.process_count:
+    p.error(f"--process-index must lie in 0..{args.process_count - 1}, got {args.process_index}")
+  if args.distributed and args.process_index is not None:
+    p.error("--distributed takes the process index and count from jax.distributed; drop --process-*")
+  if args.merge and not args.out:
+    p.error("--merge needs --out")
+  if not (args.out or args.bench):
+    p.error("--out is required (or use --bench)")
+  writes = not (args.bench or args.merge)  # a generation job into --out
+  process = None if args.process_index is None else (args.process_index, args.process_count)
+  if writes and not args.distributed:  # before JAX loads; under jax.distributed the part is known below
+    _refuse_existing(args.out, process, args.resume)
+  if args.out and not args.merge:
+    errors.writable_dir(args.out, "--out")
+  if args.bench_out:
+    errors.writable_file(args.bench_out, "--bench-out")
   if args.jax_cache:
     import jax  # pylint: disable=import-outside-toplevel
 
     jax.config.update("jax_compilation_cache_dir", args.jax_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  for name in ("scenes", "shard_size", "devices", "batch_scenes", "process_count"):
-    v = getattr(args, name)
-    if v is not None and v < 1:
-      _parser().error(f"--{name.replace('_', '-')} must be a positive integer, got {v}")
-  if (args.process_index is None) != (args.process_count is None):
-    _parser().error("--process-index and --process-count go together")
-  if args.process_index is not None and not 0 <= args.process_index < args.process_count:
-    _parser().error(f"--process-index must lie in 0..{args.process_count - 1}, got {args.process_index}")
-  if args.distributed and args.process_index is not None:
-    _parser().error("--distributed takes the process index and count from jax.distributed; drop --process-*")
   if args.distributed:
+    import jax  # pylint: disable=import-outside-toplevel
+
     from msmem_jax.distributed import initialize_distributed  # pylint: disable=import-outside-toplevel
 
-    try:
-      initialize_distributed()
-    except ValueError as e:
-      print(f"error: {e}", file=sys.stderr)
-      return 2
-  if args.merge:
-    if not args.out:
-      _parser().error("--merge needs --out")
-    from msmem_jax.data.shards import merge_parts  # pylint: disable=import-outside-toplevel
+    initialize_distributed()  # a ValueError (bad environment) is the user's: one line, status 2
+    if writes:
+      count = jax.process_count()
+      _refuse_existing(args.out, (jax.process_index(), count) if count > 1 else None, args.resume)
+  try:
+    return _run(p, args, process, collision_fn)
+  except shards.DatasetExists as e:  # raced by another writer since the check above
+    raise errors.UsageError(errors.dataset_exists(args.out, e.found)) from None
+  except shards.DatasetBusy:
+    return errors.fail(COMMAND, errors.dataset_busy(args.out), 1)
 
-    try:
-      man = merge_parts(args.out)
-    except (ValueError, RuntimeError) as e:
-      print(f"error: {e}", file=sys.stderr)
-      return 2
+
+def _run(p: argparse.ArgumentParser, args, process: tuple[int, int] | None, collision_fn: Callable | None) -> int:
+  """The job of checked arguments: --merge, --bench or the generation."""
+  if args.merge:
+    man = shards.merge_parts(args.out)
     print(json.dumps(dict(out=args.out, complete=man["complete"], shards=len(man["shards"]),
                           num_shards=man["num_shards"], scenes=man["num_examples"])))
     return 0
@@ -208,25 +250,18 @@ def main(argv: Sequence[str] | None = None, collision_fn: Callable | None = None
     import jax  # pylint: disable=import-outside-toplevel
 
     if args.devices > len(jax.local_devices()):
-      _parser().error(f"--devices {args.devices}: only {len(jax.local_devices())} local devices "
-                      f"(on CPU, set XLA_FLAGS=--xla_force_host_platform_device_count=N)")
+      p.error(f"--devices {args.devices}: only {len(jax.local_devices())} local devices "
+              f"(on CPU, set XLA_FLAGS=--xla_force_host_platform_device_count=N)")
   if args.bench:
     bench(args, collision_fn)
     return 0
-  if not args.out:
-    _parser().error("--out is required (or use --bench)")
   from msmem_jax import distributed  # pylint: disable=import-outside-toplevel
   from msmem_jax.data.grasp_data import generate_grasp_data  # pylint: disable=import-outside-toplevel
 
   cfg = config_from_args(args)
-  process = None if args.process_index is None else (args.process_index, args.process_count)
-  try:
-    man = generate_grasp_data(args.out, cfg, seed=args.seed, resume=args.resume, progress=not args.no_progress,
-                              collision_fn=collision_fn, mesh=distributed.default_mesh(devices=args.devices),
-                              batch_scenes=args.batch_scenes, process=process)
-  except ValueError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+  man = generate_grasp_data(args.out, cfg, seed=args.seed, resume=args.resume, progress=not args.no_progress,
+                            collision_fn=collision_fn, mesh=distributed.default_mesh(devices=args.devices),
+                            batch_scenes=args.batch_scenes, process=process)
   print(json.dumps(dict(out=args.out, complete=man["complete"], shards=len(man["shards"]),
                         num_shards=man["num_shards"], scenes=man["num_examples"], resumed=man.get("resumed", 0),
                         **({"part": man["part"]} if "part" in man else {}))))

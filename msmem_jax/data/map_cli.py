@@ -16,17 +16,24 @@ manifest recording the config, preset and seed; --resume keeps every valid shard
 
 Seeds: training data use seeds >= 1000 (default --seed 1000); evaluation scenes (msmem run, msmem evaluate) use
 seeds below 1000. Keep the two ranges disjoint, and give a validation set its own seed >= 1000.
+
+Before any work (before JAX loads) the job refuses a --out that already holds a dataset unless --resume, and a
+--out it cannot write. Errors end with one line, msmem generate maps: error: ..., and exit status 2 (unusable
+input) or 1 (another failure, e.g. another process writes --out); MSMEM_DEBUG=1 shows the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import glob
 import json
-import os
 import sys
 import time
 from typing import Callable, Sequence
+
+from msmem_jax import _cli_errors as errors
+from msmem_jax.data import shards
+
+COMMAND = "msmem generate maps"
 
 PRESETS = ("tiny", "small", "paper")
 #: The job sizes of `msmem_jax.data.map_data.PRESET_SIZES` (scenes, scenes per shard, views), repeated here so
@@ -44,10 +51,11 @@ def parser() -> argparse.ArgumentParser:
   """The job's argument parser (standard library only: building it and --help import nothing heavy)."""
   examples = "\n".join(line for line in __doc__.splitlines() if line.startswith("  msmem "))
   p = argparse.ArgumentParser(
-      prog="msmem generate maps", formatter_class=argparse.RawDescriptionHelpFormatter,
+      prog=COMMAND, formatter_class=argparse.RawDescriptionHelpFormatter,
       description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[2],
-      epilog=f"examples:\n{examples}\n\n" + __doc__.split("\n\n")[-1].strip() + "\n\nShard i is a pure function "
-             "of (--seed, i) and the config: a resumed or batched job\nwrites the same bytes as a clean run.")
+      epilog=f"examples:\n{examples}\n\n" + __doc__.split("\n\n")[3].strip() + "\n\nShard i is a pure function "
+             "of (--seed, i) and the config: a resumed or batched job\nwrites the same bytes as a clean run. Without "
+             f"--resume an existing dataset in --out is refused\nbefore any work.\n\n{errors.HELP_EPILOG}")
   p.add_argument("--out", help="dataset folder (required)")
   p.add_argument("--preset", choices=PRESETS, default="small",
                  help="grid, scenes, camera, strides and robot of msmem_jax.configs (default: %(default)s)")
@@ -74,22 +82,19 @@ def parser() -> argparse.ArgumentParser:
   return p
 
 
-def existing_dataset(out: str) -> str | None:
-  """The manifest file of a dataset already in ``out`` (its name), or None."""
-  if os.path.exists(os.path.join(out, "manifest.json")):
-    return "manifest.json"
-  parts = sorted(glob.glob(os.path.join(glob.escape(out), "manifest.part-*.json")))
-  return os.path.basename(parts[0]) if parts else None
-
-
 def main(argv: Sequence[str] | None, get_preset: Callable[[str], object]) -> int:
-  """Entry point (``msmem generate maps``); returns the exit status.
+  """Entry point (``msmem generate maps``); returns the exit status (0; 2 unusable input; 1 another failure:
+  `msmem_jax._cli_errors`, whose MSMEM_DEBUG=1 re-raises instead).
 
   Args:
     argv: command-line arguments (None: ``sys.argv[1:]``).
     get_preset: ``name -> Preset`` (`msmem_jax.configs.get`; the command line passes it, so that this data-side
       module does not import the preset registry).
   """
+  return errors.guarded(COMMAND, _main, argv, get_preset)
+
+
+def _main(argv: Sequence[str] | None, get_preset: Callable[[str], object]) -> int:
   p = parser()
   args = p.parse_args(argv)
   for name in ("scenes", "views", "shard_size", "batch_scenes", "devices", "device_batch"):
@@ -100,11 +105,10 @@ def main(argv: Sequence[str] | None, get_preset: Callable[[str], object]) -> int
     p.error(f"--vpp-fraction must lie in [0, 1], got {args.vpp_fraction}")
   if not args.out:
     p.error("--out is required")
-  found = existing_dataset(args.out)
+  found = shards.existing_manifests(args.out)
   if found and not args.resume:  # before any work: nothing heavy is imported yet
-    print(f"error: {args.out} already holds a dataset ({found}); pass --resume to continue it, or choose another "
-          f"--out", file=sys.stderr)
-    return 2
+    raise errors.UsageError(errors.dataset_exists(args.out, found))
+  errors.writable_dir(args.out, "--out")
   if args.seed < TRAIN_SEED_START:
     print(f"warning: --seed {args.seed} is below {TRAIN_SEED_START}, the seeds of evaluation scenes; training data "
           f"should use seeds >= {TRAIN_SEED_START}", file=sys.stderr)
@@ -125,14 +129,15 @@ def main(argv: Sequence[str] | None, get_preset: Callable[[str], object]) -> int
       over[field] = getattr(args, arg)
   timings: dict = {}
   t0 = time.perf_counter()
+  config = md.MapDataConfig.from_preset(get_preset(args.preset), **over)
   try:
-    config = md.MapDataConfig.from_preset(get_preset(args.preset), **over)
     md.generate_map_data(args.out, config, seed=args.seed, resume=args.resume, progress=not args.no_progress,
-                               timings=timings, mesh=distributed.default_mesh(devices=args.devices),
-                               batch_scenes=args.batch_scenes)
-  except (ValueError, RuntimeError, OSError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+                         timings=timings, mesh=distributed.default_mesh(devices=args.devices),
+                         batch_scenes=args.batch_scenes)
+  except shards.DatasetExists as e:  # raced by another writer since the check above
+    raise errors.UsageError(errors.dataset_exists(args.out, e.found)) from None
+  except shards.DatasetBusy:
+    return errors.fail(COMMAND, errors.dataset_busy(args.out), 1)
   seconds = time.perf_counter() - t0
   summary = md.dataset_summary(args.out)
   made = int(timings.pop("scenes", 0))

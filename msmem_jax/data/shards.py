@@ -5,7 +5,7 @@ Layout of a dataset folder::
   <root>/manifest.json        the manifest (JSON, rewritten atomically after every completed shard)
   <root>/shard-00000.npz      shard 0: arrays that share a leading example axis
   <root>/shard-00001.npz      ...
-  <root>/.lock                held (``flock``) while a writer runs (shared by part writers)
+  <root>/.lock                locked (``flock``) while a writer runs (shared by part writers); removed at its end
   <root>/manifest.part-00001-of-00004.json   a part writer's manifest (until `merge_parts`)
 
 Guarantees (DESIGN.md §4, anchors.md §D):
@@ -30,6 +30,10 @@ Guarantees (DESIGN.md §4, anchors.md §D):
   is needed); `merge_parts` (run once, by process 0, after every process is done) folds the parts into
   ``manifest.json``. With disjoint parts every shard is written exactly once. A single-writer resume
   merges leftover parts first.
+* **one writer at a time** — a writer holds an exclusive ``flock`` on ``<root>/.lock`` (part writers a
+  shared one, and an exclusive one on ``.lock.part-<p>``); a second writer is refused at once
+  (`DatasetBusy`), never queued. The lock files are removed when their last holder ends, cleanly or
+  not (see `_acquire` for why that stays safe); a killed writer leaves them, harmlessly.
 
 Reading: `ShardedDataset` (``len``, ``shard(i)``, iteration over shards or examples, `load` to
 concatenate, `verify`).
@@ -43,17 +47,21 @@ import fcntl
 import hashlib
 import io
 import json
+import logging
 import os
 import platform
 import sys
+import time
 import zipfile
 from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["MANIFEST_NAME", "ShardJob", "ShardedDataset", "config_hash", "file_sha256", "library_versions",
-           "merge_parts", "npz_bytes", "part_manifest_name", "part_shards", "read_manifest", "shard_filename",
-           "write_atomic", "write_shards"]
+__all__ = ["MANIFEST_NAME", "DatasetBusy", "DatasetExists", "ShardJob", "ShardedDataset", "config_hash",
+           "existing_manifests", "file_sha256", "library_versions", "merge_parts", "npz_bytes", "part_manifest_name",
+           "part_shards", "read_manifest", "shard_filename", "write_atomic", "write_shards"]
+
+logger = logging.getLogger(__name__)
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "msmem_jax.shards"
@@ -63,6 +71,19 @@ _LOCK_NAME = ".lock"
 _PART_PREFIX = "manifest.part-"
 #: Zip member timestamp of every shard (the zip format's epoch): fixed, so bytes are reproducible.
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+class DatasetExists(ValueError):
+  """A new (not resumed) writer found a dataset in its folder. ``root`` and ``found`` (the manifest file names)
+  let a command line word its own advice (e.g. its --resume flag)."""
+
+  def __init__(self, text: str, root: str, found: Sequence[str]):
+    super().__init__(text)
+    self.root, self.found = root, list(found)
+
+
+class DatasetBusy(RuntimeError):
+  """Another process holds the dataset folder's writer lock (or the part's lock)."""
 
 
 # ------------------------------------------------------------------------------------- helpers
@@ -98,6 +119,25 @@ def _check_part(part) -> tuple[int, int] | None:
   if not ok or count < 1 or not 0 <= index < count:
     raise ValueError(f"part must be (index, count) integers with 0 <= index < count, got {part!r}")
   return None if count == 1 else (index, count)
+
+
+def existing_manifests(root: str, part: tuple[int, int] | None = None) -> list[str]:
+  """The manifest files (names) in ``root`` that make a new writer refuse to start without ``resume``.
+
+  A single writer (``part`` None or ``(0, 1)``): ``manifest.json`` and every part manifest; part writer
+  ``part = (index, count)``: ``manifest.json`` and its own part manifest. `write_shards` applies this rule
+  under its lock; command lines call it before their work starts, to refuse early. A missing ``root`` holds
+  none.
+
+  Raises:
+    ValueError: a bad ``part`` (see `write_shards`).
+  """
+  part = _check_part(part)
+  if not os.path.isdir(root):
+    return []
+  names = [MANIFEST_NAME]
+  names += ([os.path.basename(p) for p in _part_paths(root)] if part is None else [part_manifest_name(*part)])
+  return [n for n in names if os.path.exists(os.path.join(root, n))]
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray], compresslevel: int = 6) -> bytes:
@@ -288,6 +328,75 @@ def _check_arrays(arrays: Mapping[str, np.ndarray], index: int) -> tuple[dict[st
   return out, int(sizes.pop())
 
 
+def _same_file(f, path: str) -> bool:
+  """Whether the open file ``f`` is still the file at ``path`` (same device and inode)."""
+  try:
+    st = os.stat(path)
+  except FileNotFoundError:
+    return False
+  own = os.fstat(f.fileno())
+  return (st.st_dev, st.st_ino) == (own.st_dev, own.st_ino)
+
+
+#: How long a shared (part writer's) lock request retries a refusal: a finishing part writer holds the lock
+#: exclusively for the instant it takes to remove the file (`_release`); a real writer holds it for its job.
+_SHARED_PATIENCE_S = 0.2
+
+
+def _acquire(path: str, shared: bool = False):
+  """Open the lock file ``path`` (created if needed) and ``flock`` it without waiting (a shared request retries
+  for `_SHARED_PATIENCE_S`); None if another process holds a conflicting lock.
+
+  Why removing lock files stays safe: `_release` unlinks a lock file only while holding an exclusive lock on
+  it. A process may still have opened the file just before that unlink and get its lock just after: it then
+  holds a lock on an inode no path leads to any more, while the next writer creates and locks a new ``.lock``,
+  and the two would run side by side. So after locking, the file must still be the one at ``path``; if not,
+  it is closed and the new file tried again. Once that check passes, the path keeps naming the locked inode
+  as long as the lock is held (only a holder of an exclusive lock unlinks, and ours conflicts with it), so the
+  lock still excludes every other writer. (Alternatives: never removing the file, the earlier behaviour; or
+  a lock in a folder outside the dataset, which readers of the dataset cannot see and part writers on
+  several hosts do not share.)
+  """
+  deadline = time.monotonic() + (_SHARED_PATIENCE_S if shared else 0.0)
+  while True:
+    f = open(path, "a+")  # noqa: SIM115 - held until _release
+    try:
+      fcntl.flock(f.fileno(), (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+    except OSError:
+      f.close()
+      if time.monotonic() >= deadline:
+        return None
+      time.sleep(0.01)
+      continue
+    if _same_file(f, path):
+      return f
+    f.close()  # locked a removed file: its holder finished meanwhile; lock the file now at the path
+
+
+def _release(f, path: str) -> None:
+  """Unlock ``f`` (from `_acquire` on ``path``) and close it, removing ``path`` first if no other process holds
+  it.
+
+  An exclusive holder removes it at once. A shared holder (a part writer) first asks for an exclusive lock,
+  granted only when no other process holds the file; a refusal means another part writer still runs and will
+  remove it when it ends. (Linux converts a flock lock by dropping the old one first, so a refused request can
+  leave this process without a lock: harmless here, the writer is done. While the exclusive lock is held, a
+  part writer that starts is refused for an instant: `_acquire` retries shared requests briefly for that.)
+  """
+  try:
+    try:
+      fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # a no-op for an exclusive holder
+    except OSError:
+      return
+    if _same_file(f, path):
+      try:
+        os.unlink(path)
+      except OSError:  # pragma: no cover - the folder went away
+        pass
+  finally:
+    f.close()
+
+
 def write_shards(root: str, job: ShardJob, make_shard: Callable[..., Mapping[str, np.ndarray]],
                  resume: bool = False, progress: bool = True, desc: str | None = None,
                  shards: Sequence[int] | None = None, compresslevel: int = 6, report_examples: bool = False,
@@ -320,36 +429,37 @@ def write_shards(root: str, job: ShardJob, make_shard: Callable[..., Mapping[str
     the part's manifest.
 
   Raises:
-    ValueError: ``root`` already holds a dataset (or, in part mode, this part) and ``resume`` is False;
-      the manifest in ``root`` belongs to a different job (name, seed, shard count or config); a shard
-      index is out of range; a bad ``part``; ``make_shard`` returned inconsistent arrays.
-    RuntimeError: another process holds the folder's writer lock (or this part's lock).
+    DatasetExists: ``root`` already holds a dataset (or, in part mode, this part) and ``resume`` is False
+      (a ValueError; `existing_manifests` tells beforehand).
+    ValueError: the manifest in ``root`` belongs to a different job (name, seed, shard count or config); a
+      shard index is out of range; a bad ``part``; ``make_shard`` returned inconsistent arrays.
+    DatasetBusy: another process holds the folder's writer lock (or this part's lock); a RuntimeError.
+
+  The lock files are removed when the call ends, cleanly or by an exception (`_release`).
   """
   if not isinstance(job, ShardJob):
     raise ValueError(f"job must be a ShardJob, got {type(job).__name__}")
   part = _check_part(part)
   os.makedirs(root, exist_ok=True)
-  lock = open(os.path.join(root, _LOCK_NAME), "a+")  # noqa: SIM115 - held for the whole job
+  lock_path = os.path.join(root, _LOCK_NAME)
+  lock = _acquire(lock_path, shared=part is not None)
+  if lock is None:
+    raise DatasetBusy(f"root: another process is writing {root!r} (lock {_LOCK_NAME} held)")
   try:
-    try:
-      fcntl.flock(lock.fileno(), (fcntl.LOCK_SH if part else fcntl.LOCK_EX) | fcntl.LOCK_NB)
-    except OSError:
-      raise RuntimeError(f"root: another process is writing {root!r} (lock {_LOCK_NAME} held)") from None
     if part is None:
       return _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples,
                            None)
-    plock = open(os.path.join(root, f"{_LOCK_NAME}.part-{part[0]:05d}"), "a+")  # noqa: SIM115
+    plock_path = os.path.join(root, f"{_LOCK_NAME}.part-{part[0]:05d}")
+    plock = _acquire(plock_path)
+    if plock is None:
+      raise DatasetBusy(f"root: another process is writing part {part[0]} of {root!r}")
     try:
-      try:
-        fcntl.flock(plock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-      except OSError:
-        raise RuntimeError(f"root: another process is writing part {part[0]} of {root!r}") from None
       return _write_locked(root, job, make_shard, resume, progress, desc, shards, compresslevel, report_examples,
                            part)
     finally:
-      plock.close()
+      _release(plock, plock_path)
   finally:
-    lock.close()
+    _release(lock, lock_path)
 
 
 def _check_job(root: str, man: Mapping, job: ShardJob, chash: str, what: str) -> None:
@@ -377,10 +487,10 @@ def _write_locked(root, job, make_shard, resume, progress, desc, shards, compres
   path = os.path.join(root, MANIFEST_NAME)
   own = None if part is None else os.path.join(root, part_manifest_name(*part))
   parts = _part_paths(root) if part is None else []
-  found = [p for p in ([path] + parts if part is None else [path, own]) if os.path.exists(p)]
+  found = existing_manifests(root, part)
   if found and not resume:
-    raise ValueError(f"root: {root!r} already holds a dataset ({os.path.basename(found[0])}); pass resume=True to "
-                     f"continue it or choose another folder")
+    raise DatasetExists(f"root: {root!r} already holds a dataset ({found[0]}); pass resume=True to continue it or "
+                        f"choose another folder", root, found)
   if part is None and parts:
     _merge_locked(root)  # a multi-host job left its parts: fold them in first
   known, man = {}, None
@@ -421,6 +531,8 @@ def _write_locked(root, job, make_shard, resume, progress, desc, shards, compres
   _write_manifest(root, man, target)
 
   todo = [i for i in wanted if str(i) not in done]
+  logger.info("%s: %d shard(s) of %s to write, %d already done%s%s", root, len(todo), job.name, len(done),
+              " (resumed)" if resume and found else "", "" if part is None else f" [part {part[0]}/{part[1]}]")
   by_examples = bool(job.num_examples) and part is None
   bar = None
   if progress:
@@ -445,6 +557,7 @@ def _write_locked(root, job, make_shard, resume, progress, desc, shards, compres
   try:
     for i in todo:
       moved[0] = 0
+      t_shard = time.perf_counter()
       arrays, n = _check_arrays(make_shard(i, advance) if report_examples else make_shard(i), i)
       name = shard_filename(i, job.num_shards)
       data = npz_bytes(arrays, compresslevel)
@@ -453,6 +566,8 @@ def _write_locked(root, job, make_shard, resume, progress, desc, shards, compres
                                    num_examples=n,
                                    arrays={k: dict(shape=list(v.shape), dtype=v.dtype.str) for k, v in arrays.items()})
       _write_manifest(root, man, target)
+      logger.info("%s: wrote %s (%d examples, %.2f MB) in %.1f s", root, name, n, len(data) / 1e6,
+                  time.perf_counter() - t_shard)
       if bar is not None:
         bar.update(n - moved[0] if by_examples else 1)
   finally:
@@ -475,19 +590,18 @@ def merge_parts(root: str) -> dict:
   Raises:
     ValueError: ``root`` holds neither a manifest nor parts; parts of different jobs (name, seed,
       shard count or config), or two parts that list the same shard.
-    RuntimeError: a writer (single or part) is still running in ``root``.
+    DatasetBusy: a writer (single or part) is still running in ``root``; a RuntimeError.
   """
   if not os.path.isdir(root):
     raise ValueError(f"root: {root!r} is not a folder")
-  lock = open(os.path.join(root, _LOCK_NAME), "a+")  # noqa: SIM115
+  lock_path = os.path.join(root, _LOCK_NAME)
+  lock = _acquire(lock_path)
+  if lock is None:
+    raise DatasetBusy(f"root: a writer is still running in {root!r} (lock {_LOCK_NAME} held)")
   try:
-    try:
-      fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-      raise RuntimeError(f"root: a writer is still running in {root!r} (lock {_LOCK_NAME} held)") from None
     return _merge_locked(root)
   finally:
-    lock.close()
+    _release(lock, lock_path)
 
 
 def _merge_locked(root: str) -> dict:
