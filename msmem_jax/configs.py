@@ -22,6 +22,7 @@ Importing this module loads the simulator, because the presets hold simulator co
 from __future__ import annotations
 
 import dataclasses
+import logging
 from typing import Callable
 
 from msmem_jax.data.grasp_config import GraspDataConfig
@@ -34,6 +35,8 @@ from msmem_jax.robot.workspace import ShelfSpec
 from msmem_jax.sim.scene import SceneConfig
 
 __all__ = ["Preset", "get", "names", "register"]
+
+logger = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,4 +143,6 @@ def get(name: str, **overrides) -> Preset:
   out = dataclasses.replace(preset, **changes)
   if "grid" in changes and "episode" not in changes:  # one grid for the belief and the episode
     out = dataclasses.replace(out, episode=dataclasses.replace(out.episode, grid=out.grid))
+  logger.info("preset %s%s: grid %s voxels of %.3g cm", name, f" (overrides: {', '.join(sorted(overrides))})"
+              if overrides else "", "x".join(map(str, out.episode.grid.shape)), 100 * out.episode.grid.voxel_size)
   return out

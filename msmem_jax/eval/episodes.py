@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import time
 from typing import Callable, NamedTuple, Sequence
 
@@ -83,6 +84,8 @@ from msmem_jax.sim.mjcf import ModelConfig
 from msmem_jax.sim.render import render
 from msmem_jax.sim.scene import SceneConfig, sample_scene
 from msmem_jax.sim.types import Scene
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["POLICIES", "EPISODE_DECIDE", "EPISODE_OBSERVATION", "EPISODE_PREDICTOR", "EPISODE_UGS", "EPISODE_UPS",
            "EpisodeConfig", "EpisodeResult", "StepLog", "run_episode", "run_episodes"]
@@ -297,6 +300,16 @@ def episode_keys(keys) -> list:
   return out
 
 
+def _seeds_text(keys) -> str:
+  """The episodes' keys for a log line: the int seed of a key made by ``jax.random.key(seed)`` (key data
+  ``[0, seed]``), else the key's data."""
+  out = []
+  for k in keys:
+    data = np.asarray(jax.random.key_data(k)).ravel().tolist()
+    out.append(str(data[1]) if len(data) == 2 and data[0] == 0 else str(data))
+  return ", ".join(out)
+
+
 # ----------------------------------------------------------------------------------- the stages
 @functools.lru_cache(maxsize=8)
 def _stages(cfg: EpisodeConfig, policy: str, mesh: Mesh, impl: str, n_classes: int):
@@ -438,6 +451,10 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
     raise ValueError(f"initial_view must be in [0, {pools.views.num_views}), got {cfg.initial_view}")
   first_manip, last_manip = cfg.manipulation_steps
   last_manip = steps - 1 if last_manip is None else last_manip
+  t_run = time.perf_counter()
+  logger.info("episodes start: %d scene(s), policy %s, %d steps, seeds %s; grid %s of %.3g cm, sigma_o %s, "
+              "%d device(s)", n, policy, steps, _seeds_text(key_list), "x".join(map(str, grid.shape)),
+              100 * grid.voxel_size, type(cfg.predictor).__name__, D.mesh_size(mesh))
   stages = _stages(cfg, policy, mesh, str(jax.random.key_impl(key_list[0])), n_classes)
   pools_r = D.replicate(pools, mesh)
   params_r = D.replicate(A.AgentParams(predictor_params, proposer_params), mesh)
@@ -459,6 +476,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
     gt = ground_truth(start, grid, library, shelf)
     data = np.asarray(jax.random.key_data(jax.random.split(k_run, steps)))  # (steps, 2): one key per step
     worlds.append(_World(state, start, start, gt, gt, np.zeros(start.valid.shape, bool), data))
+    logger.debug("scene %d: %d objects settled", b, int(np.asarray(start.valid).sum()))
   if len({w.start.capacity for w in worlds}) != 1:
     raise ValueError(f"all scenes must have the same slot capacity, got {sorted({w.start.capacity for w in worlds})}")
   compiles0 = trace_count()
@@ -527,6 +545,8 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
           w.grasped[int(res.held[0])] = True
         cdc = float(dec.grasp.cdc[b, i])
       success[b] = bool(res.success[0])
+      for problem in res.report.problems():  # warn=False above: the metrics count drops, the log tells
+        logger.info("scene %d, step %d, %s: %s", b, step, SKILLS[int(skill[b])], problem)
       w.state = res.state
       w.scene = w.state.scene(0)
       outcome[b] = (int(np.asarray(res.moved[0]).sum()), cdc, time.perf_counter() - t)
@@ -553,6 +573,8 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
         (moved, cdc, te), to = outcome[b], 0.0
       log(b, step, SKILLS[s], dec.index[b], dec.next_view[b], dec.value[b], dec.view_utility[b], best_p, best_g, cdc,
           bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved, geometry=_manipulation_geometry(s, act, b))
+    logger.debug("step %d in %.2f s: the action per scene: %s", step, time.perf_counter() - t0,
+                 " ".join(w.log[-1].action for w in worlds))
     if bar is not None:
       bar.update(1)
       bar.set_postfix(occ=f"{np.mean([w.log[-1].occupancy_miou for w in worlds]):.3f}",
@@ -560,6 +582,14 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   if bar is not None:
     bar.close()
   compiles = trace_count() - compiles0
+  for b, w in enumerate(worlds):
+    f = w.log[-1]
+    logger.debug("scene %d final: occupancy mIoU %.3f, semantic mIoU %.3f, displacement %.3f m, %d drop(s)", b,
+                 f.occupancy_miou, f.semantic_miou, f.displacement, f.drops)
+  logger.info("episodes end: %d scene(s) x %d steps in %.1f s; mean occupancy mIoU %.3f, semantic mIoU %.3f; "
+              "decide traced %d time(s) during the run", n, steps, time.perf_counter() - t_run,
+              np.mean([w.log[-1].occupancy_miou for w in worlds]), np.mean([w.log[-1].semantic_miou for w in worlds]),
+              compiles)
   as_jax = functools.partial(jax.tree.map, jnp.asarray)
   return [EpisodeResult(policy, w.log, w.start, w.scene, as_jax(w.belief_start), as_jax(beliefs[b]), w.gt_start, w.gt,
                         compiles) for b, w in enumerate(worlds)]

@@ -39,6 +39,7 @@ import datetime
 import hashlib
 import importlib.metadata
 import json
+import logging
 import os
 import re
 import shutil
@@ -51,6 +52,8 @@ __all__ = [
     "CONFIG_NAME", "MANIFEST_NAME", "Restored", "STATE_NAME", "checkpoint_path", "latest", "load_config",
     "read_manifest", "restore", "save", "steps", "step_dirname", "verify"
 ]
+
+logger = logging.getLogger(__name__)
 
 CONFIG_NAME = "config.json"
 MANIFEST_NAME = "manifest.json"
@@ -280,9 +283,12 @@ def save(directory: str | os.PathLike, step: int, state, config: Mapping[str, An
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
+  logger.info("saved checkpoint %s (%d array(s), %.2f MB)", final, len(leaf_entries),
+              sum(e["bytes"] for e in files) / 1e6)
   if keep is not None:
     for old in steps(directory)[:-int(keep)]:
       _discard(directory, step_dirname(old))
+      logger.debug("removed checkpoint step %d of %s (keep=%d)", old, directory, int(keep))
     _fsync_dir(directory)
   return final
 

@@ -63,6 +63,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import math
 import os
 import time
@@ -76,6 +77,8 @@ import optax
 from flax import nnx
 
 from msmem_jax.train import checkpoint as ckpt
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "ArrayBatches", "BatchSource", "CHECKPOINTS_DIR", "CURVES_NAME", "FitResult", "METRICS_NAME", "TrainConfig",
@@ -629,13 +632,17 @@ def fit(graphdef: nnx.GraphDef, params, loss_fn: LossFn, train: BatchSource, con
     wall_before = float(restored.metadata.get("wall_time_s", 0.0))
     rows = [r for r in read_metrics(metrics_path) if r["step"] <= restored.step]
     _write_rows(metrics_path, rows)
+    logger.info("resuming %s from its checkpoint of step %d", workdir, restored.step)
   elif os.path.exists(metrics_path):
     os.remove(metrics_path)
 
   start = int(state.step)
   end = config.total_steps if max_steps is None else min(int(max_steps), config.total_steps)
   if start >= end:
+    logger.info("%s: nothing to train (at step %d of %d)", workdir, start, end)
     return FitResult(state=state, rows=rows, checkpoint=found, workdir=workdir)
+  logger.info("training %s: steps %d..%d of %d, batch %d, %d steps per epoch", workdir, start, end,
+              config.total_steps, config.batch_size, spe)
 
   from tqdm.auto import tqdm  # pylint: disable=import-outside-toplevel
 
@@ -669,6 +676,8 @@ def fit(graphdef: nnx.GraphDef, params, loss_fn: LossFn, train: BatchSource, con
           row["wall_time_s"] = wall_before + (now - t0)
           log.write(json.dumps(row) + "\n")
           log.flush()
+          logger.debug("step %d: %s", done, ", ".join(f"{k} {v:.4g}" for k, v in row.items()
+                                                       if isinstance(v, float) and k != "wall_time_s"))
           rows.append(row)
           window = []
           post = {"loss": f"{row['loss']:.4g}", "samples/s": f"{row['samples_per_s']:.3g}"}
