@@ -14,6 +14,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "msmem_jax"
 #: What a real robot's planner imports: belief, information gain, grasp and push reasoning, the robot's
 #: geometry, the planner's decision pieces and the networks.
 AGENT_MODULES = ("msmem_jax", "msmem_jax.belief", "msmem_jax.info_gain", "msmem_jax.evidential", "msmem_jax.geometry",
+                 "msmem_jax.io",
                  "msmem_jax.robot", "msmem_jax.grasp", "msmem_jax.push", "msmem_jax.planner",
                  "msmem_jax.planner.mmas", "msmem_jax.planner.ugs", "msmem_jax.planner.predictors", "msmem_jax.models",
                  "msmem_jax.train",
@@ -70,7 +71,7 @@ def test_no_private_names_cross_modules():
 
 
 @pytest.mark.parametrize("layer", ["robot", "grasp", "push", "models", "train", "planner", "belief", "info_gain",
-                                   "geometry"])
+                                   "geometry", "io"])
 def test_agent_packages_never_import_the_simulator(layer):
   """Statically, at any depth (function-level imports too): agent packages name no ``msmem_jax.sim``,
   ``msmem_jax.data``, ``msmem_jax.eval``, ``msmem_jax.configs``, mujoco or trimesh import."""
