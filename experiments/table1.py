@@ -16,97 +16,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
 
-import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
   sys.path.insert(0, ROOT)
 
-POLICY_ORDER = ("grasp-only", "push-only", "no-cdc", "ms-mem")
-COLUMNS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupied", "Occ. IoU (occupied) ↑", 1.0),
-           ("semantic_miou", "Semantic mIoU ↑", 1.0), ("displacement", "Σ displacement (cm) ↓", 100.0),
-           ("drops", "Drops ↓", 1.0), ("removed", "Grasped", 1.0), ("moved", "Objects moved (Σ) ↓", 1.0))
-
-
-def run(policies, scenes: int, steps: int, seed: int, config, scene_config, out: str | None, resume: bool = False,
-        quiet: bool = False, predictor_params=None, batch: int = 10) -> dict:
-  """Run the grid of episodes; returns ``{policy: [per-episode dict of metric arrays]}``.
-
-  Per policy, the scenes still to do run in lockstep batches of ``batch`` (`run_episodes`: one batched agent
-  call per step for all of them; the same key gives the same episode alone or in any batch), and each
-  finished batch is appended to ``episodes.jsonl``.
-  """
-  import jax
-
-  from msmem_jax.eval.episodes import run_episodes
-
-  done: dict[tuple[str, int], dict] = {}
-  path = os.path.join(out, "episodes.jsonl") if out else None
-  if path and resume and os.path.exists(path):
-    with open(path) as f:
-      for line in f:
-        if line.strip():
-          rec = json.loads(line)
-          done[(rec["policy"], rec["scene"])] = rec
-  elif path:
-    os.makedirs(out, exist_ok=True)
-    open(path, "w").close()
-  from tqdm import tqdm
-
-  todo = [(p, [s for s in range(scenes) if (p, s) not in done]) for p in policies]
-  bar = tqdm(total=sum(len(t) for _, t in todo) * steps, desc="table I steps", unit="step", disable=quiet)
-  for policy, left in todo:
-    for lo in range(0, len(left), batch):
-      chunk = left[lo:lo + batch]
-      bar.set_postfix(policy=policy, scenes=f"{chunk[0]}–{chunk[-1]}")
-      t0 = time.time()
-
-      def tick(b, rec, n=len(chunk)):
-        if rec.step > 0 and b == n - 1:
-          bar.update(n)
-
-      rs = run_episodes([jax.random.key(seed + s) for s in chunk], scene_config, policy, steps, config,
-                        predictor_params=predictor_params, callback=tick)
-      seconds = (time.time() - t0) / len(chunk)
-      for scene, r in zip(chunk, rs):
-        rec = dict(policy=policy, scene=scene, seed=seed + scene, seconds=seconds, batch=len(chunk),
-                   actions=[s.action for s in r.steps], success=[bool(s.success) for s in r.steps],
-                   compiles=r.compiles, **{k: r.metric(k).tolist() for k, _, _ in COLUMNS},
-                   t_decide=r.metric("t_decide").tolist(),
-                   **{k: [None if not np.isfinite(v) else float(v) for v in r.metric(k)]
-                      for k in ("view_utility", "best_push", "best_grasp")})
-        done[(policy, scene)] = rec
-        if path:
-          with open(path, "a") as f:
-            f.write(json.dumps(rec) + "\n")
-  bar.close()
-  return {p: [done[(p, s)] for s in range(scenes)] for p in policies}
-
-
-def table(results: dict, steps: int, scenes: int, command: str, predictor: str = "geometric") -> str:
-  """Markdown Table I: mean ± std over scenes at the last step."""
-  head = "| Policy | " + " | ".join(c for _, c, _ in COLUMNS) + " | Actions (view/push/grasp) |"
-  lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
-  for policy, eps in results.items():
-    cells = []
-    for key, _, scale in COLUMNS:
-      last = (lambda e: float(np.sum(e[key]))) if key == "moved" else (lambda e: e[key][-1])
-      v = np.asarray([last(e) for e in eps], float) * scale
-      cells.append(f"{v.mean():.3f} ± {v.std():.3f}")
-    acts = [a for e in eps for a in e["actions"][1:]]
-    cells.append(f"{acts.count('view')}/{acts.count('push')}/{acts.count('grasp')}")
-    lines.append(f"| {policy} | " + " | ".join(cells) + " |")
-  which = ("learned σ_o (observation CNABU), geometric σ_p/σ_g" if predictor == "learned" else
-           "geometric predictors (rule-based σ_o/σ_p/σ_g)")
-  note = (f"\n{scenes} scenes × {steps} steps, last step; {which}, geometric "
-          f"grasp proposer (not FE-vMF). Occupancy mIoU = mean of free and occupied IoU, unresolved voxels counted "
-          f"as occupied. Σ displacement: objects still in the shelf and not grasped.\n\nCommand: `{command}`\n")
-  return "\n".join(lines) + "\n" + note
+from msmem_jax.eval.table1 import POLICY_ORDER  # noqa: E402  (the library's Table I: msmem_jax/eval/table1.py)
 
 
 def main(argv=None) -> int:
@@ -157,29 +76,19 @@ def main(argv=None) -> int:
     config, params, record = P.with_predictor(config, predictor, args.checkpoint)
   except (P.CheckpointMissing, ValueError) as e:
     ap.error(str(e))
+  from msmem_jax.eval import table1 as T
+
   t0 = time.time()
-  results = run(policies, args.scenes, args.steps, args.seed, config, scene_config, args.out, args.resume, args.quiet,
-                params, args.batch)
+  spec = T.Table1Spec("tiny" if args.tiny else args.preset, args.steps, args.seed, predictor, "geometric", scene_kind)
+  results = T.run_table1(policies, args.scenes, spec, config, scene_config, args.out, args.resume,
+                         not args.quiet, params, batch=args.batch)
   command = "python experiments/table1.py " + " ".join(argv if argv is not None else sys.argv[1:])
-  md = table(results, args.steps, args.scenes, command, predictor)
-  print("\n" + md)
+  summary = T.summarize(results, spec, checkpoint=record, backend=jax.default_backend(),
+                        seconds=time.time() - t0, command=command)
+  print("\n" + T.markdown(summary, command))
   print(f"{len(policies) * args.scenes} episodes in {time.time() - t0:.1f} s on {jax.default_backend()}")
   if args.out:
-    from msmem_jax.eval import figures
-
-    with open(os.path.join(args.out, "table1.md"), "w") as f:
-      f.write(md)
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
-      json.dump(dict(scenes=args.scenes, steps=args.steps, seed=args.seed, tiny=args.tiny, preset=args.preset,
-                     predictor=predictor, checkpoint=record,
-                     backend=jax.default_backend(), seconds=time.time() - t0,
-                     final={p: {k: [e[k][-1] for e in eps] for k, _, _ in COLUMNS} for p, eps in results.items()}),
-                f, indent=2)
-    try:
-      figures.curves_figure(os.path.join(args.out, "curves.png"), results,
-                            f"{args.scenes} scenes × {args.steps} steps ({predictor} σ_o)")
-    except ImportError as e:  # a headless machine without matplotlib: the table and JSON are still written
-      print(f"curves.png skipped: {e}")
+    T.write_outputs(args.out, results, summary, command)
   return 0
 
 
