@@ -6,7 +6,11 @@ grasps from the geometric proposer, one jitted MMAS decide per step),
 prints a per-step progress bar, a per-step table (the action of every step: view index, push or grasp, with the
 executed push segment or grasp pose, and a count of views, pushes and grasps) and a final metrics table, and writes
 summary.json, steps.jsonl and PNG figures (belief slices and top-down semantics before/after with the executed
-pushes and grasps drawn on them, metric-vs-step curves with the action of every step) to --out.
+pushes and grasps drawn on them, metric-vs-step curves with the action of every step) to --out, with the first
+scene's final belief (belief.npz, msmem_jax.io.load_belief) and whole episode (episode.npz,
+msmem_jax.eval.episode_io.load_episode).
+msmem map fuses a folder of recorded RGB-D frames (docs/recorded_frames.md) into a belief and writes it
+(belief.npz), its figure and map.json (msmem_jax.eval.recorded).
 msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
 msmem evaluate is the group of evaluations: msmem evaluate mapping scores the belief a σ_o builds from views alone
 (IoU, calibration) on seeded scenes (msmem_jax.eval.mapping). msmem train observation trains σ_o on the maps data
@@ -14,6 +18,17 @@ msmem evaluate is the group of evaluations: msmem evaluate mapping scores the be
 
 Only the standard library is imported at module level: argument parsing (and --help) never loads JAX,
 MuJoCo or the rest of msmem_jax; the command functions import them.
+
+Errors (msmem_jax._cli_errors): a command the user's input or paths make fail ends with one line on stderr,
+``msmem <command>: error: <why>``, and no traceback. Exit status 2: unusable input (argparse's usage errors, a
+refused option value, path, dataset or run, a ValueError from the library); 1: another failure (an OSError while
+working, e.g. a full disk; another process writing the dataset); 130: interrupted. The commands check the
+folders and files they will write (--out, --json, --bench-out) before the long work starts. Set MSMEM_DEBUG=1 to
+get the traceback instead of the line (other errors, i.e. bugs, always show it).
+
+Logging: ``--log-level {debug,info,warning,error}`` (default warning; before or after the command) shows the
+library's log records of that level and above on stderr (`configure_logging`); the tables and summaries the
+commands print are their output, not log records.
 """
 
 from __future__ import annotations
@@ -25,6 +40,9 @@ import shlex
 import sys
 import time
 
+from msmem_jax import _cli_errors as errors
+from msmem_jax._cli_errors import UsageError  # also msmem_jax.cli.UsageError, as before
+
 
 def _configure_jax(cache_dir: str | None):
   import jax
@@ -34,8 +52,30 @@ def _configure_jax(cache_dir: str | None):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-class UsageError(Exception):
-  """A command's input cannot be used (the message says why); the command prints it and exits with status 2."""
+#: The --log-level choices and the format of a log line on stderr.
+LOG_LEVELS = ("debug", "info", "warning", "error")
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def configure_logging(level: str = "warning") -> None:
+  """Show the log records of msmem_jax (``logging.getLogger("msmem_jax.…")``) from ``level`` up on stderr, one
+  line each (`LOG_FORMAT`); other libraries' records from WARNING up. A root logger that already has handlers
+  keeps them (`logging.basicConfig` adds one only to a bare root)."""
+  import logging
+
+  value = getattr(logging, level.upper())
+  logging.basicConfig(level=max(value, logging.WARNING), format=LOG_FORMAT, datefmt="%H:%M:%S")
+  # warning, the default, is what the package logger inherits from the root: leave it unset there
+  logging.getLogger("msmem_jax").setLevel(logging.NOTSET if value == logging.WARNING else value)
+
+
+def _log_level(argv: list[str]) -> tuple[str, list[str]]:
+  """``(level, the other arguments)``: --log-level is taken from anywhere on the command line, so it also
+  reaches the commands that parse their own arguments (msmem generate grasps|maps)."""
+  pre = argparse.ArgumentParser(prog="msmem", add_help=False, allow_abbrev=False)
+  pre.add_argument("--log-level", choices=LOG_LEVELS, default="warning")
+  known, rest = pre.parse_known_args(argv)
+  return known.log_level, rest
 
 
 METRICS = (("occupancy_miou", "occ mIoU"), ("occupancy_iou_occupied", "occ IoU(occ)"), ("semantic_miou", "sem mIoU"),
@@ -88,7 +128,9 @@ def step_table(result) -> str:
 def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed: int = 0, preset: str = "small",
                  out: str | None = "runs/msmem", quiet: bool = False, hard: bool = False, predictor: str | None = None,
                  checkpoint: str | None = None) -> dict:
-  """Run ``scenes`` seeded episodes of ``policy``; returns the summary dict (also ``out/summary.json``).
+  """Run ``scenes`` seeded episodes of ``policy``; returns the summary dict (also ``out/summary.json``). ``out`` also
+  gets the step log, the figures, and the first scene's final belief (``belief.npz``, `msmem_jax.io.save_belief`)
+  and episode (``episode.npz``, `msmem_jax.eval.episode_io.save_episode`).
 
   ``predictor``: ``"learned"`` (the σ_o of ``checkpoint``, default the one shipped for the preset's grid) or
   ``"geometric"``; None: learned where a checkpoint ships for the grid, else geometric
@@ -100,7 +142,9 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   from msmem_jax import configs
   from msmem_jax.eval import figures
   from msmem_jax.eval import predictors as P
+  from msmem_jax.eval.episode_io import save_episode
   from msmem_jax.eval.episodes import run_episode
+  from msmem_jax.io import save_belief
   from msmem_jax.sim.library import default_library
 
   chosen = configs.get(preset, scene=dict(hard=hard))
@@ -155,8 +199,12 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
       json.dump(summary, f, indent=2)
     figures.belief_figure(os.path.join(out, "belief.png"), results[0], config.grid, default_library().names)
     figures.curves_figure(os.path.join(out, "curves.png"), {policy: results}, f"{policy}, {scenes} scene(s)")
+    meta = dict({k: summary[k] for k in ("policy", "preset", "steps", "seed", "predictor")}, source="msmem run")
+    save_belief(os.path.join(out, "belief.npz"), results[0].belief, config.grid, default_library().names, meta)
+    save_episode(os.path.join(out, "episode.npz"), results[0])
     if not quiet:
-      print(f"wrote {out}/summary.json, steps.jsonl, belief.png, curves.png")
+      print(f"wrote {out}/summary.json, steps.jsonl, belief.png, curves.png, belief.npz and episode.npz (scene 0; load "
+            f"them with msmem_jax.io.load_belief and msmem_jax.eval.load_episode)")
   return summary
 
 
@@ -172,12 +220,20 @@ def _parser() -> argparse.ArgumentParser:
              "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)\n"
              "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth\n"
              "  msmem evaluate mapping --json runs/eval/geometric.json   # view-only mapping metrics (see its --help)\n"
-             "  msmem train observation --data data/maps --out runs/sigma_o   # train sigma_o (see its --help)")
+             "  msmem evaluate table1 --json runs/t1/table1.json --out runs/t1   # Table I: policies x scenes\n"
+             "  msmem train observation --data data/maps --out runs/sigma_o   # train sigma_o (see its --help)\n"
+             "  msmem map --frames assets/frames_example     # recorded RGB-D frames -> a belief (see its --help)\n\n"
+             + errors.HELP_EPILOG)
+  parser.add_argument("--log-level", choices=LOG_LEVELS, default="warning",
+                      help="show the library's log messages of this level and above on stderr; may also follow "
+                           "the command (default: %(default)s)")
   sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   r = sub.add_parser("run", help="run MS-MEM episodes on embedded defaults (small preset, CPU)", formatter_class=fmt,
                      description="Run seeded closed-loop episodes; print each step's action (view / push / grasp)\n"
                                  "and metrics, and the final metrics; write summary.json, steps.jsonl, belief.png\n"
-                                 "and curves.png to --out.")
+                                 "and curves.png to --out, with the first scene's final belief (belief.npz) and\n"
+                                 "episode (episode.npz).",
+                     epilog="--out is created and checked for writing before JAX loads.\n\n" + errors.HELP_EPILOG)
   r.add_argument("--policy", default="ms-mem", choices=("ms-mem", "push-only", "grasp-only", "no-cdc"),
                  help="planner policy; push-only is MEM (default: %(default)s)")
   r.add_argument("--scenes", type=int, default=1,
@@ -200,6 +256,7 @@ def _parser() -> argparse.ArgumentParser:
   r.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   r.add_argument("--quiet", action="store_true", help="no progress bar or tables")
+  r.set_defaults(handler=_run, subparser=r)
   g = sub.add_parser("generate", help="data-generation jobs (sharded, atomic, resumable)", formatter_class=fmt,
                      description="Data-generation jobs. Options of a job: msmem generate grasps --help, "
                                  "msmem generate maps --help")
@@ -207,17 +264,23 @@ def _parser() -> argparse.ArgumentParser:
                  help="grasps: the FE-vMF training data (MS-MEM App. C); maps: the sigma_o training data (view "
                       "sequences with ground truth, MEM)")
   g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps|maps --help)")
+  g.set_defaults(handler=_generate, subparser=g)
   _evaluate_parser(sub, fmt)
   _train_parser(sub, fmt)
+  _map_parser(sub, fmt)
   return parser
 
 
 # ------------------------------------------------------------------------------------ msmem evaluate
+#: The policies of `msmem_jax.eval.episodes.POLICIES` in Table I's order (listed here: parsing loads no JAX).
+TABLE1_POLICIES = ("grasp-only", "push-only", "no-cdc", "ms-mem")
+
+
 def _evaluate_parser(sub, fmt) -> None:
   """``msmem evaluate EVALUATION``: one subparser per evaluation; each sets ``handler(args, argv) -> status``."""
-  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping --help)",
+  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|table1 --help)",
                      formatter_class=fmt, description="Evaluations on seeded evaluation scenes (seeds below 1000; "
-                     "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help")
+                     "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help, msmem evaluate table1 --help")
   evaluations = e.add_subparsers(dest="evaluation", required=True, metavar="EVALUATION")
   m = evaluations.add_parser(
       "mapping", formatter_class=fmt, help="view-only mapping with one sigma_o: IoU and calibration of the belief",
@@ -230,7 +293,8 @@ def _evaluate_parser(sub, fmt) -> None:
                   "and <stem>_belief.png. Rules: msmem_jax.eval.mapping.",
       epilog="examples:\n"
              "  msmem evaluate mapping --preset tiny --scenes 2 --views 3 --json /tmp/eval/geometric.json\n"
-             "  msmem evaluate mapping --predictor learned --checkpoint runs/sigma_o --json runs/eval/learned.json")
+             "  msmem evaluate mapping --predictor learned --checkpoint runs/sigma_o --json runs/eval/learned.json\n\n"
+             + errors.HELP_EPILOG)
   m.add_argument("--predictor", choices=("geometric", "learned"), default="geometric",
                  help="sigma_o: the geometric ray-casting update or the learned observation CNABU "
                       "(default: %(default)s)")
@@ -249,6 +313,93 @@ def _evaluate_parser(sub, fmt) -> None:
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   m.add_argument("--quiet", action="store_true", help="no progress bar")
   m.set_defaults(handler=_evaluate_mapping, subparser=m)
+  t = evaluations.add_parser(
+      "table1", formatter_class=fmt, help="Table I: closed-loop episodes of the policies on the same seeded scenes",
+      description="Table I of MS-MEM: every policy runs one closed-loop episode on each of N seeded scenes (scene i\n"
+                  "has seed seed + i, the same scenes for every policy; scenes of one policy run in lockstep\n"
+                  "batches). At the last step: occupancy mIoU, occupied IoU, semantic mIoU, displacement, drops,\n"
+                  "grasped and moved objects, mean +- std over the scenes, the paired differences ms-mem - policy,\n"
+                  "and the action counts. Writes the JSON (--json), and table1.md, summary.json, curves.png and\n"
+                  "episodes.jsonl (one line per finished episode; --resume continues from it) to --out. Rules:\n"
+                  "msmem_jax.eval.table1. sigma_p / sigma_g are the geometric ones until the learned ones ship.",
+      epilog="examples:\n"
+             "  msmem evaluate table1 --preset tiny --scenes 2 --steps 3 --json /tmp/t1.json --out /tmp/t1\n"
+             "  msmem evaluate table1 --preset small --scenes 50 --steps 40 --json runs/t1/table1.json "
+             "--out runs/t1 --resume\n\n" + errors.HELP_EPILOG)
+  t.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                 help="grid, robot, candidates and strides of msmem_jax.configs (default: %(default)s)")
+  t.add_argument("--scenes", type=int, default=50, help="scenes per policy (default: %(default)s)")
+  t.add_argument("--steps", type=int, default=40, help="actions after the first view (MEM: 40) (default: %(default)s)")
+  t.add_argument("--seed", type=int, default=0,
+                 help="scene i has seed seed + i; keep seed + scenes <= 1000 (default: %(default)s)")
+  t.add_argument("--policies", default=",".join(TABLE1_POLICIES),
+                 help="comma-separated policy names (default: %(default)s)")
+  t.add_argument("--scene", choices=("dense", "preset"), default="dense",
+                 help="dense: SceneConfig(), the paper's packed shelf; preset: the preset's own scenes (tiny: <= 8 "
+                      "objects) (default: %(default)s)")
+  t.add_argument("--predictor", choices=("learned", "geometric"), default=None,
+                 help="sigma_o (default: learned where a checkpoint ships for the preset's grid, else geometric)")
+  t.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="learned sigma_o checkpoint folder (default: the one shipped for the preset's grid)")
+  t.add_argument("--proposer", choices=("geometric", "fevmf"), default="geometric",
+                 help="grasp proposer; fevmf is not available yet (default: %(default)s)")
+  t.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch (default: %(default)s)")
+  t.add_argument("--json", required=True, metavar="PATH", help="the table's JSON summary (required)")
+  t.add_argument("--out", required=True, metavar="DIR", help="folder of table1.md, curves.png, episodes.jsonl "
+                 "(required)")
+  t.add_argument("--resume", action="store_true", help="keep the episodes already in --out/episodes.jsonl")
+  t.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  t.add_argument("--quiet", action="store_true", help="no progress bar")
+  t.set_defaults(handler=_evaluate_table1, subparser=t)
+
+
+def _evaluate_table1(args, argv) -> int:
+  """``msmem evaluate table1``: run `msmem_jax.eval.table1.run_table1`, write the outputs, print the table."""
+  if args.scenes < 1 or args.steps < 1 or args.batch < 1 or args.seed < 0:
+    args.subparser.error("--scenes, --steps and --batch must be positive and --seed non-negative")
+  policies = [p for p in args.policies.split(",") if p]
+  bad = [p for p in policies if p not in TABLE1_POLICIES]
+  if bad or not policies:
+    raise UsageError(f"--policies: unknown {bad or policies}; choose from {', '.join(TABLE1_POLICIES)}")
+  if args.proposer == "fevmf":
+    raise UsageError("--proposer fevmf: FE-vMF has no shipped checkpoint yet; use --proposer geometric")
+  if args.checkpoint is not None and args.predictor == "geometric":
+    args.subparser.error("--checkpoint applies to --predictor learned only")
+  if args.checkpoint is not None and not os.path.exists(args.checkpoint):
+    raise UsageError(f"no checkpoint at {args.checkpoint}; train one with `msmem train observation ...`")
+  episodes_path = os.path.join(args.out, "episodes.jsonl")
+  if os.path.exists(episodes_path) and os.path.getsize(episodes_path) and not args.resume:
+    raise UsageError(f"--out {args.out} already holds episodes ({episodes_path}); pass --resume to continue "
+                     "them, or choose another --out (or delete it to start over)")
+  errors.writable_file(args.json, "--json")
+  errors.writable_dir(args.out, "--out")
+  _configure_jax(args.cache)
+  import jax
+
+  from msmem_jax import configs
+  from msmem_jax.eval import predictors as P
+  from msmem_jax.eval import table1 as T
+
+  preset = configs.get(args.preset)
+  scene_config = configs.get("small").scene if args.scene == "dense" else preset.scene
+  predictor = args.predictor or ("learned" if args.checkpoint else P.default_predictor(preset.grid))
+  try:
+    config, params, record = P.with_predictor(preset.episode, predictor, args.checkpoint)
+  except P.CheckpointMissing as e:
+    raise UsageError(str(e)) from None
+  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, args.proposer, args.scene)
+  t0 = time.time()
+  results = T.run_table1(policies, args.scenes, spec, config, scene_config, args.out, args.resume, not args.quiet,
+                         params, batch=args.batch)
+  command = shlex.join(["msmem"] + argv)
+  summary = T.summarize(results, spec, command=command, checkpoint=record, backend=jax.default_backend(),
+                        devices=jax.device_count(), seconds=time.time() - t0)
+  paths = T.write_outputs(args.out, results, summary, command, json_path=args.json)
+  print(T.markdown(summary, command))
+  print(f"{len(policies)} policies x {args.scenes} scenes x {args.steps} steps in {time.time() - t0:.1f} s on "
+        f"{jax.default_backend()} -> {paths['json']}, {paths['table']}")
+  return 0
 
 
 def _fmt(x) -> str:
@@ -262,8 +413,10 @@ def _evaluate_mapping(args, argv) -> int:
   if args.checkpoint is not None and args.predictor != "learned":
     args.subparser.error("--checkpoint applies to --predictor learned only")
   if args.checkpoint is not None and not os.path.exists(args.checkpoint):  # before loading JAX
-    print(f"error: no checkpoint at {args.checkpoint}; train one with `msmem train observation ...`", file=sys.stderr)
-    return 2
+    raise UsageError(f"no checkpoint at {args.checkpoint}; train one with `msmem train observation ...`")
+  errors.writable_file(args.json, "--json")  # before the work, like the rest of this block
+  if args.out is not None:
+    errors.writable_dir(args.out, "--out")
   _configure_jax(args.cache)
   import warnings
 
@@ -274,17 +427,93 @@ def _evaluate_mapping(args, argv) -> int:
       warnings.simplefilter("always", UserWarning)
       report = mapping.evaluate_mapping(args.predictor, args.preset, args.scenes, args.seed, args.views,
                                         args.checkpoint, progress=not args.quiet, command=shlex.join(["msmem"] + argv))
-    for w in caught:
-      print(f"warning: {w.message}", file=sys.stderr)
-    paths = mapping.write_report(report, args.json, args.out)
-  except (mapping.CheckpointMissing, ValueError, OSError) as e:
-    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-    return 2
+  except mapping.CheckpointMissing as e:
+    raise UsageError(str(e)) from None
+  for w in caught:
+    print(f"warning: {w.message}", file=sys.stderr)
+  paths = mapping.write_report(report, args.json, args.out)
   m = report["mean"]
   print(f"{report['predictor']} sigma_o, {report['preset']}, {report['scenes']} scene(s) x {report['views']} views: "
         f"occupancy mIoU {_fmt(m['occupancy_miou'])}, IoU(occupied) {_fmt(m['occupancy_iou_occupied'])}, semantic "
         f"mIoU {_fmt(m['semantic_miou'])}, ECE occupancy {_fmt(m['occupancy_ece'])} / semantic "
         f"{_fmt(m['semantic_ece'])} ({report['seconds']:.1f} s) -> {paths['json']}")
+  return 0
+
+
+# ----------------------------------------------------------------------------------------- msmem map
+MAP_FORMAT = """the frames folder (docs/recorded_frames.md; msmem_jax.io):
+  intrinsics.json     {"fx": .., "fy": .., "cx": .., "cy": .., "width": .., "height": ..}  (pixels)
+  poses.json          camera-to-world 4x4 per frame, OpenCV axes (x right, y down, z forward), metres:
+                      {"<name>": [[r, r, r, x], [r, r, r, y], [r, r, r, z], [0, 0, 0, 1]], ...} or a list
+                      in frame order; or poses.npy, float (N, 4, 4) in frame order
+  depth/<name>.png    16-bit PNG, optical-axis depth in millimetres, 0 = no return
+                      (or depth/<name>.npy: float metres, NaN / 0 / inf = no return)
+  labels/<name>.png   optional: class ids, 8-bit or 16-bit PNG, 255 / 65535 = no label
+                      (or labels/<name>.npy: integer ids, -1 = no label); 0 = background
+  classes.json        optional: ["background", "<class 1>", ...]  (default: the simulator library's 15)
+frames are the depth files in the sorted order of their names; every image is height x width."""
+
+
+def _map_parser(sub, fmt) -> None:
+  """``msmem map``: recorded RGB-D frames into a belief (`msmem_jax.eval.recorded.map_folder`)."""
+  m = sub.add_parser(
+      "map", formatter_class=fmt, help="fuse a folder of recorded RGB-D frames into a belief (msmem map --help)",
+      description="Fuse a folder of recorded RGB-D frames (depth, optional class labels, camera poses) in order\n"
+                  "into the uniform prior on the preset's grid with sigma_o, and write to --out: belief.npz (the\n"
+                  "belief with its grid and class names; msmem_jax.io.load_belief), belief.png (E[occupancy] at\n"
+                  "three heights, top-down classes, the cameras) and map.json (what was fused, how, counts).\n"
+                  "Rules: msmem_jax.eval.recorded.\n\n" + MAP_FORMAT,
+      epilog="examples:\n"
+             "  msmem map --frames assets/frames_example                     # learned sigma_o, small preset\n"
+             "  msmem map --frames assets/frames_example --out /tmp/map --preset tiny --predictor geometric\n\n"
+             + errors.HELP_EPILOG)
+  m.add_argument("--frames", metavar="DIR", required=True, help="the recorded-frames folder (required)")
+  m.add_argument("--out", metavar="DIR", default="runs/map",
+                 help="output folder for belief.npz, belief.png and map.json (default: %(default)s)")
+  m.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                 help="the grid (tiny 2 cm, small 1 cm, paper 5 mm), camera stride and geometric weights of "
+                      "msmem_jax.configs (default: %(default)s)")
+  m.add_argument("--stride", type=int, default=None, metavar="N",
+                 help="use every N-th pixel (default: the stride whose rays have the angular spacing of the "
+                      "preset's camera, round(obs_stride * fx / 432.97); 2 for a 320x240 recording on small)")
+  m.add_argument("--predictor", choices=("learned", "geometric"), default=None,
+                 help="sigma_o: the learned observation CNABU or the geometric ray-casting update (default: "
+                      "learned where a checkpoint ships for the preset's grid, i.e. small; else geometric)")
+  m.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="learned sigma_o checkpoint: a step folder or a training run's folder (default: the one "
+                      "shipped for the preset's grid)")
+  m.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  m.add_argument("--quiet", action="store_true", help="no progress bar or summary line")
+  m.set_defaults(handler=_map, subparser=m)
+
+
+def _map(args, argv) -> int:
+  """``msmem map``: refusals and the --out check before JAX loads, then `eval.recorded.map_folder`."""
+  if args.stride is not None and args.stride < 1:
+    args.subparser.error("--stride must be a positive integer")
+  if args.checkpoint is not None and args.predictor == "geometric":
+    args.subparser.error("--checkpoint applies to --predictor learned only")
+  if not os.path.isdir(args.frames):
+    raise UsageError(f"--frames {args.frames}: no such folder (a folder of recorded frames; see msmem map --help)")
+  if args.checkpoint is not None and not os.path.exists(args.checkpoint):
+    raise UsageError(f"--checkpoint {args.checkpoint}: no such checkpoint")
+  errors.writable_dir(args.out, "--out")
+  _configure_jax(args.cache)
+  from msmem_jax.eval import predictors, recorded
+
+  try:
+    summary = recorded.map_folder(args.frames, args.out, args.preset, args.predictor, args.checkpoint, args.stride,
+                                  progress=not args.quiet, command=shlex.join(["msmem"] + argv))
+  except predictors.CheckpointMissing as e:
+    raise UsageError(str(e)) from None
+  if not args.quiet:
+    f, b, g = summary["frames"], summary["belief"], summary["grid"]
+    print(f"fused {f['frames']} frame(s) of {args.frames} ({summary['rays_per_frame']} rays each, stride "
+          f"{summary['stride']}) with the {summary['predictor']} sigma_o on the {args.preset} grid "
+          f"{'x'.join(map(str, g['shape']))} in {summary['seconds']:.1f} s: {b['likely_occupied']} voxels likely "
+          f"occupied, {b['likely_free']} likely free, {b['labelled_cells']} cells labelled")
+    print(f"wrote {args.out}/{recorded.BELIEF_FILE}, {recorded.FIGURE_FILE}, {recorded.SUMMARY_FILE}")
   return 0
 
 
@@ -305,7 +534,8 @@ def _train_parser(sub, fmt) -> None:
       epilog="examples:\n"
              "  msmem generate maps --out data/maps --preset small\n"
              "  msmem train observation --data data/maps --out runs/sigma_o --preset small\n"
-             "  msmem train observation --data data/maps --out runs/sigma_o --preset small --resume")
+             "  msmem train observation --data data/maps --out runs/sigma_o --preset small --resume\n\n"
+             + errors.HELP_EPILOG)
   o.add_argument("--data", metavar="DIR", help="dataset folder of msmem generate maps (required)")
   o.add_argument("--out", metavar="DIR", help="the run's folder (required)")
   o.add_argument("--preset", default="small", choices=("tiny", "small", "paper"),
@@ -328,7 +558,8 @@ def _train_parser(sub, fmt) -> None:
                   "training.json beside it: the run's commands, data, steps, wall time, samples/s and last\n"
                   "metrics. Refuses an export over 16 MB. Rules: msmem_jax.train.export.",
       epilog="example:\n"
-             "  msmem train export --run runs/sigma_o --out msmem_jax/models/checkpoints/sigma_o_small")
+             "  msmem train export --run runs/sigma_o --out msmem_jax/models/checkpoints/sigma_o_small\n\n"
+             + errors.HELP_EPILOG)
   x.add_argument("--run", metavar="DIR", help="the training run's folder, its checkpoints/ or a step folder (required)")
   x.add_argument("--out", metavar="DIR", help="the export folder; a previous export in it is replaced (required)")
   x.add_argument("--step", type=int, default=None, help="the checkpoint step (default: the newest)")
@@ -382,15 +613,17 @@ def _train_export(args, argv) -> int:
   """``msmem train export``: `train.export.export_checkpoint`."""
   if not args.run or not args.out:
     args.subparser.error("--run and --out are required")
+  if not os.path.exists(args.run):
+    raise UsageError(f"--run {args.run}: no such training run, checkpoints/ or step folder")
+  errors.writable_dir(args.out, "--out")
   from msmem_jax.train import export
 
   try:
     calibration = _fit_calibration(args) if args.calibrate else None
     path = export.export_checkpoint(args.run, args.out, step=args.step, command=shlex.join(["msmem"] + argv),
                                     calibration=calibration)
-  except (FileNotFoundError, ValueError) as e:
-    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-    return 2
+  except FileNotFoundError as e:  # what --run or --data names is not there: the user's input
+    raise UsageError(errors.message(e)) from None
   size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(path) for n in names)
   print(f"exported {path} ({size / 1e6:.2f} MB) with {export.TRAINING_MD} and {export.TRAINING_JSON}")
   return 0
@@ -403,30 +636,36 @@ def _train_observation(args, argv) -> int:
   if (args.steps is not None and args.steps < 1) or args.seed < 0 or not 0.0 <= args.val_fraction < 1.0:
     args.subparser.error("--steps must be positive, --seed non-negative and --val-fraction in [0, 1)")
   if not os.path.isfile(os.path.join(args.data, "manifest.json")):
-    print(f"error: no dataset at --data {args.data} (no manifest.json); make one with msmem generate maps",
-          file=sys.stderr)
-    return 2
+    raise UsageError(f"no dataset at --data {args.data} (no manifest.json); make one with msmem generate maps")
   held = [p for p in (os.path.join(args.out, n) for n in ("config.json", "metrics.jsonl", "checkpoints"))
           if os.path.exists(p)]
   if held and not args.resume:
-    print(f"error: --out {args.out} already holds a run ({held[0]}); pass --resume to continue it, or choose another "
-          f"--out", file=sys.stderr)
-    return 2
+    raise UsageError(f"--out {args.out} already holds a run ({held[0]}); pass --resume to continue it, or choose "
+                     f"another --out")
+  errors.writable_dir(args.out, "--out")
   _configure_jax(args.cache)
   from msmem_jax.data.map_data import MapDataset
   from msmem_jax.train import checkpoint, observation
 
   done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
-  try:
-    result = observation.train_observation(args.data, args.out, args.preset, resume=args.resume, steps=args.steps,
-                                           val_fraction=args.val_fraction, seed=args.seed, open_dataset=MapDataset,
-                                           progress=False if args.no_progress else None,
-                                           command=shlex.join(["msmem"] + argv))
-  except (ValueError, OSError) as e:
-    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-    return 2
+  result = observation.train_observation(args.data, args.out, args.preset, resume=args.resume, steps=args.steps,
+                                         val_fraction=args.val_fraction, seed=args.seed, open_dataset=MapDataset,
+                                         progress=False if args.no_progress else None,
+                                         command=shlex.join(["msmem"] + argv))
   print(json.dumps(observation.run_summary(result, done[-1] if done else 0), sort_keys=True))
   return 0
+
+
+def _generate(args, argv) -> int:
+  """``msmem generate DATASET ...`` when `main` did not hand the job its arguments directly."""
+  del argv
+  if args.dataset == "grasps":
+    from msmem_jax.data.generate_cli import main as generate_grasps
+
+    return generate_grasps(list(args.job_args))
+  from msmem_jax.data.map_cli import main as generate_maps
+
+  return generate_maps(list(args.job_args), _preset)
 
 
 def _preset(name: str):
@@ -436,11 +675,27 @@ def _preset(name: str):
   return configs.get(name)
 
 
+def _run(args, argv) -> int:
+  """``msmem run``: refusals and the --out check before JAX loads, then `run_episodes`."""
+  del argv
+  if args.scenes < 1 or args.steps < 1:
+    args.subparser.error("--scenes and --steps must be positive")
+  if args.checkpoint is not None and args.predictor == "geometric":
+    args.subparser.error("--checkpoint applies to --predictor learned only")
+  if args.out:
+    errors.writable_dir(args.out, "--out")
+  _configure_jax(args.cache)
+  run_episodes(args.policy, args.scenes, args.steps, args.seed, args.preset, args.out or None, args.quiet, args.hard,
+               args.predictor, args.checkpoint)
+  return 0
+
+
 def main(argv=None) -> int:
-  """Entry point of the msmem command; returns the exit status."""
+  """Entry point of the msmem command; returns the exit status (module doc: 0, 2 unusable input, 1 another
+  failure, 130 interrupted; MSMEM_DEBUG=1 re-raises instead of printing the one-line message)."""
   parser = _parser()
-  if argv is None:
-    argv = sys.argv[1:]
+  level, argv = _log_level(list(sys.argv[1:] if argv is None else argv))
+  configure_logging(level)
   if len(argv) >= 2 and argv[0] == "generate" and argv[1] == "grasps":
     from msmem_jax.data.generate_cli import main as generate_grasps
 
@@ -450,21 +705,7 @@ def main(argv=None) -> int:
 
     return generate_maps(list(argv[2:]), _preset)
   args = parser.parse_args(argv)
-  if args.command in ("evaluate", "train"):
-    return args.handler(args, list(argv))
-  if args.command == "run":
-    _configure_jax(args.cache)
-    if args.scenes < 1 or args.steps < 1:
-      parser.error("--scenes and --steps must be positive")
-    if args.checkpoint is not None and args.predictor == "geometric":
-      parser.error("--checkpoint applies to --predictor learned only")
-    try:
-      run_episodes(args.policy, args.scenes, args.steps, args.seed, args.preset, args.out or None, args.quiet,
-                   args.hard, args.predictor, args.checkpoint)
-    except UsageError as e:
-      print(f"msmem run: error: {e}", file=sys.stderr)
-      return 2
-  return 0
+  return errors.guarded(args.subparser.prog, args.handler, args, list(argv))
 
 
 if __name__ == "__main__":
