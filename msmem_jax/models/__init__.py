@@ -24,3 +24,8 @@ from msmem_jax.models.cnabu import ObservationCNABU
 from msmem_jax.models.cnabu import learned_predictor
 from msmem_jax.models.observation import EncodingConfig
 from msmem_jax.models.observation import encode_observation
+from msmem_jax.models.ptv3 import PTv3
+from msmem_jax.models.ptv3 import PTv3Config
+from msmem_jax.models.fevmf import FEVMF
+from msmem_jax.models.fevmf import FEVMFConfig
+from msmem_jax.models.fevmf import fevmf_loss
