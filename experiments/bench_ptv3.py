@@ -1,7 +1,8 @@
 """Benchmark: the PTv3 backbone's forward pass (`msmem_jax.models.ptv3`) on N surface points of a belief grid.
 
-The points are N distinct voxels drawn uniformly from the preset's grid (the FPP surface points of a belief are
-voxel centres too), 8 input features, a validity mask with every point valid. In the same run:
+The points are N distinct surface voxels (``--points-kind surface``, the default: voxels on the faces of random
+boxes in the grid, like the FPP surface points FE-vMF gets) or N voxels drawn uniformly from the grid
+(``random``), 8 input features. In the same run:
 
 * **forward** (the reference, ratio 1): ``PTv3(grid_coord, features, valid)``, jitted, weights traced;
 * **geometry**: the part that depends on the points only — every level's neighbour tables, serialisations and
@@ -17,6 +18,7 @@ voxel centres too), 8 input features, a validity mask with every point valid. In
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -55,12 +57,30 @@ def timed(fn, repeats: int):
   return statistics.median(times), first
 
 
-def points(grid: GridSpec, n: int, batch: int, seed: int, features: int):
+def _surface(grid: GridSpec, n: int, rng) -> np.ndarray:
+  """``n`` distinct voxels on the faces of random boxes (a quarter to a half of the grid's extent)."""
+  cells: set = set()
+  shape = np.array(grid.shape)
+  while len(cells) < n:
+    size = rng.integers(shape // 8, shape // 3 + 2)
+    lo = rng.integers(0, shape - size)
+    hi = lo + size - 1
+    idx = np.stack(np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    face = np.any((idx == lo) | (idx == hi), -1)
+    cells.update(map(tuple, idx[face]))
+  cells = np.array(sorted(cells))
+  return cells[rng.choice(len(cells), n, replace=False)]
+
+
+def points(grid: GridSpec, n: int, batch: int, seed: int, features: int, kind: str = "surface"):
   rng = np.random.default_rng(seed)
   if n > grid.num_voxels:
     raise SystemExit(f"--points {n} exceeds the grid's {grid.num_voxels} voxels")
-  cells = np.stack([rng.choice(grid.num_voxels, n, replace=False) for _ in range(batch)])
-  g = np.stack(np.unravel_index(cells, grid.shape), -1).astype(np.int32)
+  if kind == "surface":
+    g = np.stack([_surface(grid, n, rng) for _ in range(batch)]).astype(np.int32)
+  else:
+    cells = np.stack([rng.choice(grid.num_voxels, n, replace=False) for _ in range(batch)])
+    g = np.stack(np.unravel_index(cells, grid.shape), -1).astype(np.int32)
   f = rng.normal(size=(batch, n, features)).astype(np.float32)
   return jnp.asarray(g), jnp.asarray(f), jnp.ones((batch, n), bool)
 
@@ -98,13 +118,19 @@ def main(argv=None) -> int:
   ap.add_argument("--batch", type=int, default=4, help="clouds per training step")
   ap.add_argument("--repeats", type=int, default=5)
   ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--points-kind", choices=("surface", "random"), default="surface")
+  ap.add_argument("--pool-fraction", type=float, default=None,
+                  help="PTv3Config.pool_fraction (default: the configuration's own)")
   ap.add_argument("--json", default=None, help="append the result as one JSON line here")
   args = ap.parse_args(argv)
   cfg = getattr(PTv3Config, args.config)()
+  if args.pool_fraction is not None:
+    cfg = dataclasses.replace(cfg, pool_fraction=args.pool_fraction)
   grid = GridSpec.preset(args.grid)
   model = PTv3(cfg, rngs=nnx.Rngs(0))
   graph, params = nnx.split(model)
-  g1, f1, v1 = points(grid, args.points, 1, args.seed, cfg.in_features)
+  g1, f1, v1 = points(grid, args.points, 1, args.seed, cfg.in_features, args.points_kind)
+  _, overflow = jax.jit(lambda p, g, f, v: nnx.merge(graph, p)(g, f, v, return_overflow=True))(params, g1, f1, v1)
 
   fwd = jax.jit(lambda p, g, f, v: nnx.merge(graph, p)(g, f, v))
   t_fwd, c_fwd = timed(lambda: fwd(params, g1, f1, v1), args.repeats)
@@ -113,16 +139,18 @@ def main(argv=None) -> int:
   mg, mp = nnx.split(PointwiseMLP(cfg, nnx.Rngs(0)))
   mlp = jax.jit(lambda p, f: nnx.merge(mg, p)(f))
   t_mlp, _ = timed(lambda: mlp(mp, f1), args.repeats)
-  gb, fb, vb = points(grid, args.points, args.batch, args.seed + 1, cfg.in_features)
+  gb, fb, vb = points(grid, args.points, args.batch, args.seed + 1, cfg.in_features, args.points_kind)
   step = jax.jit(jax.value_and_grad(lambda p, g, f, v: jnp.mean(nnx.merge(graph, p)(g, f, v) ** 2)))
   t_step, c_step = timed(lambda: step(params, gb, fb, vb), max(1, args.repeats // 2))
 
   rec = dict(bench="ptv3", config=args.config, parameters=parameter_count(model), grid=args.grid, points=args.points,
+             points_kind=args.points_kind, pool_fraction=cfg.pool_fraction, overflow=bool(np.any(overflow)),
              device=device_name(), jax=jax.__version__, forward_ms=1e3 * t_fwd, forward_compile_s=c_fwd,
              geometry_ms=1e3 * t_geo, mlp_ms=1e3 * t_mlp, geometry_ratio=t_geo / t_fwd, mlp_ratio=t_mlp / t_fwd,
              train_batch=args.batch, train_step_ms=1e3 * t_step, train_compile_s=c_step,
              train_clouds_per_s=args.batch / t_step)
-  print(f"PTv3 {args.config} ({rec['parameters'] / 1e6:.2f} M parameters), {args.points} points, {rec['device']}")
+  print(f"PTv3 {args.config} ({rec['parameters'] / 1e6:.2f} M parameters), {args.points} {args.points_kind} points, "
+        f"pool_fraction {cfg.pool_fraction}{' (OVERFLOW: parents dropped)' if rec['overflow'] else ''}, {rec['device']}")
   print(f"  forward (reference)  {rec['forward_ms']:9.2f} ms   1.00   (compile {c_fwd:.1f} s)")
   print(f"  geometry alone       {rec['geometry_ms']:9.2f} ms   {rec['geometry_ratio']:.2f}")
   print(f"  pointwise MLP        {rec['mlp_ms']:9.2f} ms   {rec['mlp_ratio']:.3f}")

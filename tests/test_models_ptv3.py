@@ -90,3 +90,44 @@ def test_bad_configurations():
     PTv3Config(cpe_kernel=4)
   with pytest.raises(ValueError, match="PTv3Config"):
     PTv3(dict(), rngs=nnx.Rngs(0))
+
+
+def _surface_points(seed, n=N):
+  """Voxels on the faces of a few boxes (what FPP hands FE-vMF: object surfaces), one point per voxel."""
+  rng = np.random.default_rng(seed)
+  clouds = []
+  for _ in range(B):
+    occ = np.zeros((SIDE,) * 3, bool)
+    for _ in range(4):
+      lo = rng.integers(0, SIDE - 8, 3)
+      hi = lo + rng.integers(4, 8, 3)
+      occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = True
+    inner = np.zeros_like(occ)
+    inner[1:-1, 1:-1, 1:-1] = (occ[1:-1, 1:-1, 1:-1] & occ[:-2, 1:-1, 1:-1] & occ[2:, 1:-1, 1:-1] & occ[1:-1, :-2, 1:-1]
+                               & occ[1:-1, 2:, 1:-1] & occ[1:-1, 1:-1, :-2] & occ[1:-1, 1:-1, 2:])
+    cells = np.argwhere(occ & ~inner)
+    clouds.append(cells[rng.choice(len(cells), n, replace=len(cells) < n)])
+  g = np.stack(clouds).astype(np.int32)
+  f = rng.normal(size=(B, n, CFG.in_features)).astype(np.float32)
+  v = np.ones((B, n), bool)
+  for b in range(B):  # a duplicated voxel stays valid once
+    _, first = np.unique(g[b], axis=0, return_index=True)
+    v[b] = np.isin(np.arange(n), first)
+  return g, f, v
+
+
+def test_pool_fraction_gives_the_same_output_when_the_parents_fit(model):
+  """Fewer rows at the coarse levels change nothing while every parent fits; too few are reported."""
+  import dataclasses
+  g, f, v = _surface_points(6)
+  full = np.asarray(_forward(model, g, f, v))
+  half = PTv3(dataclasses.replace(CFG, pool_fraction=0.5), rngs=nnx.Rngs(0))
+  nnx.update(half, nnx.state(model))
+  out, overflow = nnx.jit(lambda m, g, f, v: m(g, f, v, return_overflow=True))(half, g, f, v)
+  assert not np.any(np.asarray(overflow))
+  np.testing.assert_allclose(np.asarray(out), full, rtol=1e-5, atol=1e-5)
+  tight = PTv3(dataclasses.replace(CFG, pool_fraction=0.02), rngs=nnx.Rngs(0))
+  _, overflow = nnx.jit(lambda m, g, f, v: m(g, f, v, return_overflow=True))(tight, g, f, v)
+  assert np.all(np.asarray(overflow))
+  with pytest.raises(ValueError, match="pool_fraction"):
+    PTv3Config(pool_fraction=1.5)

@@ -18,8 +18,8 @@ belief's surface points:
 
 Deviations from the reference, named: LayerNorm replaces BatchNorm in the stem, pooling and unpooling (padded
 points must not enter batch statistics, and episodes run one scene at a time); no drop-path; the serialisation
-orders are not shuffled (deterministic in training and evaluation); every level keeps ``N`` rows (a static
-shape: the coarse levels hold fewer valid rows, not fewer rows); patches are padded with masked slots rather
+orders are not shuffled (deterministic in training and evaluation); each level has a static number of rows
+(``N``, or a ``pool_fraction`` of the finer level's: the coarse levels hold fewer valid rows); patches are padded with masked slots rather
 than with copies of real points. Configurations: `PTv3Config.cpu` (trains on a 2-core CPU) and
 `PTv3Config.paper` (the reference's ScanNet widths and depths, ≈ 46 M parameters, for a GPU).
 """
@@ -27,6 +27,7 @@ than with copies of real points. Configurations: `PTv3Config.cpu` (trains on a 2
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,9 @@ class PTv3Config:
     depth: bits per axis of the input grid coordinates (≤ 10); stage s serialises at ``depth − s`` bits.
     orders: the serialisation orders the blocks of a stage cycle through.
     stem_kernel, cpe_kernel: odd kernel sizes of the stem's and the blocks' sparse convolutions.
+    pool_fraction: rows each pooling keeps, as a fraction of the finer level's rows (None: all of them, always
+      enough). Surface points shrink about 4× per pooling, so 0.5 is safe for them and halves the deep levels'
+      cost each time; parents past a level's rows are dropped (``return_overflow`` reports it).
   """
 
   in_features: int = 8
@@ -66,6 +70,7 @@ class PTv3Config:
   orders: tuple[str, ...] = O.ORDERS
   stem_kernel: int = 5
   cpe_kernel: int = 3
+  pool_fraction: float | None = None
 
   def __post_init__(self):
     s = len(self.enc_depths)
@@ -85,6 +90,8 @@ class PTv3Config:
     for name in ("in_features", "patch_size", "mlp_ratio"):
       if int(getattr(self, name)) < 1:
         raise ValueError(f"PTv3Config.{name} must be positive, got {getattr(self, name)}")
+    if self.pool_fraction is not None and not 0.0 < float(self.pool_fraction) <= 1.0:
+      raise ValueError(f"PTv3Config.pool_fraction must lie in (0, 1] or be None, got {self.pool_fraction!r}")
     for name in ("stem_kernel", "cpe_kernel"):
       k = int(getattr(self, name))
       if k < 1 or k % 2 == 0:
@@ -101,10 +108,11 @@ class PTv3Config:
 
   @classmethod
   def paper(cls, in_features: int = 8) -> "PTv3Config":
-    """The reference's ScanNet configuration (five stages, 32–512 channels, patches of 1024; ≈ 46 M)."""
+    """The reference's ScanNet configuration (five stages, 32–512 channels, patches of 1024; ≈ 46 M), each pooling
+    keeping half the rows (with all of them, 10⁴ points need tens of GB: BENCHMARKS.md)."""
     return cls(in_features=in_features, enc_depths=(2, 2, 2, 6, 2), enc_channels=(32, 64, 128, 256, 512),
                enc_heads=(2, 4, 8, 16, 32), dec_depths=(2, 2, 2, 2), dec_channels=(64, 64, 128, 256),
-               dec_heads=(4, 4, 8, 16), patch_size=1024)
+               dec_heads=(4, 4, 8, 16), patch_size=1024, pool_fraction=0.5)
 
 
 def _level(grid_coord, valid, depth: int, orders, kernel: int):
@@ -189,7 +197,9 @@ class PTv3(nnx.Module):
     self.dec = nnx.List([nnx.List([Block(cfg.dec_channels[s], cfg.dec_heads[s], cfg, rngs=rngs)
                                    for _ in range(cfg.dec_depths[s])]) for s in range(len(ch) - 1)])
 
-  def __call__(self, grid_coord, features, valid):
+  def __call__(self, grid_coord, features, valid, return_overflow: bool = False):
+    """Per-point features ``(B, N, C_out)`` (and, with ``return_overflow``, ``(B,)`` bool: a pooling dropped
+    parents because ``pool_fraction`` left too few rows)."""
     cfg = self.config
     grid = jnp.asarray(grid_coord, jnp.int32)
     valid = jnp.asarray(valid, bool)
@@ -198,10 +208,13 @@ class PTv3(nnx.Module):
     x = jax.nn.gelu(self.stem_norm(self.stem(x, stem_table)), approximate=False)
     x = jnp.where(valid[..., None], x, 0.0)
     levels, skips, clusters = [], [], []
+    overflow = jnp.zeros(grid.shape[:1], bool)
     for s, blocks in enumerate(self.enc):
       depth = cfg.depth - s
       if s > 0:
-        pool = jax.vmap(lambda g, v, d=depth + 1: O.grid_pool(g, v, d))(grid, valid)
+        rows = grid.shape[1] if cfg.pool_fraction is None else max(1, math.ceil(grid.shape[1] * cfg.pool_fraction))
+        pool = jax.vmap(lambda g, v, d=depth + 1, m=int(rows): O.grid_pool(g, v, d, m))(grid, valid)
+        overflow = overflow | pool.overflow
         h = self.pool[s - 1](x)
         x = jax.vmap(O.pool_features)(h, pool)
         x = jnp.where(pool.valid[..., None], x, 0.0)
@@ -220,7 +233,7 @@ class PTv3(nnx.Module):
       x = jnp.where(valid[..., None], x, 0.0)
       for j, block in enumerate(self.dec[s]):
         x = block(x, table, order[:, j % len(cfg.orders)], valid)
-    return x
+    return (x, overflow) if return_overflow else x
 
 
 def parameter_count(module: nnx.Module) -> int:
