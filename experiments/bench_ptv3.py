@@ -9,7 +9,8 @@ boxes in the grid, like the FPP surface points FE-vMF gets) or N voxels drawn un
   poolings — jitted alone (the share of the forward pass a cache of it could save);
 * **pointwise MLP**: a per-point MLP through the same channel widths (no attention, no convolution), a floor
   for any network of these widths;
-* **training step**: ``value_and_grad`` of a squared-output loss over a batch of ``--batch`` clouds, in clouds/s.
+* **training step**: ``value_and_grad`` of FE-vMF's Eq. 18 loss (`models.fevmf`: this backbone plus the grasp
+  heads) over a batch of ``--batch`` clouds with synthetic labels (10 % positives), in clouds/s.
 
   python experiments/bench_ptv3.py --config cpu --points 2048 --json experiments/results/DATE_cpu_ptv3.jsonl
   python experiments/bench_ptv3.py --config paper --points 10000        # GPU (issue 16: <= 10 ms on an H100)
@@ -35,6 +36,7 @@ from flax import nnx  # noqa: E402
 
 from msmem_jax.geometry.grid import GridSpec  # noqa: E402
 from msmem_jax.models import ptv3_ops as O  # noqa: E402
+from msmem_jax.models import fevmf as F  # noqa: E402
 from msmem_jax.models.ptv3 import PTv3, PTv3Config, parameter_count  # noqa: E402
 
 
@@ -140,8 +142,21 @@ def main(argv=None) -> int:
   mlp = jax.jit(lambda p, f: nnx.merge(mg, p)(f))
   t_mlp, _ = timed(lambda: mlp(mp, f1), args.repeats)
   gb, fb, vb = points(grid, args.points, args.batch, args.seed + 1, cfg.in_features, args.points_kind)
-  step = jax.jit(jax.value_and_grad(lambda p, g, f, v: jnp.mean(nnx.merge(graph, p)(g, f, v) ** 2)))
-  t_step, c_step = timed(lambda: step(params, gb, fb, vb), max(1, args.repeats // 2))
+  fcfg = F.FEVMFConfig(backbone=cfg)
+  fgraph, fparams = nnx.split(F.FEVMF(fcfg, rngs=nnx.Rngs(0)))
+  rng = np.random.default_rng(args.seed + 2)
+  b_lab = rng.normal(size=gb.shape)
+  b_lab /= np.linalg.norm(b_lab, axis=-1, keepdims=True)
+  a_lab = np.cross(b_lab, rng.normal(size=gb.shape))
+  a_lab /= np.linalg.norm(a_lab, axis=-1, keepdims=True)
+  labels = (jnp.asarray(rng.random(gb.shape[:2]) < 0.1), jnp.asarray(a_lab, jnp.float32),
+            jnp.asarray(b_lab, jnp.float32), jnp.asarray(rng.uniform(0.02, 0.08, gb.shape[:2]), jnp.float32))
+
+  def train_loss(p, g, f, v):
+    return F.fevmf_loss(nnx.merge(fgraph, p)(g, f, v), *labels, v, 1000, fcfg)[0]
+
+  step = jax.jit(jax.value_and_grad(train_loss))
+  t_step, c_step = timed(lambda: step(fparams, gb, fb, vb), max(1, args.repeats // 2))
 
   rec = dict(bench="ptv3", config=args.config, parameters=parameter_count(model), grid=args.grid, points=args.points,
              points_kind=args.points_kind, pool_fraction=cfg.pool_fraction, overflow=bool(np.any(overflow)),
@@ -154,7 +169,8 @@ def main(argv=None) -> int:
   print(f"  forward (reference)  {rec['forward_ms']:9.2f} ms   1.00   (compile {c_fwd:.1f} s)")
   print(f"  geometry alone       {rec['geometry_ms']:9.2f} ms   {rec['geometry_ratio']:.2f}")
   print(f"  pointwise MLP        {rec['mlp_ms']:9.2f} ms   {rec['mlp_ratio']:.3f}")
-  print(f"  training step (B={args.batch}) {rec['train_step_ms']:9.2f} ms   {rec['train_clouds_per_s']:.1f} clouds/s")
+  print(f"  FE-vMF training step (B={args.batch}) {rec['train_step_ms']:9.2f} ms   {rec['train_clouds_per_s']:.1f} "
+        "clouds/s")
   if args.json:
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "a") as f:
