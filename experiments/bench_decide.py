@@ -17,15 +17,13 @@ import argparse
 import dataclasses
 import json
 import os
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jax  # noqa: E402
 
-from experiments.bench_info_gain import device_name  # noqa: E402
+from experiments.bench_common import device_name, timed  # noqa: E402,F401  (bench_sigma_o imports timed from here)
 from msmem_jax import configs  # noqa: E402
 from msmem_jax.info_gain import doig, vpp  # noqa: E402
 from msmem_jax.planner import agent as A  # noqa: E402
@@ -55,18 +53,6 @@ def setup(preset: str, seed: int, views=(245, 240, 250)):
                    manipulate=False)
   _, cands = jax.jit(A.propose, static_argnames=("config",))(agent, jax.random.key(1), params, acfg, pools)
   return cfg, agent.belief, cands, pools.views
-
-
-def timed(fn, repeats: int):
-  t = time.perf_counter()
-  jax.block_until_ready(fn())
-  first = time.perf_counter() - t
-  times = []
-  for _ in range(repeats):
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    times.append(time.perf_counter() - t)
-  return statistics.median(times), first
 
 
 def reference_loop(cfg, belief, cands, pool, params):

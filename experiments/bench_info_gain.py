@@ -30,19 +30,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.bench_common import device_name  # noqa: E402,F401  (other scripts import it from here)
 from msmem_jax.belief import Belief, expected_occupancy, integrate_observation, uniform_prior  # noqa: E402
 from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool  # noqa: E402
 from msmem_jax.info_gain import IGParams, all_view_gains, all_view_gains_batch  # noqa: E402
 from msmem_jax.testing.reference_numpy import mem_style_view_gains  # noqa: E402
 from msmem_jax.testing.synthetic import random_box_world, render_depth  # noqa: E402
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  kind = getattr(d, "device_kind", d.platform)
-  if d.platform == "cpu":
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-  return f"{d.platform} ({kind})"
 
 
 def timed(fn, *args, repeats: int):

@@ -22,10 +22,7 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
-import statistics
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
@@ -34,29 +31,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
+from experiments.bench_common import device_name, timed  # noqa: E402
 from msmem_jax.geometry.grid import GridSpec  # noqa: E402
 from msmem_jax.models import ptv3_ops as O  # noqa: E402
 from msmem_jax.models import fevmf as F  # noqa: E402
 from msmem_jax.models.ptv3 import PTv3, PTv3Config, parameter_count  # noqa: E402
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  if d.platform == "cpu":
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-  return f"{d.platform} ({getattr(d, 'device_kind', d.platform)})"
-
-
-def timed(fn, repeats: int):
-  t = time.perf_counter()
-  jax.block_until_ready(fn())
-  first = time.perf_counter() - t
-  times = []
-  for _ in range(repeats):
-    t = time.perf_counter()
-    jax.block_until_ready(fn())
-    times.append(time.perf_counter() - t)
-  return statistics.median(times), first
 
 
 def _surface(grid: GridSpec, n: int, rng) -> np.ndarray:

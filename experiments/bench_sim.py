@@ -31,7 +31,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -43,17 +42,11 @@ import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.bench_common import device_name  # noqa: E402
 from msmem_jax.sim import library as L  # noqa: E402
 from msmem_jax.sim import mjcf  # noqa: E402
 from msmem_jax.sim import physics as P  # noqa: E402
 from msmem_jax.sim.scene import SceneConfig, sample_scene  # noqa: E402
-
-
-def device_name() -> str:
-  d = jax.devices()[0]
-  if d.platform == "cpu":
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-  return f"{d.platform} ({getattr(d, 'device_kind', d.platform)})"
 
 
 def _ints(text: str) -> list[int]:

@@ -124,15 +124,23 @@ def check_integer_dtype(name: str, x, what: str = "integer ids") -> None:
     raise ValueError(f"{name} must have an integer dtype ({what}), got dtype {dtype}")
 
 
+def _concrete_extent(x):
+  """``(array, min, max)`` of a concrete, non-empty ``x``; None for tracers (inside jit) and empty arrays."""
+  if not is_concrete(x):
+    return None
+  a = np.asarray(x)
+  if a.size == 0:
+    return None
+  return a, a.min(), a.max()
+
+
 def check_int_range(name: str, x, lo: int, hi: int, what: str = "values", note: str = "") -> None:
   """For a concrete ``x``: raise unless every entry lies in ``[lo, hi)`` (``note`` follows the range in the
   message). Skipped for tracers (inside jit)."""
-  if not is_concrete(x):
+  extent = _concrete_extent(x)
+  if extent is None:
     return
-  a = np.asarray(x)
-  if a.size == 0:
-    return
-  mn, mx = a.min(), a.max()
+  a, mn, mx = extent
   if lo <= mn and mx < hi:
     return
   bad = int(np.count_nonzero((a < lo) | (a >= hi)))
@@ -144,12 +152,10 @@ def check_finite_array(name: str, x, lo: float | None = None, hi: float | None =
   """For a concrete ``x``: raise unless every entry is finite and lies in ``[lo, hi]`` (``(lo, hi]`` when
   ``lo_open``; ``None`` bounds are not checked). Skipped for tracers (inside jit), so it costs two host
   reductions (a min and a max; NaN propagates into both) on concrete arrays and nothing in traced code."""
-  if not is_concrete(x):
+  extent = _concrete_extent(x)
+  if extent is None:
     return
-  a = np.asarray(x)
-  if a.size == 0:
-    return
-  mn, mx = a.min(), a.max()
+  a, mn, mx = extent
   lo_ok = lo is None or (mn > lo if lo_open else mn >= lo)
   if np.isfinite(mn) and np.isfinite(mx) and lo_ok and (hi is None or mx <= hi):
     return
