@@ -1,11 +1,14 @@
 """Grasp-only closed-loop episodes: how many grasps fire and how many succeed (issue 14's acceptance).
 
     python experiments/grasp_episodes.py --preset tiny --seed 7000 --scenes 20 --steps 20 --json runs/g_tiny.json
+    python experiments/grasp_episodes.py --preset small --proposer fevmf --seed 7060 --scenes 20 --json runs/g.json
 
 The scenes (dense `SceneConfig()`, scene i from key ``seed + i``) run in lockstep batches (`run_episodes`). A
 grasp counts as successful when its object was lifted out of the shelf and nothing dropped during it (the
 episode's drop count did not grow at that step). The predictors are the preset's episode defaults (geometric
-σ's and the geometric grasp proposer). Prints one line per scene and the totals; ``--json`` writes both.
+σ's); the grasp proposer is ``--proposer``: the geometric antipodal one (default) or FE-vMF (``--checkpoint``,
+default the one shipped for the preset's grid). Prints one line per scene and the totals (executed and successful
+grasps, objects removed); ``--json`` writes both.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ def grasp_counts(result) -> dict:
   drops = [0] + [s.drops for s in result.steps]
   grasps = [s for s in result.steps if s.action == "grasp"]
   outcomes = [bool(s.success and s.drops == drops[s.step]) for s in grasps]
-  return dict(executed=len(grasps), successful=sum(outcomes), steps=[s.step for s in grasps], outcomes=outcomes)
+  return dict(executed=len(grasps), successful=sum(outcomes), steps=[s.step for s in grasps], outcomes=outcomes,
+              removed=int(result.steps[-1].removed) if result.steps else 0)
 
 
 def main(argv=None) -> int:
@@ -36,6 +40,8 @@ def main(argv=None) -> int:
   ap.add_argument("--scenes", type=int, default=10)
   ap.add_argument("--steps", type=int, default=20)
   ap.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch")
+  ap.add_argument("--proposer", choices=("geometric", "fevmf"), default="geometric", help="the UGS grasp proposer")
+  ap.add_argument("--checkpoint", default=None, help="FE-vMF checkpoint (default: the one shipped for the grid)")
   ap.add_argument("--json", default=None, help="write the per-scene counts and totals here")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   args = ap.parse_args(argv)
@@ -47,6 +53,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_compilation_cache_dir", args.cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
   from msmem_jax import configs
+  from msmem_jax.eval import predictors as P
   from msmem_jax.eval.episodes import run_episodes
   from msmem_jax.sim.scene import SceneConfig
 
@@ -54,18 +61,21 @@ def main(argv=None) -> int:
     config = configs.get(args.preset).episode
   except ValueError as e:
     ap.error(str(e))
+  config, proposer_params, record = P.with_proposer(config, args.proposer, args.checkpoint)
   t0 = time.time()
   per_scene = []
   seeds = list(range(args.seed, args.seed + args.scenes))
   for lo in range(0, len(seeds), args.batch):
     chunk = seeds[lo:lo + args.batch]
-    for seed, r in zip(chunk, run_episodes(chunk, SceneConfig(), "grasp-only", args.steps, config, progress=True)):
+    for seed, r in zip(chunk, run_episodes(chunk, SceneConfig(), "grasp-only", args.steps, config, progress=True,
+                                             proposer_params=proposer_params)):
       rec = dict(seed=seed, **grasp_counts(r))
       per_scene.append(rec)
       print(f"seed {seed}: {rec['successful']}/{rec['executed']} grasps successful at steps {rec['steps']}", flush=True)
   executed = sum(r["executed"] for r in per_scene)
   successful = sum(r["successful"] for r in per_scene)
-  total = dict(preset=args.preset, seeds=[seeds[0], seeds[-1]], steps=args.steps, executed=executed,
+  total = dict(preset=args.preset, proposer=args.proposer, checkpoint=record, seeds=[seeds[0], seeds[-1]],
+               steps=args.steps, executed=executed, removed=sum(r["removed"] for r in per_scene),
                successful=successful, success_rate=successful / executed if executed else None,
                successful_per_scene=successful / len(per_scene),
                scenes_without_success=sum(r["successful"] == 0 for r in per_scene),

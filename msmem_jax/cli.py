@@ -13,7 +13,8 @@ msmem map fuses a folder of recorded RGB-D frames (docs/recorded_frames.md) into
 (belief.npz), its figure and map.json (msmem_jax.eval.recorded).
 msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
 msmem evaluate is the group of evaluations: msmem evaluate mapping scores the belief a σ_o builds from views alone
-(IoU, calibration) on seeded scenes (msmem_jax.eval.mapping). msmem train observation trains σ_o on the maps data
+(IoU, calibration) on seeded scenes (msmem_jax.eval.mapping); msmem evaluate grasps executes a grasp proposer's best
+grasps on seeded scenes (msmem_jax.eval.grasps). msmem train observation trains σ_o on the maps data
 (msmem_jax.train.observation).
 
 Only the standard library is imported at module level: argument parsing (and --help) never loads JAX,
@@ -127,14 +128,17 @@ def step_table(result) -> str:
 
 def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed: int = 0, preset: str = "small",
                  out: str | None = "runs/msmem", quiet: bool = False, hard: bool = False, predictor: str | None = None,
-                 checkpoint: str | None = None) -> dict:
+                 checkpoint: str | None = None, proposer: str | None = None,
+                 proposer_checkpoint: str | None = None) -> dict:
   """Run ``scenes`` seeded episodes of ``policy``; returns the summary dict (also ``out/summary.json``). ``out`` also
   gets the step log, the figures, and the first scene's final belief (``belief.npz``, `msmem_jax.io.save_belief`)
   and episode (``episode.npz``, `msmem_jax.eval.episode_io.save_episode`).
 
   ``predictor``: ``"learned"`` (the σ_o of ``checkpoint``, default the one shipped for the preset's grid) or
   ``"geometric"``; None: learned where a checkpoint ships for the grid, else geometric
-  (`msmem_jax.eval.predictors.default_predictor`).
+  (`msmem_jax.eval.predictors.default_predictor`). ``proposer``: ``"fevmf"`` (the FE-vMF of
+  ``proposer_checkpoint``, default the one shipped for the grid) or ``"geometric"``; None: FE-vMF where one ships
+  for the grid, else geometric (`msmem_jax.eval.predictors.default_proposer`).
   """
   import jax
   import numpy as np
@@ -150,14 +154,18 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   chosen = configs.get(preset, scene=dict(hard=hard))
   if predictor is None:
     predictor = "learned" if checkpoint is not None else P.default_predictor(chosen.episode.grid)
+  if proposer is None:
+    proposer = "fevmf" if proposer_checkpoint is not None else P.default_proposer(chosen.episode.grid)
   try:
     config, params, record = P.with_predictor(chosen.episode, predictor, checkpoint)
+    config, proposer_params, proposer_record = P.with_proposer(config, proposer, proposer_checkpoint)
   except (P.CheckpointMissing, ValueError) as e:
     raise UsageError(str(e)) from None
   scene_cfg = chosen.scene
   if not quiet:
     where = "" if record is None else f" ({record['resolved']})"
-    print(f"sigma_o: {predictor}{where}; sigma_p, sigma_g: geometric")
+    grasp_where = "" if proposer_record is None else f" ({proposer_record['resolved']})"
+    print(f"sigma_o: {predictor}{where}; sigma_p, sigma_g: geometric; grasp proposer: {proposer}{grasp_where}")
   results, rows = [], []
   t0 = time.time()
   if out:
@@ -171,13 +179,13 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
           f.write(json.dumps(dict(scene=i, policy=policy, **rec._asdict())) + "\n")
 
     r = run_episode(jax.random.key(seed + i), scene_cfg, policy, steps, config, progress=not quiet, callback=emit,
-                    predictor_params=params)
+                    predictor_params=params, proposer_params=proposer_params)
     results.append(r)
     rows.append(r.final._asdict())
   elapsed = time.time() - t0
   actions = [s.action for r in results for s in r.steps[1:]]
   summary = dict(policy=policy, preset=preset, scenes=scenes, steps=steps, seed=seed, predictor=predictor,
-                 checkpoint=record, seconds=elapsed,
+                 checkpoint=record, proposer=proposer, proposer_checkpoint=proposer_record, seconds=elapsed,
                  backend=jax.default_backend(), actions={a: actions.count(a) for a in ("view", "push", "grasp")},
                  final={k: dict(mean=float(np.mean([r[k] for r in rows])), std=float(np.std([r[k] for r in rows])))
                         for k, _ in METRICS},
@@ -199,7 +207,8 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
       json.dump(summary, f, indent=2)
     figures.belief_figure(os.path.join(out, "belief.png"), results[0], config.grid, default_library().names)
     figures.curves_figure(os.path.join(out, "curves.png"), {policy: results}, f"{policy}, {scenes} scene(s)")
-    meta = dict({k: summary[k] for k in ("policy", "preset", "steps", "seed", "predictor")}, source="msmem run")
+    meta = dict({k: summary[k] for k in ("policy", "preset", "steps", "seed", "predictor", "proposer")},
+                source="msmem run")
     save_belief(os.path.join(out, "belief.npz"), results[0].belief, config.grid, default_library().names, meta)
     save_episode(os.path.join(out, "episode.npz"), results[0])
     if not quiet:
@@ -220,6 +229,7 @@ def _parser() -> argparse.ArgumentParser:
              "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)\n"
              "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth\n"
              "  msmem evaluate mapping --json runs/eval/geometric.json   # view-only mapping metrics (see its --help)\n"
+             "  msmem evaluate grasps --json runs/eval/grasps.json   # grasp proposer: success of its best grasps\n"
              "  msmem evaluate table1 --json runs/t1/table1.json --out runs/t1   # Table I: policies x scenes\n"
              "  msmem train observation --data data/maps --out runs/sigma_o   # train sigma_o (see its --help)\n"
              "  msmem map --frames assets/frames_example     # recorded RGB-D frames -> a belief (see its --help)\n\n"
@@ -251,6 +261,11 @@ def _parser() -> argparse.ArgumentParser:
   r.add_argument("--checkpoint", default=None, metavar="DIR",
                  help="learned sigma_o checkpoint: a step folder or a training run's folder (default: the one "
                       "shipped for the preset's grid)")
+  r.add_argument("--proposer", choices=("fevmf", "geometric"), default=None,
+                 help="UGS grasp proposer: the FE-vMF network or the geometric antipodal baseline (default: fevmf "
+                      "where a checkpoint ships for the preset's grid, else geometric)")
+  r.add_argument("--proposer-checkpoint", default=None, metavar="DIR",
+                 help="FE-vMF checkpoint folder (default: the one shipped for the preset's grid)")
   r.add_argument("--out", default="runs/msmem",
                  help="output folder for summary, step log and figures; '' writes nothing (default: %(default)s)")
   r.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
@@ -278,9 +293,10 @@ TABLE1_POLICIES = ("grasp-only", "push-only", "no-cdc", "ms-mem")
 
 def _evaluate_parser(sub, fmt) -> None:
   """``msmem evaluate EVALUATION``: one subparser per evaluation; each sets ``handler(args, argv) -> status``."""
-  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|table1 --help)",
+  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|grasps|table1 --help)",
                      formatter_class=fmt, description="Evaluations on seeded evaluation scenes (seeds below 1000; "
-                     "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help, msmem evaluate table1 --help")
+                     "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help, msmem evaluate "
+                     "grasps --help, msmem evaluate table1 --help")
   evaluations = e.add_subparsers(dest="evaluation", required=True, metavar="EVALUATION")
   m = evaluations.add_parser(
       "mapping", formatter_class=fmt, help="view-only mapping with one sigma_o: IoU and calibration of the belief",
@@ -313,6 +329,7 @@ def _evaluate_parser(sub, fmt) -> None:
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   m.add_argument("--quiet", action="store_true", help="no progress bar")
   m.set_defaults(handler=_evaluate_mapping, subparser=m)
+  _evaluate_grasps_parser(evaluations, fmt)
   t = evaluations.add_parser(
       "table1", formatter_class=fmt, help="Table I: closed-loop episodes of the policies on the same seeded scenes",
       description="Table I of MS-MEM: every policy runs one closed-loop episode on each of N seeded scenes (scene i\n"
@@ -341,8 +358,11 @@ def _evaluate_parser(sub, fmt) -> None:
                  help="sigma_o (default: learned where a checkpoint ships for the preset's grid, else geometric)")
   t.add_argument("--checkpoint", default=None, metavar="DIR",
                  help="learned sigma_o checkpoint folder (default: the one shipped for the preset's grid)")
-  t.add_argument("--proposer", choices=("geometric", "fevmf"), default="geometric",
-                 help="grasp proposer; fevmf is not available yet (default: %(default)s)")
+  t.add_argument("--proposer", choices=("geometric", "fevmf"), default=None,
+                 help="UGS grasp proposer (default: fevmf where an FE-vMF checkpoint ships for the preset's grid, "
+                      "else geometric)")
+  t.add_argument("--proposer-checkpoint", default=None, metavar="DIR",
+                 help="FE-vMF checkpoint folder (default: the one shipped for the preset's grid)")
   t.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch (default: %(default)s)")
   t.add_argument("--json", required=True, metavar="PATH", help="the table's JSON summary (required)")
   t.add_argument("--out", required=True, metavar="DIR", help="folder of table1.md, curves.png, episodes.jsonl "
@@ -354,6 +374,15 @@ def _evaluate_parser(sub, fmt) -> None:
   t.set_defaults(handler=_evaluate_table1, subparser=t)
 
 
+def _check_proposer_args(args) -> None:
+  """The ``--proposer`` / ``--proposer-checkpoint`` refusals made before JAX loads."""
+  if args.proposer_checkpoint is not None and args.proposer == "geometric":
+    args.subparser.error("--proposer-checkpoint applies to --proposer fevmf only")
+  if args.proposer_checkpoint is not None and not os.path.exists(args.proposer_checkpoint):
+    raise UsageError(f"no checkpoint at --proposer-checkpoint {args.proposer_checkpoint}; train one with `msmem "
+                     f"train fevmf ...`")
+
+
 def _evaluate_table1(args, argv) -> int:
   """``msmem evaluate table1``: run `msmem_jax.eval.table1.run_table1`, write the outputs, print the table."""
   if args.scenes < 1 or args.steps < 1 or args.batch < 1 or args.seed < 0:
@@ -362,12 +391,11 @@ def _evaluate_table1(args, argv) -> int:
   bad = [p for p in policies if p not in TABLE1_POLICIES]
   if bad or not policies:
     raise UsageError(f"--policies: unknown {bad or policies}; choose from {', '.join(TABLE1_POLICIES)}")
-  if args.proposer == "fevmf":
-    raise UsageError("--proposer fevmf: FE-vMF has no shipped checkpoint yet; use --proposer geometric")
   if args.checkpoint is not None and args.predictor == "geometric":
     args.subparser.error("--checkpoint applies to --predictor learned only")
   if args.checkpoint is not None and not os.path.exists(args.checkpoint):
     raise UsageError(f"no checkpoint at {args.checkpoint}; train one with `msmem train observation ...`")
+  _check_proposer_args(args)
   episodes_path = os.path.join(args.out, "episodes.jsonl")
   if os.path.exists(episodes_path) and os.path.getsize(episodes_path) and not args.resume:
     raise UsageError(f"--out {args.out} already holds episodes ({episodes_path}); pass --resume to continue "
@@ -384,21 +412,104 @@ def _evaluate_table1(args, argv) -> int:
   preset = configs.get(args.preset)
   scene_config = configs.get("small").scene if args.scene == "dense" else preset.scene
   predictor = args.predictor or ("learned" if args.checkpoint else P.default_predictor(preset.grid))
+  proposer = args.proposer or ("fevmf" if args.proposer_checkpoint else P.default_proposer(preset.grid))
   try:
     config, params, record = P.with_predictor(preset.episode, predictor, args.checkpoint)
-  except P.CheckpointMissing as e:
+    config, proposer_params, proposer_record = P.with_proposer(config, proposer, args.proposer_checkpoint)
+  except (P.CheckpointMissing, ValueError) as e:
     raise UsageError(str(e)) from None
-  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, args.proposer, args.scene)
+  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, proposer, args.scene)
   t0 = time.time()
   results = T.run_table1(policies, args.scenes, spec, config, scene_config, args.out, args.resume, not args.quiet,
-                         params, batch=args.batch)
+                         params, proposer_params, batch=args.batch)
   command = shlex.join(["msmem"] + argv)
   summary = T.summarize(results, spec, command=command, checkpoint=record, backend=jax.default_backend(),
-                        devices=jax.device_count(), seconds=time.time() - t0)
+                        devices=jax.device_count(), seconds=time.time() - t0, proposer_checkpoint=proposer_record)
   paths = T.write_outputs(args.out, results, summary, command, json_path=args.json)
   print(T.markdown(summary, command))
   print(f"{len(policies)} policies x {args.scenes} scenes x {args.steps} steps in {time.time() - t0:.1f} s on "
         f"{jax.default_backend()} -> {paths['json']}, {paths['table']}")
+  return 0
+
+
+def _evaluate_grasps_parser(evaluations, fmt) -> None:
+  """``msmem evaluate grasps``: the grasp-proposer evaluation (`msmem_jax.eval.grasps`)."""
+  g = evaluations.add_parser(
+      "grasps", formatter_class=fmt, help="a grasp proposer's best grasps executed in C MuJoCo: success, coverage",
+      description="Grasp-proposer evaluation: per seeded scene (seed + i, settled as in msmem evaluate mapping),\n"
+                  "the agent fuses V views (V drawn in --views-range from the scene's seed) with the preset's\n"
+                  "geometric sigma_o, runs one UGS step (agent.propose) with the chosen proposer, ranks the\n"
+                  "executable candidates by E[q] and executes the best --top of them in C MuJoCo, each from the\n"
+                  "same settled start state. A grasp succeeds when it lifts its object out of the shelf and no\n"
+                  "other object leaves it. The JSON holds, per scene and as means: success_at_1, success_at_10\n"
+                  "(the success rate of the executed grasps), executable, affordance_ece (10-bin ECE of E[q]\n"
+                  "against success) and coverage (objects grasped / objects with a collision-free ground-truth\n"
+                  "grasp), and every executed grasp. Rules: msmem_jax.eval.grasps.",
+      epilog="examples:\n"
+             "  msmem evaluate grasps --preset tiny --scenes 2 --capacity 16 --json /tmp/eval/grasps.json\n"
+             "  msmem evaluate grasps --proposer fevmf --checkpoint runs/fevmf --json runs/eval/fevmf.json\n\n"
+             + errors.HELP_EPILOG)
+  g.add_argument("--proposer", choices=("geometric", "fevmf"), default="geometric",
+                 help="the UGS grasp proposer: the geometric antipodal one or a trained FE-vMF (default: %(default)s)")
+  g.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                 help="grid, scenes, camera, UGS and robot of msmem_jax.configs (default: %(default)s)")
+  g.add_argument("--scenes", type=int, default=10, help="number of scenes (default: %(default)s)")
+  g.add_argument("--seed", type=int, default=0,
+                 help="scene i has seed seed + i; keep seed + scenes <= 1000 (default: %(default)s)")
+  g.add_argument("--views-range", type=int, nargs=2, default=(3, 10), metavar=("LO", "HI"),
+                 help="views per scene, drawn uniformly in [LO, HI] from the scene's seed (default: 3 10)")
+  g.add_argument("--top", type=int, default=10, help="best executable grasps executed per scene (default: %(default)s)")
+  g.add_argument("--capacity", type=int, default=None, metavar="N",
+                 help="grasp candidates of the UGS step (the fused buffer's capacity) (default: the preset's "
+                      "grasp_capacity: tiny 4, small 16, paper 100)")
+  g.add_argument("--json", required=True, metavar="PATH", help="the report's JSON file (required)")
+  g.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="FE-vMF checkpoint: a step folder or a training run's folder (default: the one shipped with "
+                      "the package, msmem_jax/models/checkpoints/fevmf_small)")
+  g.add_argument("--antipodal-cache", default=os.path.expanduser("~/.cache/msmem_jax/antipodal"), metavar="DIR",
+                 help="cache of the antipodal grasp tables of the ground truth; '' for none (default: %(default)s)")
+  g.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  g.add_argument("--quiet", action="store_true", help="no progress bar")
+  g.set_defaults(handler=_evaluate_grasps, subparser=g)
+
+
+def _evaluate_grasps(args, argv) -> int:
+  """``msmem evaluate grasps``: run `msmem_jax.eval.grasps.evaluate_grasps`, write the report, print one line."""
+  lo, hi = args.views_range
+  if args.scenes < 1 or args.top < 1 or args.seed < 0 or (args.capacity is not None and args.capacity < 1):
+    args.subparser.error("--scenes, --top and --capacity must be positive and --seed non-negative")
+  if not 1 <= lo <= hi:
+    args.subparser.error("--views-range LO HI needs 1 <= LO <= HI")
+  if args.checkpoint is not None and args.proposer != "fevmf":
+    args.subparser.error("--checkpoint applies to --proposer fevmf only")
+  if args.checkpoint is not None and not os.path.exists(args.checkpoint):  # before loading JAX
+    raise UsageError(f"no FE-vMF checkpoint at {args.checkpoint}; train one with `msmem train fevmf ...`")
+  errors.writable_file(args.json, "--json")
+  if args.antipodal_cache:
+    errors.writable_dir(args.antipodal_cache, "--antipodal-cache")
+  _configure_jax(args.cache)
+  import warnings
+
+  from msmem_jax.eval import grasps
+
+  try:
+    with warnings.catch_warnings(record=True) as caught:
+      warnings.simplefilter("always", UserWarning)
+      report = grasps.evaluate_grasps(args.proposer, args.preset, args.scenes, args.seed, checkpoint=args.checkpoint,
+                                      views_range=(lo, hi), top=args.top, capacity=args.capacity,
+                                      antipodal_cache=args.antipodal_cache or None, progress=not args.quiet,
+                                      command=shlex.join(["msmem"] + argv))
+  except FileNotFoundError as e:  # no FE-vMF checkpoint: the message says how to train one
+    raise UsageError(errors.message(e)) from None
+  for w in caught:
+    print(f"warning: {w.message}", file=sys.stderr)
+  path = grasps.write_report(report, args.json)
+  m = report["mean"]
+  print(f"{report['proposer']} proposer, {report['preset']}, {report['scenes']} scene(s), top {report['top']}: "
+        f"success@1 {_fmt(m['success_at_1'])}, success@10 {_fmt(m['success_at_10'])}, executable "
+        f"{_fmt(m['executable'])}, affordance ECE {_fmt(m['affordance_ece'])}, coverage {_fmt(m['coverage'])}, "
+        f"{report['no_executable']} scene(s) without an executable grasp ({report['seconds']:.1f} s) -> {path}")
   return 0
 
 
@@ -521,7 +632,8 @@ def _map(args, argv) -> int:
 def _train_parser(sub, fmt) -> None:
   """``msmem train MODEL``: one subparser per network; each sets ``handler(args, argv) -> status``."""
   t = sub.add_parser("train", help="train the networks (msmem train observation --help)", formatter_class=fmt,
-                     description="Training jobs. Options of one: msmem train observation --help, msmem train export --help")
+                     description="Training jobs. Options of one: msmem train observation --help, msmem train fevmf --help, "
+                     "msmem train export --help")
   models = t.add_subparsers(dest="model", required=True, metavar="MODEL")
   o = models.add_parser(
       "observation", formatter_class=fmt, help="the observation CNABU sigma_o, on msmem generate maps data",
@@ -551,6 +663,37 @@ def _train_parser(sub, fmt) -> None:
   o.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   o.set_defaults(handler=_train_observation, subparser=o)
+  g = models.add_parser(
+      "fevmf", formatter_class=fmt, help="the FE-vMF grasp network (PTv3 + vMF/Beta heads), on msmem generate grasps data",
+      description="Train FE-vMF by Eq. 18 on the belief surface points of msmem generate grasps --preset small:\n"
+                  "the Bayesian vMF loss of the approach and baseline and the width's Huber loss on the points\n"
+                  "with a ground-truth contact, plus the Beta evidential loss of the graspability on every point;\n"
+                  "AdamW with warmup and cosine decay; rotation about z, mirror and jitter augmentation. The last\n"
+                  "--val-fraction of the scenes by scene index are the validation set. --out gets config.json,\n"
+                  "checkpoints/, metrics.jsonl and curves.png; load the proposer with\n"
+                  "msmem_jax.models.fevmf.load_fevmf(OUT). Rules: msmem_jax.train.grasp.",
+      epilog="examples:\n"
+             "  msmem generate grasps --out data/grasps_small --preset small\n"
+             "  msmem train fevmf --data data/grasps_small --out runs/fevmf --preset cpu\n"
+             "  msmem train fevmf --data data/grasps_small --out runs/fevmf --preset cpu --resume\n\n"
+             + errors.HELP_EPILOG)
+  g.add_argument("--data", metavar="DIR", help="dataset folder of msmem generate grasps --preset small (required)")
+  g.add_argument("--out", metavar="DIR", help="the run's folder (required)")
+  g.add_argument("--preset", default="cpu", choices=("cpu", "paper"),
+                 help="cpu: the small PTv3 that trains on a 2-core CPU; paper: the 46 M-parameter PTv3 for a GPU "
+                      "(default: %(default)s)")
+  g.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+  g.add_argument("--steps", type=int, default=None,
+                 help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
+                      "preset's (default: the preset's total steps)")
+  g.add_argument("--seed", type=int, default=0,
+                 help="seed of the weights, data order and augmentation (default: %(default)s)")
+  g.add_argument("--val-fraction", type=float, default=0.1,
+                 help="fraction of the scenes held out for validation, in [0, 1) (default: %(default)s)")
+  g.add_argument("--no-progress", action="store_true", help="no progress bar")
+  g.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  g.set_defaults(handler=_train_fevmf, subparser=g)
   x = models.add_parser(
       "export", formatter_class=fmt, help="write a run's weights (no optimiser state) for shipping",
       description="Export the weights of a training run's checkpoint to a folder the loaders read like any\n"
@@ -656,6 +799,33 @@ def _train_observation(args, argv) -> int:
   return 0
 
 
+def _train_fevmf(args, argv) -> int:
+  """``msmem train fevmf``: refusals before JAX loads, then `train.grasp.train_fevmf`."""
+  if not args.data or not args.out:
+    args.subparser.error("--data and --out are required")
+  if (args.steps is not None and args.steps < 1) or args.seed < 0 or not 0.0 <= args.val_fraction < 1.0:
+    args.subparser.error("--steps must be positive, --seed non-negative and --val-fraction in [0, 1)")
+  if not os.path.isfile(os.path.join(args.data, "manifest.json")):
+    raise UsageError(f"no dataset at --data {args.data} (no manifest.json); make one with msmem generate grasps "
+                     f"--preset small")
+  held = [p for p in (os.path.join(args.out, n) for n in ("config.json", "metrics.jsonl", "checkpoints"))
+          if os.path.exists(p)]
+  if held and not args.resume:
+    raise UsageError(f"--out {args.out} already holds a run ({held[0]}); pass --resume to continue it, or choose "
+                     f"another --out")
+  errors.writable_dir(args.out, "--out")
+  _configure_jax(args.cache)
+  from msmem_jax.data.shards import ShardedDataset
+  from msmem_jax.train import checkpoint, grasp, observation
+
+  done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
+  result = grasp.train_fevmf(args.data, args.out, args.preset, resume=args.resume, steps=args.steps,
+                             val_fraction=args.val_fraction, seed=args.seed, open_dataset=ShardedDataset,
+                             progress=False if args.no_progress else None, command=shlex.join(["msmem"] + argv))
+  print(json.dumps(observation.run_summary(result, done[-1] if done else 0, grasp.SUMMARY_METRICS), sort_keys=True))
+  return 0
+
+
 def _generate(args, argv) -> int:
   """``msmem generate DATASET ...`` when `main` did not hand the job its arguments directly."""
   del argv
@@ -682,11 +852,12 @@ def _run(args, argv) -> int:
     args.subparser.error("--scenes and --steps must be positive")
   if args.checkpoint is not None and args.predictor == "geometric":
     args.subparser.error("--checkpoint applies to --predictor learned only")
+  _check_proposer_args(args)
   if args.out:
     errors.writable_dir(args.out, "--out")
   _configure_jax(args.cache)
   run_episodes(args.policy, args.scenes, args.steps, args.seed, args.preset, args.out or None, args.quiet, args.hard,
-               args.predictor, args.checkpoint)
+               args.predictor, args.checkpoint, args.proposer, args.proposer_checkpoint)
   return 0
 
 

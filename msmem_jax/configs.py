@@ -82,12 +82,23 @@ def _tiny() -> Preset:
   return Preset("tiny", grid, SceneConfig(capacity=8, fill_range=(0.10, 0.20)), episode, GraspDataConfig.tiny())
 
 
+def _fevmf_data(grid_name: str, grid: GridSpec, episode: EpisodeConfig, **fields) -> GraspDataConfig:
+  """FE-vMF's training data for an episode preset: the points UGS would see in its episodes (the belief's FPP
+  surface with the episode's grid, surface-point count, FPP pool stride, camera stride and σ_o weights), labelled
+  within one voxel of a ground-truth contact."""
+  return GraspDataConfig(grid=grid_name, source="fpp", num_points=episode.ugs.fpp_points,
+                         fpp_threshold=episode.ugs.fpp_threshold, fpp_stride=episode.fpp_stride,
+                         view_stride=episode.obs_stride, fpp_observation=episode.predictor.config.observation,
+                         label_radius=grid.voxel_size, **fields)
+
+
 def _small() -> Preset:
   shelf, gripper, skill = ShelfSpec(), GripperSpec(), SkillConfig()
   grid = GridSpec.for_workspace(shelf, GRID_PRESETS["small"])
   episode = _episode(grid, shelf, gripper, skill, EPISODE_UGS, ig_stride=16, obs_stride=4, fpp_stride=32,
                      grasp_capacity=16, decide=dataclasses.replace(EPISODE_DECIDE, screen_every=5, batch_size=1))
-  return Preset("small", grid, SceneConfig(), episode, GraspDataConfig(grid="small"))
+  return Preset("small", grid, SceneConfig(), episode, _fevmf_data("small", grid, episode, num_scenes=1000,
+                                                                    shard_size=25))
 
 
 def _paper() -> Preset:

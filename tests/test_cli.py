@@ -21,8 +21,8 @@ def _env():
 
 #: Every msmem subcommand (each takes --help).
 SUBCOMMANDS = (["run"], ["generate"], ["generate", "grasps"], ["generate", "maps"], ["evaluate"],
-               ["evaluate", "mapping"], ["evaluate", "table1"], ["train"], ["train", "observation"], ["train", "export"],
-               ["map"])
+               ["evaluate", "mapping"], ["evaluate", "table1"], ["evaluate", "grasps"], ["train"],
+               ["train", "observation"], ["train", "fevmf"], ["train", "export"], ["map"])
 #: The groups: their help lists commands, not options.
 GROUPS = (["generate"], ["evaluate"], ["train"])
 
@@ -265,11 +265,12 @@ def test_a_data_job_beside_a_running_writer_fails_in_one_line(tmp_path, monkeypa
 
 
 def test_evaluate_table1_refuses_bad_input_before_loading_jax(tmp_path):
-  """Unknown policies, the unavailable FE-vMF proposer and an --out that holds another run's episodes (without
+  """Unknown policies, a missing FE-vMF checkpoint and an --out that holds another run's episodes (without
   --resume) end in one line and exit status 2, before anything heavy is imported; the CLI's policy list is the
   library's."""
   base = ["evaluate", "table1", "--preset", "tiny", "--json", str(tmp_path / "t.json"), "--out", str(tmp_path / "o")]
-  cases = [(["--policies", "ms-mem,spiral"], "spiral"), (["--proposer", "fevmf"], "fevmf")]
+  cases = [(["--policies", "ms-mem,spiral"], "spiral"),
+           (["--proposer", "fevmf", "--proposer-checkpoint", str(tmp_path / "none")], "msmem train fevmf")]
   (tmp_path / "o").mkdir()
   (tmp_path / "o" / "episodes.jsonl").write_text('{"policy": "ms-mem"}\n')
   cases.append(([], "--resume"))

@@ -3,6 +3,7 @@
   msmem generate grasps --out data/grasps                 # 4000 scenes (App. C)
   msmem generate grasps --out data/grasps --resume        # continue after a crash
   msmem generate grasps --out /tmp/tiny --preset tiny     # 4 scenes, seconds
+  msmem generate grasps --out data/grasps_small --preset small   # FE-vMF's data (small preset)
   msmem generate grasps --bench --scenes 6                # scenes/hour on this device
   msmem generate grasps --out data/grasps --devices 4 --batch-scenes 16   # 4 local devices
 
@@ -60,10 +61,14 @@ def _parser() -> argparse.ArgumentParser:
              f"existing dataset in --out is refused before any work.\n\n{errors.HELP_EPILOG}")
   p.add_argument("--out", help="dataset folder (required unless --bench)")
   p.add_argument("--scenes", type=int, default=None, help="number of scenes (default: the preset's)")
-  p.add_argument("--seed", type=int, default=0, help="job seed (default: %(default)s)")
+  p.add_argument("--seed", type=int, default=3000,
+                 help="job seed; training data use seeds >= 1000, evaluation scenes seeds below 1000 (default: "
+                      "%(default)s, apart from the maps data's 1000 and 2000)")
   p.add_argument("--shard-size", type=int, default=None, help="scenes per shard (default: the preset's)")
-  p.add_argument("--preset", choices=("default", "tiny"), default="default",
-                 help="default: App. C sizes (4000 scenes); tiny: 4 scenes, 1 cm grid, seconds (default: %(default)s)")
+  p.add_argument("--preset", choices=("default", "tiny", "small"), default="default",
+                 help="default: App. C sizes (4000 scenes); tiny: 4 scenes, 1 cm grid, seconds; small: FE-vMF's "
+                      "training data for the small episode preset (UGS's surface points and their belief features, "
+                      "1000 scenes) (default: %(default)s)")
   p.add_argument("--resume", action="store_true", help="continue the job in --out (keeps valid shards)")
   p.add_argument("--source", choices=("views", "fpp"), default=None, help="point source (default: views)")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -95,6 +100,12 @@ def config_from_args(args):
     over["shard_size"] = args.shard_size
   if args.source is not None:
     over["source"] = args.source
+  if args.preset == "small":  # the small episode preset's FE-vMF data (msmem_jax.configs)
+    import dataclasses  # pylint: disable=import-outside-toplevel
+
+    from msmem_jax import configs  # pylint: disable=import-outside-toplevel
+
+    return dataclasses.replace(configs.get("small").grasp_data, **over)
   return GraspDataConfig.preset(args.preset, **over)
 
 

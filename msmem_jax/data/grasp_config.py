@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from msmem_jax.belief import ObservationParams
 from msmem_jax.geometry.camera import MEM_FAR
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.sim import antipodal as ap
@@ -45,6 +46,12 @@ class GraspDataConfig:
       (`CollisionConfig.margin`; the prefilter only flags certain collisions, so it needs none).
     render_batch: (scene, view) pairs rendered per device per jitted call (fixed, padded).
     fpp_threshold: E[occupancy] threshold of the FPP surface (``source="fpp"``).
+    fpp_stride: ``source="fpp"``: the front surface is found, as UGS does in an episode, with rays of every
+      pool view at this pixel stride, and voxels touching the shelf's boards are not surface; the example also
+      holds each point's occupancy normal, E[occupancy] and uncertainty in the fused belief (FE-vMF's input
+      features). None: the surface of the observed views at ``view_stride``, boards included, no features.
+    fpp_observation: ``source="fpp"``: the evidence weights of the geometric observation update that fuses the
+      views (an episode's σ_o, so the points and features match what UGS sees).
     far: far clip of the cameras (metres).
   """
 
@@ -69,6 +76,8 @@ class GraspDataConfig:
   collision_margin: float = 0.0
   render_batch: int = 16
   fpp_threshold: float = 0.5
+  fpp_stride: int | None = None
+  fpp_observation: ObservationParams = ObservationParams()
   far: float = MEM_FAR
 
   def __post_init__(self):
@@ -102,6 +111,11 @@ class GraspDataConfig:
         raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)!r}")
     if self.min_inward_approach is not None and not -1.0 <= float(self.min_inward_approach) <= 1.0:
       raise ValueError(f"min_inward_approach must lie in [-1, 1] or be None, got {self.min_inward_approach!r}")
+    if self.fpp_stride is not None and (isinstance(self.fpp_stride, bool) or int(self.fpp_stride) != self.fpp_stride
+                                        or self.fpp_stride < 1):
+      raise ValueError(f"fpp_stride must be a positive integer or None, got {self.fpp_stride!r}")
+    if not isinstance(self.fpp_observation, ObservationParams):
+      raise ValueError(f"fpp_observation must be an ObservationParams, got {type(self.fpp_observation).__name__}")
     if not 0.0 < float(self.fpp_threshold) < 1.0:
       raise ValueError(f"fpp_threshold must lie in (0, 1), got {self.fpp_threshold!r}")
 
@@ -120,7 +134,8 @@ class GraspDataConfig:
 
   @classmethod
   def preset(cls, name: str, **overrides) -> "GraspDataConfig":
-    """``"default"`` (App. C sizes) or ``"tiny"``, with field overrides.
+    """``"default"`` (App. C sizes) or ``"tiny"``, with field overrides. (The data of an episode preset, e.g.
+    FE-vMF's training data for the ``small`` episodes, are its ``msmem_jax.configs.get(name).grasp_data``.)
 
     Raises:
       ValueError: unknown ``name``.

@@ -7,8 +7,11 @@ optionally settled with C MuJoCo):
    ray-cast), back-projected, merged, cropped to the grid of ``config.grid`` (the shelf interior and the
    inner faces of its boards), voxel-downsampled on that grid (one measured point per voxel, chosen at
    random) and subsampled/padded to ``num_points`` with a mask. ``source="fpp"`` instead fuses the same
-   views into a geometric belief (`msmem_jax.belief.integrate_observation`) and takes its frontier point
-   projection (`msmem_jax.grasp.fpp`, Eq. 12; voxel centres).
+   views into a geometric belief (`msmem_jax.belief.integrate_observation`, weights ``fpp_observation``) and
+   takes its frontier point projection (`msmem_jax.grasp.fpp`, Eq. 12; voxel centres). With ``fpp_stride``
+   (the ``small`` preset) that is UGS's own surface — every pool view at that stride, shelf boards excluded —
+   and the example also holds each point's belief features (``point_normal``, ``point_occ``,
+   ``point_uncertainty``: FE-vMF's inputs, `msmem_jax.models.fevmf.point_features`).
 2. **ground-truth grasps** — the object-frame antipodal grasps of every object
    (`msmem_jax.grasp.antipodal`, 1e5 per class, cached) are moved to the object poses; candidates are
    drawn per object, screened by a fast conservative box test (`prefilter_collisions`: gripper boxes
@@ -32,6 +35,9 @@ key                 shape       dtype     meaning
 points              (N, 3)      float32   world points (metres); zeros where ``point_mask`` is off
 point_mask          (N,)        bool      real (True) or padding
 point_class         (N,)        int16     class id of the surface (0 shelf, 1..K objects, −1 padding)
+point_normal        (N, 3)      float32   ``fpp_stride`` only: occupancy normal of the belief at the point
+point_occ           (N,)        float32   ``fpp_stride`` only: E[occupancy] of its voxel
+point_uncertainty   (N,)        float32   ``fpp_stride`` only: 2/(α+β) of its voxel
 q                   (N,)        bool      q†: a GT contact lies within ``label_radius``
 approach            (N, 3)      float32   a† of the nearest GT contact (zeros where q† is 0)
 baseline            (N, 3)      float32   b† (towards the other finger; zeros where q† is 0)
@@ -167,38 +173,60 @@ def _pool_arrays(stride: int) -> dict[str, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=4)
-def _fpp_fns(grid: GridSpec, stride: int, num_points: int, threshold: float, far: float):
-  from msmem_jax.belief import integrate_observation  # pylint: disable=import-outside-toplevel
+def _fpp_fns(config: GraspDataConfig, shelf: ShelfSpec):
+  from msmem_jax.belief import expected_occupancy, integrate_observation, occupancy_uncertainty  # pylint: disable=import-outside-toplevel
   from msmem_jax.grasp.fpp import frontier_point_projection  # pylint: disable=import-outside-toplevel
 
+  grid, stride, obs = config.grid_spec, config.view_stride, config.fpp_observation
   intr = _pool(stride).intrinsics
-  observe = jax.jit(lambda bel, d, c, pose: integrate_observation(bel, d, c, intr, pose, grid, stride=stride))
-  fpp = jax.jit(lambda bel, sub, key: frontier_point_projection(bel, sub, grid, key, num_points, threshold, far=far))
+  observe = jax.jit(lambda bel, d, c, pose: integrate_observation(bel, d, c, intr, pose, grid, obs, stride=stride))
+  n, th, far = config.num_points, float(config.fpp_threshold), float(config.far)
+  if config.fpp_stride is None:  # the observed views' surface, boards included
+    fpp = jax.jit(lambda bel, sub, key: frontier_point_projection(bel, sub, grid, key, n, th, far=far))
+  else:  # UGS's: every pool view at fpp_stride, boards excluded; with the points' features
+    fpp_pool = _pool(int(config.fpp_stride))
+
+    @jax.jit
+    def fpp(bel, key):
+      sp = frontier_point_projection(bel, fpp_pool, grid, key, n, th, far=far, shelf=shelf)
+      return sp, expected_occupancy(bel).reshape(-1)[sp.voxel], occupancy_uncertainty(bel).reshape(-1)[sp.voxel]
+
   return observe, fpp
 
 
-def _fpp_cloud(depth, cls, views, raw, raw_cls, config: GraspDataConfig, library: ObjectLibrary, key):
+def _fpp_cloud(depth, cls, views, raw, raw_cls, config: GraspDataConfig, library: ObjectLibrary, shelf: ShelfSpec,
+               key):
+  """The FPP points of the fused views: ``(points, mask, class, extra)`` (``extra``: the per-point features of a
+  config with ``fpp_stride``, else empty)."""
   from msmem_jax.belief import uniform_prior  # pylint: disable=import-outside-toplevel
 
   grid = config.grid_spec
   pool = _pool(config.view_stride)
-  observe, fpp = _fpp_fns(grid, config.view_stride, config.num_points, float(config.fpp_threshold), float(config.far))
+  observe, fpp = _fpp_fns(config, shelf)
   rows, cols = pool.image_shape
   bel = uniform_prior(grid, library.n_classes)
   poses = _pool_arrays(config.view_stride)["poses"]
   for d, c, v in zip(depth, cls, views):
     bel = observe(bel, jnp.asarray(d.reshape(rows, cols)), jnp.asarray(c.reshape(rows, cols)), jnp.asarray(poses[v]))
-  vv = np.r_[views, np.repeat(views[:1], config.num_views[1] - len(views))]  # fixed count; repeats change nothing
-  sub = pool.replace(**{name: jnp.asarray(a[vv]) for name, a in _pool_arrays(config.view_stride).items()})
-  sp = fpp(bel, sub, key)
+  extra = {}
+  if config.fpp_stride is None:
+    vv = np.r_[views, np.repeat(views[:1], config.num_views[1] - len(views))]  # fixed count; repeats change nothing
+    sub = pool.replace(**{name: jnp.asarray(a[vv]) for name, a in _pool_arrays(config.view_stride).items()})
+    sp = fpp(bel, sub, key)
+  else:
+    sp, prob, unc = fpp(bel, key)
   pts = np.array(sp.points, np.float32)
   mask = np.array(sp.valid, bool)
+  if config.fpp_stride is not None:
+    extra = dict(point_normal=np.where(mask[:, None], np.asarray(sp.normals), 0.0).astype(np.float32),
+                 point_occ=np.where(mask, np.asarray(prob), 0.0).astype(np.float32),
+                 point_uncertainty=np.where(mask, np.asarray(unc), 0.0).astype(np.float32))
   pcls = np.full(len(pts), -1, np.int16)
   if mask.any() and len(raw):
     _, j = cKDTree(raw).query(pts[mask].astype(np.float64), k=1)
     pcls[mask] = raw_cls[j]
   pts[~mask] = 0.0
-  return pts, mask, pcls
+  return pts, mask, pcls, extra
 
 
 # ----------------------------------------------------------------------------------------- shards
@@ -312,10 +340,11 @@ def _make_examples(idx: Sequence[int], seed: int, config: GraspDataConfig, res: 
     pts, mask, pcls, raw, raw_cls = merged_point_cloud(
         depth[rows], cls[rows], arr["poses"][vs, :3, 3], arr["directions"][vs], arr["depth_factor"][vs], grid,
         config.num_points, rng)
+    extra = {}
     if config.source == "fpp":
-      pts, mask, pcls = _fpp_cloud(depth[rows], cls[rows], vs, raw, raw_cls, config, lib,
-                                   jax.random.fold_in(scene_key(seed, j), 1))
-    clouds.append((pts, mask, pcls))
+      pts, mask, pcls, extra = _fpp_cloud(depth[rows], cls[rows], vs, raw, raw_cls, config, lib, shelf,
+                                          jax.random.fold_in(scene_key(seed, j), 1))
+    clouds.append((pts, mask, pcls, extra))
   tick("cloud", t0)
   t0 = clock()
   truth = batch_ground_truth(scenes, res.table, rngs, config, lib, shelf, res.collision_fn, mesh, width)
@@ -323,7 +352,7 @@ def _make_examples(idx: Sequence[int], seed: int, config: GraspDataConfig, res: 
   t0 = clock()
   examples = []
   m = config.num_gt[1]
-  for j, scene, vs, (pts, mask, pcls), (gt, stats) in zip(idx, scenes, views, clouds, truth):
+  for j, scene, vs, (pts, mask, pcls, extra), (gt, stats) in zip(idx, scenes, views, clouds, truth):
     n_gt = len(gt)
     pad3 = lambda x: np.concatenate([np.asarray(x, np.float32), np.zeros((m - n_gt, 3), np.float32)])  # noqa: E731
     gt_mask = np.arange(m) < n_gt
@@ -338,7 +367,7 @@ def _make_examples(idx: Sequence[int], seed: int, config: GraspDataConfig, res: 
         view_ids=np.r_[vs, np.full(vmax - len(vs), -1)].astype(np.int32), num_views=np.int32(len(vs)),
         scene_index=np.int64(j), num_candidates=np.int32(stats["candidates"]),
         num_prefiltered=np.int32(stats["prefiltered"]), num_checked=np.int32(stats["checked"]),
-        num_free=np.int32(stats["free"]))
+        num_free=np.int32(stats["free"]), **extra)
     ex.update(contact_labels(pts, mask, ex["gt_contact1"], ex["gt_contact2"], ex["gt_baseline"], ex["gt_approach"],
                              ex["gt_width"], gt_mask, config.label_radius))
     examples.append(ex)

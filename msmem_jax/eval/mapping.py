@@ -83,8 +83,9 @@ from msmem_jax.sim.types import Scene
 
 __all__ = [
     "ECE_BINS", "METRICS", "PREDICTORS", "TRAIN_SEED_START", "VIEW_ENTROPY", "CheckpointMissing", "belief_figure",
-    "belief_metrics", "checkpoint_sha256", "evaluate_mapping", "evaluation_scene", "load_learned", "params_sha256",
-    "reliability_figure", "view_sequence", "write_report"
+    "belief_metrics", "check_count", "checkpoint_sha256", "evaluate_mapping", "evaluation_scene", "json_ready",
+    "load_learned", "observation_programs", "params_sha256", "reliability_figure", "resolve_preset", "view_sequence",
+    "write_report"
 ]
 
 #: The report's metrics, in the order they are printed.
@@ -157,7 +158,7 @@ def _reliability(sums: np.ndarray) -> dict[str, list]:
 # ------------------------------------------------------------------------------------ predictors
 # --------------------------------------------------------------------------------------- mapping
 @functools.lru_cache(maxsize=8)
-def _programs(cfg: EpisodeConfig, n_classes: int):
+def observation_programs(cfg: EpisodeConfig, n_classes: int):
   """The jitted σ_o step (render + `agent.update` of a view) and ground truth of one configuration."""
   acfg = cfg.agent("ms-mem", n_classes)  # the policy does not matter: views only
   library = default_library()
@@ -172,7 +173,8 @@ def _programs(cfg: EpisodeConfig, n_classes: int):
   return acfg, jax.jit(observe), truth
 
 
-def _preset(preset):
+def resolve_preset(preset):
+  """The `configs.Preset` of a preset name (or the preset itself)."""
   if isinstance(preset, str):
     from msmem_jax import configs  # pylint: disable=import-outside-toplevel
 
@@ -182,7 +184,8 @@ def _preset(preset):
   return preset
 
 
-def _count(name: str, v, lo: int):
+def check_count(name: str, v, lo: int):
+  """``v`` as an int, a ValueError naming ``name`` unless it is an integer ≥ ``lo``."""
   if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
     raise ValueError(f"{name} must be an integer ≥ {lo}, got {v!r}")
   return int(v)
@@ -236,9 +239,9 @@ def evaluate_mapping(predictor="geometric", preset="tiny", scenes: int = 1, seed
     CheckpointMissing: ``predictor="learned"`` without a loadable checkpoint.
   """
   t0 = time.perf_counter()
-  scenes, seed, n_bins = _count("scenes", scenes, 1), _count("seed", seed, 0), _count("n_bins", n_bins, 1)
-  views = _count("views", views, 1)
-  chosen = _preset(preset)
+  scenes, seed, n_bins = check_count("scenes", scenes, 1), check_count("seed", seed, 0), check_count("n_bins", n_bins, 1)
+  views = check_count("views", views, 1)
+  chosen = resolve_preset(preset)
   base: EpisodeConfig = chosen.episode
   name, pred, params, record = resolve_predictor(predictor, checkpoint, base)
   if seed + scenes > TRAIN_SEED_START:
@@ -251,7 +254,7 @@ def evaluate_mapping(predictor="geometric", preset="tiny", scenes: int = 1, seed
   poses = cfg.pools().views.poses
   pool_size = int(poses.shape[0])
   view_sequence(seed, views, pool_size)  # validates views against the pool before any work
-  acfg, observe, truth = _programs(cfg, n_classes)
+  acfg, observe, truth = observation_programs(cfg, n_classes)
   per_scene, arrays, figure_data = [], [], None
   sums = {k: np.zeros((3, n_bins)) for k in ("occupancy", "semantic")}
   bar = None
@@ -403,11 +406,12 @@ def belief_figure(path: str, belief: Belief, gt: GroundTruth, grid, class_names:
   return path
 
 
-def _json_ready(x):
+def json_ready(x):
+  """``x`` with numpy scalars as Python numbers and non-finite floats as None (strict JSON)."""
   if isinstance(x, dict):
-    return {k: _json_ready(v) for k, v in x.items()}
+    return {k: json_ready(v) for k, v in x.items()}
   if isinstance(x, (list, tuple)):
-    return [_json_ready(v) for v in x]
+    return [json_ready(v) for v in x]
   if isinstance(x, (float, np.floating)):
     return float(x) if math.isfinite(x) else None
   if isinstance(x, np.integer):
@@ -438,7 +442,7 @@ def write_report(report: dict, json_path: str, out: str | None = None) -> dict[s
   body["figures"] = dict(paths)
   tmp = f"{json_path}.tmp-{os.getpid()}"
   with open(tmp, "w") as f:
-    json.dump(_json_ready(body), f, indent=2, allow_nan=False)
+    json.dump(json_ready(body), f, indent=2, allow_nan=False)
     f.write("\n")
   os.replace(tmp, json_path)
   return dict(json=json_path, **paths)

@@ -12,6 +12,10 @@ was read (path, sha256 of its files and of the weights) so that reports can name
 choice of ``msmem run`` and Table I when none is given: ``"learned"`` where a checkpoint ships for the grid,
 else ``"geometric"``. A learned checkpoint trained for another grid is refused (ValueError naming both grids):
 the network's input width depends on the grid's height bins and its weights on the voxel size.
+
+The grasp proposer of UGS is chosen the same way (`resolve_proposer`, `with_proposer`, `default_proposer`):
+``"geometric"`` (the antipodal baseline, `grasp.proposer`) or ``"fevmf"`` (`models.fevmf.load_fevmf`; without a
+path the checkpoint shipped for the grid, ``msmem_jax/models/checkpoints/fevmf_*``).
 """
 
 from __future__ import annotations
@@ -31,8 +35,10 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
-    "PREDICTORS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_sha256", "default_predictor",
-    "load_learned", "params_sha256", "resolve_predictor", "shipped_checkpoint", "shipped_checkpoints"
+    "PREDICTORS", "PROPOSERS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_sha256",
+    "default_predictor", "default_proposer", "load_learned", "params_sha256", "resolve_predictor", "resolve_proposer",
+    "shipped_checkpoint", "shipped_checkpoints", "shipped_proposer", "shipped_proposers", "with_predictor",
+    "with_proposer"
 ]
 
 PREDICTORS = ("geometric", "learned")
@@ -240,3 +246,103 @@ def with_predictor(config, predictor="learned", checkpoint: str | None = None):
   name, pred, params, record = resolve_predictor(predictor, checkpoint, config)
   record = None if record is None else dict(record, predictor=name)
   return dataclasses.replace(config, predictor=pred), params, record
+
+
+# --------------------------------------------------------------------------------------------- grasp proposers
+#: The named grasp proposers of UGS.
+PROPOSERS = ("geometric", "fevmf")
+PROPOSER_TRAIN_HINT = ("train one with `msmem generate grasps --preset small` and `msmem train fevmf ...`, and pass "
+                       "its folder as --proposer-checkpoint DIR (Python: checkpoint=DIR)")
+
+
+def shipped_proposers() -> list[str]:
+  """The FE-vMF checkpoints shipped inside the package: ``msmem_jax/models/checkpoints/fevmf_*`` folders."""
+  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
+
+  root = os.path.dirname(fevmf.DEFAULT_CHECKPOINT)
+  return sorted(p for p in glob.glob(os.path.join(root, "fevmf_*")) if os.path.isdir(p))
+
+
+def shipped_proposer(grid: GridSpec) -> str | None:
+  """The shipped FE-vMF checkpoint trained on ``grid``'s surface points (None: none ships for it)."""
+  for path in shipped_proposers():
+    g = checkpoint_grid(path)
+    if g is not None and _same_grid(g, grid):
+      return path
+  return None
+
+
+def default_proposer(grid: GridSpec) -> str:
+  """``"fevmf"`` when an FE-vMF checkpoint ships for ``grid`` (`shipped_proposer`), else ``"geometric"``."""
+  return "fevmf" if shipped_proposer(grid) is not None else "geometric"
+
+
+def resolve_proposer(proposer, checkpoint, config):
+  """``(name, static proposer or None, params, checkpoint record or None)`` of a proposer choice for the
+  `EpisodeConfig` ``config``.
+
+  Args:
+    proposer: ``"geometric"`` (the configuration's antipodal proposer: None), ``"fevmf"``
+      (`models.fevmf.load_fevmf` of ``checkpoint``; None: the one shipped for ``config.grid``), or a ``(static
+      proposer, params)`` pair (``source`` ``"injected"``).
+    checkpoint: the FE-vMF checkpoint folder (a step folder, ``checkpoints/`` or a training run's folder).
+    config: the `EpisodeConfig`: its grid and its UGS hypothesis count (``ugs.proposer.capacity``, which the
+      FE-vMF proposer keeps).
+
+  Raises:
+    CheckpointMissing: ``"fevmf"`` and no checkpoint (none given, none ships for the grid).
+    ValueError: an unknown choice; a checkpoint with the geometric proposer; a checkpoint of another grid; a
+      corrupt checkpoint.
+  """
+  if isinstance(proposer, tuple):
+    if len(proposer) != 2:
+      raise ValueError(f"proposer must be 'geometric', 'fevmf' or a (proposer, params) pair, got a tuple of "
+                       f"{len(proposer)}")
+    if checkpoint is not None:
+      raise ValueError("pass either proposer=(proposer, params) or checkpoint=, not both")
+    static, params = proposer
+    digest = params_sha256(params)
+    record = None if digest is None else dict(path=None, resolved=None, sha256=None, params_sha256=digest,
+                                              source="injected")
+    return ("geometric" if static is None else "fevmf"), static, params, record
+  if proposer == "geometric":
+    if checkpoint is not None:
+      raise ValueError("a proposer checkpoint applies to the FE-vMF proposer only (proposer='fevmf')")
+    return "geometric", None, None, None
+  if proposer != "fevmf":
+    raise ValueError(f"proposer must be one of {PROPOSERS} or a (proposer, params) pair, got {proposer!r}")
+  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
+
+  source = "checkpoint"
+  if checkpoint is None:
+    checkpoint = shipped_proposer(config.grid)
+    source = "default"
+    if checkpoint is None:
+      shipped = [os.path.basename(p) for p in shipped_proposers()]
+      raise CheckpointMissing(f"no FE-vMF checkpoint ships for this grid ({_grid_text(config.grid)}; shipped: "
+                              f"{', '.join(shipped) or 'none'}): use the geometric proposer, or {PROPOSER_TRAIN_HINT}")
+  elif not os.path.exists(checkpoint):
+    raise CheckpointMissing(f"no checkpoint at {checkpoint}; {PROPOSER_TRAIN_HINT}")
+  trained = checkpoint_grid(checkpoint)
+  if trained is not None and not _same_grid(trained, config.grid):
+    raise ValueError(f"the FE-vMF checkpoint {checkpoint} was trained on the grid {_grid_text(trained)}, but this "
+                     f"configuration's grid is {_grid_text(config.grid)}: train one on grasp data of its preset")
+  cap = int(config.ugs.proposer.capacity)
+  try:
+    static, params = fevmf.load_fevmf(checkpoint, fevmf.FEVMFProposerConfig(capacity=cap))
+  except FileNotFoundError as e:
+    raise CheckpointMissing(f"{' '.join(str(e).split())}; {PROPOSER_TRAIN_HINT}") from None
+  static = dataclasses.replace(static, grid=config.grid)  # the same grid, up to rounding (checked above)
+  resolved = _step_folder(checkpoint)
+  record = dict(path=os.path.abspath(checkpoint), resolved=os.path.abspath(resolved),
+                sha256=checkpoint_sha256(resolved) if os.path.exists(resolved) else None,
+                params_sha256=params_sha256(params), source=source)
+  return "fevmf", static, params, record
+
+
+def with_proposer(config, proposer="fevmf", checkpoint: str | None = None):
+  """``(config with its UGS proposer replaced, params, record)``: `resolve_proposer` applied to an `EpisodeConfig`
+  (``record`` None for the geometric one)."""
+  name, static, params, record = resolve_proposer(proposer, checkpoint, config)
+  record = None if record is None else dict(record, proposer=name)
+  return dataclasses.replace(config, proposer=static), params, record

@@ -71,6 +71,7 @@ from flax import nnx
 from msmem_jax.belief import Belief, ObservationParams
 from msmem_jax.geometry.camera import Intrinsics
 from msmem_jax.geometry.grid import GRID_PRESETS, GridSpec
+from msmem_jax.models._config import jsonable, known_fields
 from msmem_jax.models.observation import EncodingConfig, encode_observation
 from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
@@ -211,7 +212,7 @@ class CNABUConfig:
   def to_dict(self) -> dict:
     """The config as JSON-able builtins (nested dicts; tuples as lists): a checkpoint's ``config.json`` part that
     rebuilds the module (`from_dict` is its inverse)."""
-    return _jsonable(dataclasses.asdict(self))
+    return jsonable(dataclasses.asdict(self))
 
   @classmethod
   def from_dict(cls, data: Mapping[str, Any]) -> "CNABUConfig":
@@ -222,17 +223,17 @@ class CNABUConfig:
       ValueError: ``data`` is not a mapping, has unknown fields, lacks ``nz``, or holds a bad value (the message
         names the field).
     """
-    fields = _known_fields(cls, data, "CNABUConfig")
+    fields = known_fields(cls, data, "CNABUConfig")
     if "nz" not in fields:
       raise ValueError("CNABUConfig.from_dict: the field 'nz' is required")
     for name in ("widths", "semantic_widths"):
       if isinstance(fields.get(name), list):
         fields[name] = tuple(fields[name])
     if "encoding" in fields:
-      enc = _known_fields(EncodingConfig, fields["encoding"], "CNABUConfig.encoding")
+      enc = known_fields(EncodingConfig, fields["encoding"], "CNABUConfig.encoding")
       if "observation" in enc:
         enc["observation"] = ObservationParams(
-            **_known_fields(ObservationParams, enc["observation"], "CNABUConfig.encoding.observation"))
+            **known_fields(ObservationParams, enc["observation"], "CNABUConfig.encoding.observation"))
       fields["encoding"] = EncodingConfig(**enc)
     return cls(**fields)
 
@@ -263,26 +264,6 @@ class CNABUConfig:
     if grid is None:
       grid = GridSpec.preset(name) if name in GRID_PRESETS else None
     return cls.for_grid(grid, **{**sizes, **fields})
-
-
-def _jsonable(x):
-  """Nested dicts / lists of JSON builtins (tuples → lists)."""
-  if isinstance(x, dict):
-    return {str(k): _jsonable(v) for k, v in x.items()}
-  if isinstance(x, (list, tuple)):
-    return [_jsonable(v) for v in x]
-  return x
-
-
-def _known_fields(kind, data, where: str) -> dict:
-  """``data`` as a dict of ``kind``'s dataclass fields (ValueError naming ``where`` for anything else)."""
-  if not isinstance(data, Mapping):
-    raise ValueError(f"{where} must be a mapping of its fields, got {type(data).__name__}")
-  known = {f.name for f in dataclasses.fields(kind)}
-  unknown = sorted(set(data) - known)
-  if unknown:
-    raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
-  return dict(data)
 
 
 # ----------------------------------------------------------------------------- height as channels

@@ -30,16 +30,36 @@ raw â ∈ R³, s_â, raw b ∈ R³, s_b, the evidence logits ê ∈ R² and the
 from __future__ import annotations
 
 import dataclasses
+import os
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 from flax import nnx, struct
 
 from msmem_jax import evidential as E
+from msmem_jax.belief import Belief, expected_occupancy, occupancy_uncertainty
+from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.models import losses
+from msmem_jax.models._config import jsonable, known_fields
 from msmem_jax.models.ptv3 import PTv3, PTv3Config
 
-__all__ = ["FEVMF", "FEVMFConfig", "GraspDistributions", "bayesian_vmf_loss", "fevmf_loss"]
+__all__ = [
+    "CHECKPOINT_MODEL", "DEFAULT_CHECKPOINT", "FEVMF", "FEVMFConfig", "FEVMFProposer", "FEVMFProposerConfig",
+    "GraspDistributions", "N_FEATURES", "bayesian_vmf_loss", "fevmf_loss", "fevmf_proposer", "load_fevmf",
+    "point_features", "surface_inputs"
+]
+
+#: The ``model`` entry of an FE-vMF checkpoint's ``config.json``.
+CHECKPOINT_MODEL = "FEVMF"
+#: The checkpoint shipped with the package (episodes' default FE-vMF; `load_fevmf` with ``path=None``).
+DEFAULT_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "checkpoints", "fevmf_small")
+#: How to make one (the error of `load_fevmf` when none ships).
+TRAIN_COMMAND = ("msmem generate grasps --out data/grasps_small --preset small, then msmem train fevmf --data "
+                 "data/grasps_small --out runs/fevmf")
+#: Per-point input features: position in the grid box scaled to [−1, 1] (3), the belief's occupancy normal (3),
+#: E[occupancy] and the occupancy uncertainty 2/(α+β) (`point_features`).
+N_FEATURES = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +87,24 @@ class FEVMFConfig:
   width_weight: float = 10.0
   huber_delta: float = 0.01
 
+  def to_dict(self) -> dict:
+    """The config as JSON builtins (the backbone nested; tuples as lists): a checkpoint's ``config.json`` part
+    (`from_dict` is its inverse)."""
+    return jsonable(dataclasses.asdict(self))
+
+  @classmethod
+  def from_dict(cls, data: Mapping[str, Any]) -> "FEVMFConfig":
+    """The config of `to_dict`'s output. Missing fields take their defaults.
+
+    Raises:
+      ValueError: not a mapping, unknown fields or bad values (the message names them).
+    """
+    fields = known_fields(cls, data, "FEVMFConfig")
+    if "backbone" in fields:
+      bb = known_fields(PTv3Config, fields["backbone"], "FEVMFConfig.backbone")
+      fields["backbone"] = PTv3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in bb.items()})
+    return cls(**fields)
+
   def __post_init__(self):
     if not isinstance(self.backbone, PTv3Config):
       raise ValueError(f"FEVMFConfig.backbone must be a PTv3Config, got {type(self.backbone).__name__}")
@@ -78,6 +116,8 @@ class FEVMFConfig:
     for name in ("entropy_weight", "width_weight"):
       if not getattr(self, name) >= 0:
         raise ValueError(f"FEVMFConfig.{name} must be ≥ 0, got {getattr(self, name)!r}")
+
+
 
 
 @struct.dataclass
@@ -178,3 +218,197 @@ def fevmf_loss(pred: GraspDistributions, q, approach, baseline, width, valid, st
   parts = dict(approach=jnp.sum(jnp.where(pos, l_a, 0.0)) / n_pos, baseline=jnp.sum(jnp.where(pos, l_b, 0.0)) / n_pos,
                width=jnp.sum(jnp.where(pos, l_w, 0.0)) / n_pos, edl=edl)
   return directional + edl, parts
+
+
+# ------------------------------------------------------------------------------------------------ inputs
+def point_features(points, normals, occ_prob, uncertainty, valid, grid: GridSpec):
+  """The network's inputs of belief surface points: ``(grid_coord (..., N, 3) int32, features (..., N, 8))``.
+
+  ``grid_coord`` is the voxel of each point (clipped to the grid); the features (`N_FEATURES`) are the point's
+  position in the grid box scaled to [−1, 1], its occupancy normal, E[occupancy] and the uncertainty 2/(α+β) of its
+  voxel. Rows where ``valid`` is False are zero. The same function builds the inputs at training time (from a
+  grasp dataset's stored points, after augmentation) and in UGS (`surface_inputs`), so both see one convention.
+  """
+  p = jnp.asarray(points, jnp.float32)
+  origin = jnp.asarray(grid.origin, jnp.float32)
+  shape = jnp.asarray(grid.shape, jnp.int32)
+  ijk = jnp.floor((p - origin) / grid.voxel_size).astype(jnp.int32)
+  ijk = jnp.clip(ijk, 0, shape - 1)
+  pos = 2.0 * (p - origin) / jnp.asarray(grid.extent, jnp.float32) - 1.0
+  feats = jnp.concatenate([pos, jnp.asarray(normals, jnp.float32), jnp.asarray(occ_prob, jnp.float32)[..., None],
+                           jnp.asarray(uncertainty, jnp.float32)[..., None]], -1)
+  valid = jnp.asarray(valid, bool)
+  return jnp.where(valid[..., None], ijk, 0), jnp.where(valid[..., None], feats, 0.0)
+
+
+def surface_inputs(belief: Belief, grid: GridSpec, surface):
+  """`point_features` of `grasp.fpp.SurfacePoints` of ``belief``: ``(grid_coord, features, valid)``."""
+  flat = jnp.asarray(surface.voxel, jnp.int32)
+  prob = expected_occupancy(belief).reshape(-1)[flat]
+  unc = occupancy_uncertainty(belief).reshape(-1)[flat]
+  coord, feats = point_features(surface.points, surface.normals, prob, unc, surface.valid, grid)
+  return coord, feats, jnp.asarray(surface.valid, bool)
+
+
+# ---------------------------------------------------------------------------------------------- proposer
+@dataclasses.dataclass(frozen=True)
+class FEVMFProposerConfig:
+  """How FE-vMF's per-point distributions become grasp hypotheses G'_t (hashable).
+
+  Attributes:
+    capacity: hypotheses per step |G'_t| (the best by belief mass b = e_α / (α + β), one per neighbourhood).
+    nms_radius: a chosen point suppresses the other points within this distance (metres; None: 1.5 voxels), so
+      the hypotheses spread over the objects instead of crowding on the best one.
+    contact_offset: the contact is the point moved this far against its baseline (metres; None: half a voxel):
+      surface points are voxel centres, on average half a voxel inside the object.
+    min_affordance: points with E[q] below this are never proposed.
+  """
+
+  capacity: int = 64
+  nms_radius: float | None = None
+  contact_offset: float | None = None
+  min_affordance: float = 0.5
+
+  def __post_init__(self):
+    if isinstance(self.capacity, bool) or int(self.capacity) != self.capacity or self.capacity < 1:
+      raise ValueError(f"FEVMFProposerConfig.capacity must be a positive integer, got {self.capacity!r}")
+    for name in ("nms_radius", "contact_offset"):
+      v = getattr(self, name)
+      if v is not None and not float(v) >= 0:
+        raise ValueError(f"FEVMFProposerConfig.{name} must be ≥ 0 or None, got {v!r}")
+    if not 0.0 <= float(self.min_affordance) <= 1.0:
+      raise ValueError(f"FEVMFProposerConfig.min_affordance must lie in [0, 1], got {self.min_affordance!r}")
+
+
+def select_points(score, points, valid, capacity: int, radius: float):
+  """Greedy non-maximum suppression: ``(index (capacity,), chosen (capacity,) bool)`` of the best-scoring valid
+  points, each at least ``radius`` from the ones chosen before it (descending score)."""
+  score = jnp.where(valid, jnp.asarray(score, jnp.float32), -jnp.inf)
+  pts = jnp.asarray(points, jnp.float32)
+
+  def body(i, carry):
+    s, idx, ok = carry
+    j = jnp.argmax(s)
+    good = jnp.isfinite(s[j])
+    idx = idx.at[i].set(j.astype(jnp.int32))
+    ok = ok.at[i].set(good)
+    near = jnp.sum((pts - pts[j]) ** 2, -1) <= radius * radius
+    s = jnp.where(near & good, -jnp.inf, s)
+    return s, idx, ok
+
+  init = (score, jnp.zeros((capacity,), jnp.int32), jnp.zeros((capacity,), bool))
+  _, idx, ok = jax.lax.fori_loop(0, capacity, body, init)
+  return idx, ok
+
+
+@dataclasses.dataclass(frozen=True)
+class FEVMFProposer:
+  """The UGS proposer of a trained FE-vMF: ``(params, belief, grid, surface, key) → GraspBuffer`` (hashable: a
+  static argument of `planner.ugs.ugs_step`; the weights are its traced ``params``). Make one with
+  `fevmf_proposer` or `load_fevmf`.
+
+  The network runs on the FPP surface points (`surface_inputs`); each point's distributions give one contact
+  grasp: contact = point − ``contact_offset`` · μ_b, baseline μ_b (κ_b), raw approach μ_â (κ_â; the buffer projects
+  it, Eq. 9), the predicted width and the Beta evidence (α, β) of its graspability. The ``capacity`` points of
+  largest belief mass (non-maximum suppressed) become G'_t, which FE-UMGF fuses.
+
+  Attributes:
+    graphdef: the `FEVMF` module's `nnx.GraphDef`.
+    config: `FEVMFProposerConfig`.
+    grid: the grid the network was trained on (None: not checked); another grid is a ValueError at trace time.
+  """
+
+  graphdef: nnx.GraphDef
+  config: FEVMFProposerConfig = FEVMFProposerConfig()
+  grid: GridSpec | None = None
+
+  def module(self, params) -> "FEVMF":
+    if params is None:
+      raise ValueError("FEVMFProposer needs its weights: pass the nnx.State of fevmf_proposer / load_fevmf as "
+                       "proposer_params")
+    return nnx.merge(self.graphdef, params)
+
+  def distributions(self, params, belief: Belief, grid: GridSpec, surface) -> GraspDistributions:
+    """The network's per-point `GraspDistributions` ``(N,)`` on ``surface``."""
+    if self.grid is not None and grid != self.grid:
+      raise ValueError(f"this FE-vMF was trained on the grid {self.grid.to_dict()}, not {grid.to_dict()}: train one "
+                       "for this grid (msmem train fevmf on grasp data of its preset)")
+    coord, feats, valid = surface_inputs(belief, grid, surface)
+    out = self.module(params)(coord[None], feats[None], valid[None])
+    return jax.tree.map(lambda x: x[0], out)
+
+  def __call__(self, params, belief: Belief, grid: GridSpec, surface, key):
+    del key  # deterministic
+    from msmem_jax.grasp.fusion import GraspBuffer  # pylint: disable=import-outside-toplevel
+
+    cfg = self.config
+    d = self.distributions(params, belief, grid, surface)
+    valid = jnp.asarray(surface.valid, bool) & (d.affordance >= cfg.min_affordance)
+    mass = (d.alpha - 1.0) / (d.alpha + d.beta)
+    radius = 1.5 * grid.voxel_size if cfg.nms_radius is None else float(cfg.nms_radius)
+    idx, ok = select_points(mass, surface.points, valid, int(cfg.capacity), radius)
+    offset = 0.5 * grid.voxel_size if cfg.contact_offset is None else float(cfg.contact_offset)
+    take = lambda x: x[idx]  # noqa: E731
+    mu_b = take(d.mu_b)
+    contact = take(jnp.asarray(surface.points, jnp.float32)) - offset * mu_b
+    return GraspBuffer(contact=contact, width=take(d.width), mu_b=mu_b, kappa_b=take(d.kappa_b),
+                       mu_ahat=take(d.mu_ahat), kappa_ahat=take(d.kappa_ahat), alpha=jnp.where(ok, take(d.alpha), 1.0),
+                       beta=jnp.where(ok, take(d.beta), 1.0), valid=ok)
+
+
+def fevmf_proposer(module: "FEVMF", config: FEVMFProposerConfig = FEVMFProposerConfig(),
+                   grid: GridSpec | None = None) -> tuple[FEVMFProposer, nnx.State]:
+  """``(static proposer, params)`` of an `FEVMF` module (``nnx.split``; the module is not modified).
+
+  Raises:
+    ValueError: ``module`` is not an `FEVMF`.
+  """
+  if not isinstance(module, FEVMF):
+    raise ValueError(f"module must be an FEVMF, got {type(module).__name__}")
+  graphdef, state = nnx.split(module)
+  return FEVMFProposer(graphdef, config, grid), state
+
+
+def model_config(config: FEVMFConfig, grid: GridSpec) -> dict:
+  """An FE-vMF checkpoint's ``config.json``: ``model`` (`CHECKPOINT_MODEL`), ``fevmf`` (`FEVMFConfig.to_dict`)
+  and the ``grid`` of the points it was trained on."""
+  return dict(model=CHECKPOINT_MODEL, fevmf=config.to_dict(), grid=grid.to_dict())
+
+
+def load_fevmf(path: str | os.PathLike | None = None,
+               config: FEVMFProposerConfig = FEVMFProposerConfig()) -> tuple[FEVMFProposer, nnx.State]:
+  """``(proposer, params)`` of a trained FE-vMF checkpoint, the module rebuilt from its ``config.json``.
+
+  Args:
+    path: a checkpoint step folder, a ``checkpoints/`` folder or a training run's folder (``msmem train fevmf
+      --out``: the newest complete checkpoint). None: the checkpoint shipped with the package
+      (`DEFAULT_CHECKPOINT`).
+    config: how the proposer turns the network's outputs into hypotheses.
+
+  Raises:
+    FileNotFoundError: no checkpoint at ``path`` (for None, the message says how to train one).
+    ValueError: the checkpoint is corrupt or not an FE-vMF's, or its weights do not fit its config.
+  """
+  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
+
+  if path is None:
+    if not os.path.isdir(DEFAULT_CHECKPOINT):
+      raise FileNotFoundError(f"no trained FE-vMF checkpoint ships with this installation (looked in "
+                              f"{DEFAULT_CHECKPOINT}). Train one: {TRAIN_COMMAND}")
+    path = DEFAULT_CHECKPOINT
+  found = find_checkpoint(path)
+  record = ckpt.load_config(found)
+  where = os.path.join(found, ckpt.CONFIG_NAME)
+  if not isinstance(record, dict) or record.get("model") != CHECKPOINT_MODEL or "fevmf" not in record:
+    raise ValueError(f"{where}: not an {CHECKPOINT_MODEL} checkpoint (config.json needs \"model\": "
+                     f"\"{CHECKPOINT_MODEL}\" and \"fevmf\": the FEVMFConfig)")
+  try:
+    cfg = FEVMFConfig.from_dict(record["fevmf"])
+    grid = GridSpec.from_dict(record["grid"]) if record.get("grid") is not None else None
+  except (KeyError, TypeError, ValueError) as e:
+    raise ValueError(f"{where}: bad FE-vMF config ({e})") from None
+  abstract = nnx.eval_shape(lambda: FEVMF(cfg, rngs=nnx.Rngs(0)))
+  graphdef, params_like = nnx.split(abstract, nnx.Param)
+  params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
+  return fevmf_proposer(nnx.merge(graphdef, params), config, grid)

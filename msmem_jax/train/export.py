@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from flax import nnx
 
-from msmem_jax.models import cnabu
+from msmem_jax.models import cnabu, fevmf
 from msmem_jax.train import checkpoint as ckpt
 from msmem_jax.train.loop import METRICS_NAME, find_checkpoint, read_metrics, run_folder
 
@@ -67,14 +67,14 @@ def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
     with open(man_path, encoding="utf-8") as f:
       man = json.load(f)
     job = (man.get("config") or {}).get("data") or {}
-    data.update(config_hash=man.get("config_hash"), created=man.get("created"), job=dict(
+    data.update(config_hash=man.get("config_hash"), created=man.get("created"), dataset=man.get("name"), job=dict(
         preset=(man.get("config") or {}).get("preset"), num_scenes=job.get("num_scenes"),
         num_views=job.get("num_views"), vpp_fraction=job.get("vpp_fraction"), depth_dtype=job.get("depth_dtype"),
-        seed=man.get("seed")))
+        seed=man.get("seed"), grid=job.get("grid"), source=job.get("source"), num_points=job.get("num_points")))
     data["folder"] = _display(folder)
   return dict(
       step=step, commands=run_cfg.get("commands", []), data=data, model=run_cfg.get("model"),
-      observation=run_cfg.get("observation"), parameters=run_cfg.get("parameters"),
+      observation=run_cfg.get("observation"), training=run_cfg.get("training"), parameters=run_cfg.get("parameters"),
       wall_time_s=float(last["wall_time_s"]) if "wall_time_s" in last else None,
       samples_per_s=float(np.median(speed)) if speed else None,
       last_train={k: v for k, v in last.items() if k.startswith("train_") or k in ("loss", "lr", "grad_norm")},
@@ -92,10 +92,12 @@ def _markdown(rec: dict, command: str) -> str:
   lines += [f"- `{c.get('command')}` ({c.get('time')})" for c in rec.get("commands", [])] or ["- (not recorded)"]
   wall = rec.get("wall_time_s")
   sps = rec.get("samples_per_s")
+  grasps = (rec.get("model") or {}).get("model") == fevmf.CHECKPOINT_MODEL
+  what = (f"`msmem generate grasps` ({data.get('points')} belief surface points per scene)" if grasps else
+          f"`msmem generate maps` ({data.get('views_per_scene')} views each)")
   lines += [
-      "", f"Data: {data.get('scenes')} scenes of `msmem generate maps` (seed {data.get('seed')}; "
-      f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation), "
-      f"{data.get('views_per_scene')} views each.",
+      "", f"Data: {data.get('scenes')} scenes of {what} (seed {data.get('seed')}; "
+      f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation).",
       *([f"The data job: `{_data_command(data)}` (config hash `{data.get('config_hash')}`, made "
          f"{data.get('created')})."] if data.get("job") else []),
       f"Parameters: {rec.get('parameters')}. Steps: {rec['step']}. Wall time: "
@@ -116,6 +118,9 @@ def _markdown(rec: dict, command: str) -> str:
 
 def _data_command(data: dict) -> str:
   job = data["job"]
+  if data.get("dataset") == "msmem_grasp_data":
+    return (f"msmem generate grasps --out {data.get('folder')} --preset {job.get('preset') or 'small'} --scenes "
+            f"{job.get('num_scenes')} --seed {job.get('seed')}")
   return (f"msmem generate maps --out {data.get('folder')} --preset {job.get('preset')} --scenes {job.get('num_scenes')} "
           f"--views {job.get('num_views')} --seed {job.get('seed')} --vpp-fraction {job.get('vpp_fraction')} "
           f"--depth-dtype {job.get('depth_dtype')}")
@@ -179,9 +184,12 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
 
 def _abstract_params(config: dict, folder: str):
   """The abstract ``nnx.Param`` state of the network a checkpoint's ``config.json`` describes."""
+  if isinstance(config, dict) and config.get("model") == fevmf.CHECKPOINT_MODEL and "fevmf" in config:
+    net = fevmf.FEVMFConfig.from_dict(config["fevmf"])
+    return nnx.split(nnx.eval_shape(lambda: fevmf.FEVMF(net, rngs=nnx.Rngs(0))), nnx.Param)[1]
   if not isinstance(config, dict) or config.get("model") != cnabu.CHECKPOINT_MODEL or "cnabu" not in config:
     raise ValueError(f"{os.path.join(folder, ckpt.CONFIG_NAME)}: not a checkpoint of a network this command exports "
-                     f"(config.json needs \"model\": \"{cnabu.CHECKPOINT_MODEL}\")")
+                     f"(config.json needs \"model\": \"{cnabu.CHECKPOINT_MODEL}\" or \"{fevmf.CHECKPOINT_MODEL}\")")
   spec = cnabu.CNABUConfig.from_dict(config["cnabu"])
   abstract = nnx.eval_shape(lambda: cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(0)))
   return nnx.split(abstract, nnx.Param)[1]

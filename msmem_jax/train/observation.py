@@ -614,8 +614,13 @@ def _comparable(stored: Mapping, record: Mapping) -> dict:
   return out
 
 
-def run_summary(result: FitResult, start_step: int = 0) -> dict:
-  """A one-line summary of a run: steps, the last losses and accuracies, the speed and the checkpoint."""
+#: The metrics `run_summary` reports of a σ_o run.
+SUMMARY_METRICS = ("occupancy_accuracy", "semantic_accuracy", "object_accuracy", "occupied_iou")
+
+
+def run_summary(result: FitResult, start_step: int = 0, metrics: Sequence[str] = SUMMARY_METRICS) -> dict:
+  """A one-line summary of a run: steps, the last losses and ``metrics`` (train and validation), the speed and the
+  checkpoint."""
   rows = [r for r in result.rows if r["step"] > start_step]
   last = rows[-1] if rows else (result.rows[-1] if result.rows else {})
   vals = [r for r in result.rows if r.get("val_loss") is not None]
@@ -624,7 +629,7 @@ def run_summary(result: FitResult, start_step: int = 0) -> dict:
   speed = [r["samples_per_s"] for r in timed if r.get("samples_per_s")]
   out = dict(step=int(result.state.step), start_step=int(start_step), checkpoint=result.checkpoint,
              workdir=result.workdir, loss=last.get("loss"), val_loss=vals[-1]["val_loss"] if vals else None)
-  for k in ("occupancy_accuracy", "semantic_accuracy", "object_accuracy", "occupied_iou"):
+  for k in metrics:
     if f"train_{k}" in last:
       out[f"train_{k}"] = last[f"train_{k}"]
     if vals and f"val_{k}" in vals[-1]:
