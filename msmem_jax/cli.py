@@ -707,8 +707,11 @@ def _train_parser(sub, fmt) -> None:
   x.add_argument("--out", metavar="DIR", help="the export folder; a previous export in it is replaced (required)")
   x.add_argument("--step", type=int, default=None, help="the checkpoint step (default: the newest)")
   x.add_argument("--calibrate", action="store_true",
-                 help="fit an occupancy temperature on the run's validation scenes (held out of training) and ship "
-                      "it with the weights (msmem_jax.train.calibration)")
+                 help="sigma_o: fit an occupancy temperature on the run's validation scenes (held out of training); "
+                      "FE-vMF: fit the affordance's Platt scaling on the grasps msmem evaluate grasps executes in "
+                      "training-range scenes (seeds from 1000); shipped with the weights")
+  x.add_argument("--calibration-scenes", type=int, default=20,
+                 help="FE-vMF --calibrate: scenes whose grasps are executed (default: %(default)s)")
   x.add_argument("--data", metavar="DIR", default=None,
                  help="with --calibrate: the run's dataset folder (default: the one its config.json names)")
   x.set_defaults(handler=_train_export, subparser=x)
@@ -716,6 +719,11 @@ def _train_parser(sub, fmt) -> None:
 
 def _fit_calibration(args) -> dict:
   """The occupancy temperature of ``msmem train export --calibrate``: fitted on the run's validation split."""
+  from msmem_jax.train import checkpoint as ckpt
+  from msmem_jax.train.loop import find_checkpoint
+
+  if (ckpt.load_config(find_checkpoint(args.run, args.step)) or {}).get("model") == "FEVMF":
+    return _fit_affordance_calibration(args)
   from msmem_jax.data.map_data import MapDataset
   from msmem_jax.models.cnabu import LearnedPredictor
   from msmem_jax.train import calibration, observation
@@ -749,6 +757,21 @@ def _fit_calibration(args) -> dict:
   fit["data"] = dict(folder=os.path.abspath(data_dir), seed=dataset.seed, scene_indices=[int(i) for i in val])
   print(f"occupancy temperature {fit['temperature']:g}: validation ECE {fit['ece']:.4f} (uncalibrated "
         f"{fit['uncalibrated_ece']:.4f}) on {fit['scenes']} held-out scenes")
+  return fit
+
+
+def _fit_affordance_calibration(args) -> dict:
+  """FE-vMF's affordance calibration of ``msmem train export --calibrate``: fitted on executed grasps of
+  training-range scenes (`eval.grasps.calibration_report`)."""
+  from msmem_jax.eval import grasps
+  from msmem_jax.train.loop import find_checkpoint
+
+  step_dir = find_checkpoint(args.run, args.step)
+  fit = grasps.calibration_report(step_dir, "small", args.calibration_scenes, grasps.CALIBRATION_SEED)
+  print(f"affordance calibration: temperature {fit['affordance_temperature']:.4g}, bias "
+        f"{fit['affordance_bias']:.4g}: ECE {fit['ece_after']:.4f} (uncalibrated {fit['ece_before']:.4f}) on "
+        f"{fit['grasps']} executed grasps ({fit['successful']} successful) of the scenes {fit['seeds'][0]}.."
+        f"{fit['seeds'][-1]}")
   return fit
 
 

@@ -240,3 +240,109 @@ def test_exported_calibration_is_applied_by_the_loader(tmp_path, tiny):
   ckpt.save(str(tmp_path / "bad"), 1, {"params": nnx.state(raw.module(_), nnx.Param)}, bad)
   with pytest.raises(ValueError, match="occupancy_temperature"):
     cnabu.LearnedPredictor.load(str(tmp_path / "bad"))
+
+
+# ------------------------------------------------------------------------------------------- grasp proposers
+def _fevmf_checkpoint(folder, grid):
+  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
+  from msmem_jax.models.ptv3 import PTv3Config  # pylint: disable=import-outside-toplevel
+
+  net = fevmf.FEVMFConfig(backbone=PTv3Config(enc_depths=(1, 1), enc_channels=(8, 16), enc_heads=(1, 2),
+                                              dec_depths=(1,), dec_channels=(8,), dec_heads=(1,), patch_size=32),
+                          head_hidden=16)
+  params = nnx.split(fevmf.FEVMF(net, rngs=nnx.Rngs(0)), nnx.Param)[1]
+  return ckpt.save(str(folder), 1, {"params": params}, fevmf.model_config(net, grid))
+
+
+def test_proposer_choices_and_refusals(tmp_path, tiny, monkeypatch):
+  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
+
+  config, params, record = P.with_proposer(tiny.episode, "geometric")
+  assert config.proposer is None and params is None and record is None
+  with pytest.raises(ValueError, match="FE-vMF proposer only"):
+    P.with_proposer(tiny.episode, "geometric", str(tmp_path))
+  with pytest.raises(P.CheckpointMissing, match="msmem train fevmf"):
+    P.with_proposer(tiny.episode, "fevmf", str(tmp_path / "none"))
+  with pytest.raises(ValueError, match="one of"):
+    P.with_proposer(tiny.episode, "antipodal")
+  small = configs.get("small").episode
+  path = _fevmf_checkpoint(tmp_path / "run" / "checkpoints", small.grid)
+  with pytest.raises(ValueError, match="trained on the grid"):
+    P.with_proposer(tiny.episode, "fevmf", path)
+  config, params, record = P.with_proposer(small, "fevmf", str(tmp_path / "run"))
+  assert isinstance(config.proposer, fevmf.FEVMFProposer) and config.proposer.grid == small.grid
+  assert config.proposer.config.capacity == small.ugs.proposer.capacity  # as many hypotheses as the geometric one
+  assert record["proposer"] == "fevmf" and record["source"] == "checkpoint" and record["sha256"]
+  assert record["params_sha256"] == P.params_sha256(params)
+  # the default: FE-vMF where a checkpoint ships for the grid
+  monkeypatch.setattr(fevmf, "DEFAULT_CHECKPOINT", str(tmp_path / "shipped" / "fevmf_small"))
+  assert P.default_proposer(small.grid) == "geometric"
+  _fevmf_checkpoint(tmp_path / "shipped" / "fevmf_small", small.grid)
+  assert P.default_proposer(small.grid) == "fevmf" and P.default_proposer(tiny.grid) == "geometric"
+  assert P.resolve_proposer("fevmf", None, small)[3]["source"] == "default"
+  with pytest.raises(P.CheckpointMissing, match="no FE-vMF checkpoint ships for this grid"):
+    P.resolve_proposer("fevmf", None, tiny.episode)
+
+
+def test_the_shipped_fevmf_is_the_small_grid_default_and_loads():
+  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
+
+  small = configs.get("small")
+  path = P.shipped_proposer(small.grid)
+  assert path == fevmf.DEFAULT_CHECKPOINT and P.default_proposer(small.grid) == "fevmf"
+  assert P.default_proposer(configs.get("tiny").grid) == "geometric"
+  size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(path) for n in names)
+  assert size <= export.MAX_BYTES
+  notes = open(os.path.join(path, export.TRAINING_MD)).read()
+  assert "msmem train fevmf" in notes and "msmem generate grasps" in notes and "Platt scaling" in notes
+  prop, _ = fevmf.load_fevmf()
+  cal = json.load(open(os.path.join(path, export.TRAINING_JSON)))["calibration"]
+  assert prop.config.affordance_temperature == pytest.approx(cal["affordance_temperature"])
+  assert prop.grid == small.grid
+
+
+@pytest.fixture(scope="module")
+def shipped_fevmf_on_box_worlds():
+  """The shipped FE-vMF's hypotheses on beliefs of synthetic box shelves (3 views each, the small episode's
+  geometric σ_o, UGS's surface rule): ``[(BoxWorld, GraspBuffer)]``."""
+  from msmem_jax.belief import integrate_observation, uniform_prior  # pylint: disable=import-outside-toplevel
+  from msmem_jax.grasp.fpp import frontier_point_projection  # pylint: disable=import-outside-toplevel
+  from msmem_jax.models.fevmf import load_fevmf  # pylint: disable=import-outside-toplevel
+  from msmem_jax.testing.synthetic import random_box_world, render_depth  # pylint: disable=import-outside-toplevel
+
+  ep = configs.get("small").episode
+  pools = ep.pools()
+  prop, params = load_fevmf()
+  propose = jax.jit(prop, static_argnums=2)
+  out = []
+  for seed in range(4):
+    world = random_box_world(seed, n_objects=4, n_classes=15)
+    belief = uniform_prior(ep.grid, 15)
+    for view in (245, 100, 200):
+      pose = pools.views.poses[view]
+      depth, labels = render_depth(world, ep.intrinsics, pose, stride=ep.obs_stride)
+      belief = integrate_observation(belief, depth, labels, ep.intrinsics, pose, ep.grid, ep.predictor.config.observation,
+                                     stride=ep.obs_stride)
+    surf = frontier_point_projection(belief, pools.fpp, ep.grid, jax.random.key(0), n_points=ep.ugs.fpp_points,
+                                     threshold=ep.ugs.fpp_threshold, shelf=ep.shelf)
+    out.append((world, propose(params, belief, ep.grid, surf, jax.random.key(0))))
+  return out
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_the_shipped_fevmf_closes_across_the_boxes_it_sees(shipped_fevmf_on_box_worlds, index):
+  """Against the boxes' known geometry (not the simulator's scenes it was trained on): every confident hypothesis
+  closes across one object box, along a face normal, opening at least as wide as the box and at most 2.5 cm more."""
+  world, buf = shipped_fevmf_on_box_worlds[index]
+  valid = np.asarray(buf.valid)
+  assert valid.any()
+  lo, hi, label = np.asarray(world.lower), np.asarray(world.upper), np.asarray(world.label)
+  contact, b, w = np.asarray(buf.contact)[valid], np.asarray(buf.mu_b)[valid], np.asarray(buf.width)[valid]
+  centre = contact + 0.5 * w[:, None] * b
+  for c, d, width in zip(centre, b, w):
+    inside = [i for i in range(len(lo)) if label[i] > 0 and np.all(c > lo[i] - 0.01) and np.all(c < hi[i] + 0.01)]
+    assert len(inside) == 1, (c, inside)
+    axis = int(np.argmax(np.abs(d[:2])))
+    assert abs(d[axis]) > np.cos(np.radians(20))
+    extent = (hi[inside[0]] - lo[inside[0]])[axis]
+    assert extent - 0.005 <= width <= extent + 0.025

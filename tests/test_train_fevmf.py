@@ -7,6 +7,7 @@ checkpoint loads (`load_fevmf`, `export`) as a proposer equal to the trained mod
 parameters of an uninterrupted one; a corrupt checkpoint is an error; the command line's help and refusals.
 """
 
+import dataclasses
 import json
 import os
 import shutil
@@ -374,3 +375,62 @@ def test_cli_trains_and_resumes(data_dir, tmp_path, capsys, monkeypatch):
   record = json.load(open(os.path.join(out, "config.json"), encoding="utf-8"))
   assert [c["resume"] for c in record["commands"]] == [False, True]
   shutil.rmtree(out)
+
+
+# ------------------------------------------------------------------------------------------------- calibration
+def test_calibrate_affordance_keeps_the_evidence_and_maps_the_mean():
+  rng = np.random.default_rng(7)
+  a, b = rng.uniform(1, 10, 50), rng.uniform(1, 10, 50)
+  a2, b2 = F.calibrate_affordance(a, b, 0.7, -1.2)
+  np.testing.assert_allclose(np.asarray(a2 + b2), a + b, rtol=1e-5)
+  logit = np.log(a / b)
+  np.testing.assert_allclose(np.asarray(a2 / (a2 + b2)), 1 / (1 + np.exp(-(logit + 1.2) / 0.7)), rtol=1e-5)
+  a1, b1 = F.calibrate_affordance(a, b, 1.0, 0.0)
+  np.testing.assert_allclose(np.asarray(a1), a, rtol=1e-5)
+
+
+def test_affordance_fit_is_the_maximum_likelihood_logistic_regression():
+  from scipy.optimize import minimize  # pylint: disable=import-outside-toplevel
+
+  from msmem_jax.eval.grasps import fit_affordance_calibration  # pylint: disable=import-outside-toplevel
+
+  rng = np.random.default_rng(11)
+  q = rng.uniform(0.05, 0.6, 300)
+  x = np.log(q / (1 - q))
+  y = rng.uniform(size=300) < 1 / (1 + np.exp(-(2.0 * x + 1.5)))  # true slope 2, intercept 1.5
+  fit = fit_affordance_calibration(q, y, l2=0.0)
+
+  def nll(w):
+    z = w[0] * x + w[1]
+    return np.sum(np.logaddexp(0, z) - y * z)
+
+  ref = minimize(nll, np.zeros(2), method="BFGS").x
+  np.testing.assert_allclose([1 / fit["affordance_temperature"], -fit["affordance_bias"] / fit["affordance_temperature"]],
+                             ref, rtol=1e-4, atol=1e-4)
+  assert fit["ece_after"] <= fit["ece_before"] + 1e-9
+  with pytest.raises(ValueError, match="both outcomes"):
+    fit_affordance_calibration(q, np.ones(300, bool))
+  with pytest.raises(ValueError, match="does not rank"):
+    fit_affordance_calibration(q, ~(x > np.median(x)))  # successes where E[q] is low
+
+
+def test_a_checkpoint_calibration_is_applied_by_load_fevmf(data_dir, tmp_path):
+  out = str(tmp_path / "run")
+  T.train_fevmf(data_dir, out, _tiny_train(), open_dataset=ShardedDataset, val_fraction=0.25, steps=2)
+  cal = dict(affordance_temperature=0.5, affordance_bias=-2.0, grasps=10, successful=4, ece_before=0.3,
+             ece_after=0.1, seeds=[1000, 1001])
+  path = export.export_checkpoint(out, str(tmp_path / "export"), calibration=cal)
+  prop, params = F.load_fevmf(path)
+  assert (prop.config.affordance_temperature, prop.config.affordance_bias) == (0.5, -2.0)
+  raw, _ = F.load_fevmf(path, calibrated=False)
+  assert (raw.config.affordance_temperature, raw.config.affordance_bias) == (1.0, 0.0)
+  assert "Platt scaling" in open(os.path.join(tmp_path, "export", export.TRAINING_MD)).read()
+  surf, belief = _surface(seed=6), uniform_prior(GRID, 3)
+  loose = lambda p: dataclasses.replace(p, config=dataclasses.replace(p.config, min_affordance=0.0))  # noqa: E731
+  got = loose(prop)(params, belief, GRID, surf, jax.random.key(0))
+  d = raw.distributions(params, belief, GRID, surf)
+  a2, b2 = F.calibrate_affordance(d.alpha, d.beta, 0.5, -2.0)
+  idx = np.asarray(F.select_points((a2 - 1) / (a2 + b2), surf.points, surf.valid, prop.config.capacity,
+                                   1.5 * GRID.voxel_size)[0])
+  np.testing.assert_allclose(np.asarray(got.alpha)[np.asarray(got.valid)], np.asarray(a2)[idx][np.asarray(got.valid)],
+                             rtol=1e-5)

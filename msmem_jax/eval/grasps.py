@@ -77,8 +77,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from msmem_jax.eval.episodes import EpisodeConfig
-from msmem_jax.eval.mapping import (TRAIN_SEED_START, check_count, json_ready, resolve_preset, observation_programs, evaluation_scene,
-                                    view_sequence)
+from msmem_jax.eval.mapping import (TRAIN_SEED_START, check_count, evaluation_scene, json_ready, observation_programs,
+                                    resolve_preset, view_sequence)
 from msmem_jax.eval.metrics import dropped_objects, expected_calibration_error
 from msmem_jax.eval import predictors as P
 from msmem_jax.planner import agent as A
@@ -367,6 +367,71 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
       executed=len(pooled_ok), ece_bins=n_bins, rules=rules,
       antipodal=dict(cache=os.path.abspath(antipodal_cache) if antipodal_cache else None, seed=ANTIPODAL_SEED),
       backend=jax.default_backend(), seconds=round(time.perf_counter() - t0, 3))
+
+
+# ---------------------------------------------------------------------------------------------- calibration
+#: The scene seeds FE-vMF's affordance calibration is fitted on (training range: ≥ 1000, unlike every evaluation).
+CALIBRATION_SEED = 1000
+
+
+def fit_affordance_calibration(affordance, success, l2: float = 1e-3, iterations: int = 50) -> dict:
+  """Platt scaling of E[q] against executed-grasp success: the logistic regression ``P(success) = σ(a · logit q
+  + c)`` by Newton's method (a small L2 penalty keeps it finite on separable data), returned as the proposer's
+  ``affordance_temperature = 1 / a`` and ``affordance_bias = −c / a`` (`models.fevmf.calibrate_affordance`), with
+  the pooled 10-bin ECE before and after.
+
+  Raises:
+    ValueError: fewer than 2 grasps, or all of one outcome; a fit whose slope is not positive (E[q] that does
+      not rank successes above failures cannot be calibrated monotonically).
+  """
+  q = np.clip(np.asarray(affordance, np.float64), 1e-6, 1 - 1e-6)
+  y = np.asarray(success, np.float64)
+  if q.shape != y.shape or q.ndim != 1 or len(q) < 2 or y.min() == y.max():
+    raise ValueError(f"affordance calibration needs ≥ 2 executed grasps with both outcomes, got {len(q)} grasps, "
+                     f"{int(y.sum())} successful")
+  x = np.log(q) - np.log1p(-q)
+  feats = np.stack([x, np.ones_like(x)], 1)
+  w = np.zeros(2)
+  for _ in range(int(iterations)):
+    p = 1.0 / (1.0 + np.exp(-feats @ w))
+    grad = feats.T @ (p - y) + l2 * w
+    hess = feats.T @ (feats * (p * (1 - p))[:, None]) + l2 * np.eye(2)
+    w = w - np.linalg.solve(hess, grad)
+  a, c = float(w[0]), float(w[1])
+  if not a > 1e-6:
+    raise ValueError(f"the affordance does not rank successes above failures (fitted slope {a:.3g}); no monotone "
+                     "calibration")
+  temperature, bias = 1.0 / a, -c / a
+  after = 1.0 / (1.0 + np.exp(-(x - bias) / temperature))
+  return dict(affordance_temperature=temperature, affordance_bias=bias, grasps=int(len(q)),
+              successful=int(y.sum()), ece_before=_ece(q, y.astype(bool), 10), ece_after=_ece(after, y.astype(bool), 10))
+
+
+def calibration_report(checkpoint=None, preset="small", scenes: int = 20, seed: int = CALIBRATION_SEED, top: int = 10,
+                       antipodal_cache=ANTIPODAL_CACHE, progress: bool = True) -> dict:
+  """Fit the affordance calibration of an FE-vMF checkpoint (`fit_affordance_calibration`) on the grasps
+  `evaluate_grasps` executes in ``scenes`` scenes from ``seed`` (training range), with every threshold on E[q]
+  off (the proposer's, FE-UMGF's and UGS's ``min_affordance`` 0, the checkpoint's own calibration not applied), so
+  that the best-ranked grasps of every scene are executed whatever their raw E[q]. Returns the fit with the
+  ``seeds``, the ``checkpoint`` record and the executed ``pairs`` of (E[q], success).
+  """
+  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
+
+  chosen = resolve_preset(preset)
+  ugs = dataclasses.replace(chosen.episode.ugs, min_affordance=0.0,
+                            fusion=dataclasses.replace(chosen.episode.ugs.fusion, min_affordance=0.0))
+  chosen = dataclasses.replace(chosen, episode=dataclasses.replace(chosen.episode, ugs=ugs))
+  cap = int(chosen.episode.ugs.proposer.capacity)
+  static, params = fevmf.load_fevmf(checkpoint, fevmf.FEVMFProposerConfig(capacity=cap, min_affordance=0.0),
+                                    calibrated=False)
+  with warnings.catch_warnings():  # training-range seeds, on purpose
+    warnings.simplefilter("ignore")
+    report = evaluate_grasps((static, params), chosen, scenes, seed, top=top, antipodal_cache=antipodal_cache,
+                             progress=progress)
+  pairs = [(g["affordance"], bool(g["success"])) for r in report["per_scene"] for g in r["grasps"]]
+  fit = fit_affordance_calibration([a for a, _ in pairs], [ok for _, ok in pairs])
+  return dict(fit, seeds=report["seeds"], preset=chosen.name, pairs=pairs,
+              checkpoint=P.resolve_proposer("fevmf", checkpoint, chosen.episode)[3] if checkpoint else None)
 
 
 def write_report(report: dict, json_path: str) -> str:

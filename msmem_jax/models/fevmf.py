@@ -14,7 +14,7 @@ raw â ∈ R³, s_â, raw b ∈ R³, s_b, the evidence logits ê ∈ R² and the
 .. math::
 
     L_i = q^\dagger_i \,[L_{BL}(a^\dagger_i;\ \mu_a, \kappa_a) + L_{BL}(b^\dagger_i;\ \mu_b, \kappa_b)
-          + \lambda_w\, \mathrm{Huber}(w_i - w^\dagger_i)] + L_{EDL}(q^\dagger_i;\ \alpha_i, \beta_i)
+          + \lambda_w\, \mathrm{Huber}_1((w_i - w^\dagger_i) / \delta)] + L_{EDL}(q^\dagger_i;\ \alpha_i, \beta_i)
 
 * L_BL is vMF-Contact's Bayesian vMF loss with the predicted κ read as the posterior concentration and a
   fixed likelihood concentration κ_lik: the expected negative log-likelihood of the label x under
@@ -30,6 +30,7 @@ raw â ∈ R³, s_â, raw b ∈ R³, s_b, the evidence logits ê ∈ R² and the
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from typing import Any, Mapping
 
@@ -46,8 +47,8 @@ from msmem_jax.models.ptv3 import PTv3, PTv3Config
 
 __all__ = [
     "CHECKPOINT_MODEL", "DEFAULT_CHECKPOINT", "FEVMF", "FEVMFConfig", "FEVMFProposer", "FEVMFProposerConfig",
-    "GraspDistributions", "N_FEATURES", "bayesian_vmf_loss", "fevmf_loss", "fevmf_proposer", "load_fevmf",
-    "point_features", "surface_inputs"
+    "GraspDistributions", "N_FEATURES", "bayesian_vmf_loss", "calibrate_affordance", "fevmf_loss", "fevmf_proposer",
+    "load_fevmf", "model_config", "point_features", "select_points", "surface_inputs"
 ]
 
 #: The ``model`` entry of an FE-vMF checkpoint's ``config.json``.
@@ -73,8 +74,11 @@ class FEVMFConfig:
     max_width: the gripper's stroke (metres): widths are predicted in ``(0, max_width)``.
     kappa_lik: the Bayesian loss's likelihood concentration κ_lik.
     entropy_weight: λ_H.
-    width_weight: λ_w (the width's Huber loss, in metres, on positives).
-    huber_delta: the Huber loss's δ (metres).
+    width_weight: λ_w, the weight of the width's Huber loss on positives. The loss is taken of the error in
+      units of δ (``Huber₁((w − w†) / δ)``, dimensionless), so an error of δ costs λ_w / 2, comparable to the
+      directional terms; a Huber loss of the error in metres would be 10⁴ times smaller and leave the width
+      untrained.
+    huber_delta: the Huber loss's δ (metres): errors below it are squared, larger ones linear.
   """
 
   backbone: PTv3Config = PTv3Config.cpu()
@@ -84,8 +88,8 @@ class FEVMFConfig:
   max_width: float = 0.085
   kappa_lik: float = 30.0
   entropy_weight: float = 1e-3
-  width_weight: float = 10.0
-  huber_delta: float = 0.01
+  width_weight: float = 2.0
+  huber_delta: float = 0.005
 
   def to_dict(self) -> dict:
     """The config as JSON builtins (the backbone nested; tuples as lists): a checkpoint's ``config.json`` part
@@ -211,7 +215,7 @@ def fevmf_loss(pred: GraspDistributions, q, approach, baseline, width, valid, st
   n_valid = jnp.maximum(jnp.sum(valid), 1)
   l_a = bayesian_vmf_loss(approach, pred.mu_a, pred.kappa_a, config.kappa_lik, config.entropy_weight)
   l_b = bayesian_vmf_loss(baseline, pred.mu_b, pred.kappa_b, config.kappa_lik, config.entropy_weight)
-  l_w = config.width_weight * huber(pred.width - width, config.huber_delta)
+  l_w = config.width_weight * huber((pred.width - width) / config.huber_delta, 1.0)
   directional = jnp.sum(jnp.where(pos, l_a + l_b + l_w, 0.0)) / n_valid
   edl = losses.beta_evidential_loss(pred.alpha, pred.beta, q, step, mask=valid, k_max=k_max, ramp_steps=ramp_steps)
   n_pos = jnp.maximum(jnp.sum(pos), 1)
@@ -261,13 +265,20 @@ class FEVMFProposerConfig:
       the hypotheses spread over the objects instead of crowding on the best one.
     contact_offset: the contact is the point moved this far against its baseline (metres; None: half a voxel):
       surface points are voxel centres, on average half a voxel inside the object.
-    min_affordance: points with E[q] below this are never proposed.
+    min_affordance: points with (calibrated) E[q] below this are never proposed.
+    affordance_temperature, affordance_bias: post-hoc calibration of the graspability (Platt scaling on the
+      logit): E[q] ← σ((logit E[q] − bias) / temperature), the total evidence α + β kept (`calibrate_affordance`).
+      The network's q† is "a sampled ground-truth contact lies within one voxel", whose frequency is far below
+      the chance that a grasp there succeeds; the shipped checkpoint carries a calibration fitted on executed
+      grasps of training-range scenes (`eval.grasps.fit_affordance_calibration`). 1 and 0: none.
   """
 
   capacity: int = 64
   nms_radius: float | None = None
   contact_offset: float | None = None
   min_affordance: float = 0.5
+  affordance_temperature: float = 1.0
+  affordance_bias: float = 0.0
 
   def __post_init__(self):
     if isinstance(self.capacity, bool) or int(self.capacity) != self.capacity or self.capacity < 1:
@@ -278,6 +289,20 @@ class FEVMFProposerConfig:
         raise ValueError(f"FEVMFProposerConfig.{name} must be ≥ 0 or None, got {v!r}")
     if not 0.0 <= float(self.min_affordance) <= 1.0:
       raise ValueError(f"FEVMFProposerConfig.min_affordance must lie in [0, 1], got {self.min_affordance!r}")
+    if not (math.isfinite(float(self.affordance_temperature)) and float(self.affordance_temperature) > 0):
+      raise ValueError(f"FEVMFProposerConfig.affordance_temperature must be finite and > 0, got "
+                       f"{self.affordance_temperature!r}")
+    if not math.isfinite(float(self.affordance_bias)):
+      raise ValueError(f"FEVMFProposerConfig.affordance_bias must be finite, got {self.affordance_bias!r}")
+
+
+def calibrate_affordance(alpha, beta, temperature, bias, epsilon: float = 1e-6):
+  """``(α', β')`` with E[q] mapped to σ((logit E[q] − bias) / temperature) and the total evidence α + β kept."""
+  a, b = jnp.asarray(alpha, jnp.float32), jnp.asarray(beta, jnp.float32)
+  total = a + b
+  logit = jnp.log(a) - jnp.log(b)
+  q = jnp.clip(jax.nn.sigmoid((logit - bias) / temperature), epsilon, 1.0 - epsilon)
+  return q * total, (1.0 - q) * total
 
 
 def select_points(score, points, valid, capacity: int, radius: float):
@@ -343,6 +368,9 @@ class FEVMFProposer:
 
     cfg = self.config
     d = self.distributions(params, belief, grid, surface)
+    if cfg.affordance_temperature != 1.0 or cfg.affordance_bias != 0.0:
+      alpha, beta = calibrate_affordance(d.alpha, d.beta, cfg.affordance_temperature, cfg.affordance_bias)
+      d = d.replace(alpha=alpha, beta=beta)
     valid = jnp.asarray(surface.valid, bool) & (d.affordance >= cfg.min_affordance)
     mass = (d.alpha - 1.0) / (d.alpha + d.beta)
     radius = 1.5 * grid.voxel_size if cfg.nms_radius is None else float(cfg.nms_radius)
@@ -375,8 +403,8 @@ def model_config(config: FEVMFConfig, grid: GridSpec) -> dict:
   return dict(model=CHECKPOINT_MODEL, fevmf=config.to_dict(), grid=grid.to_dict())
 
 
-def load_fevmf(path: str | os.PathLike | None = None,
-               config: FEVMFProposerConfig = FEVMFProposerConfig()) -> tuple[FEVMFProposer, nnx.State]:
+def load_fevmf(path: str | os.PathLike | None = None, config: FEVMFProposerConfig = FEVMFProposerConfig(),
+               calibrated: bool = True) -> tuple[FEVMFProposer, nnx.State]:
   """``(proposer, params)`` of a trained FE-vMF checkpoint, the module rebuilt from its ``config.json``.
 
   Args:
@@ -384,6 +412,8 @@ def load_fevmf(path: str | os.PathLike | None = None,
       --out``: the newest complete checkpoint). None: the checkpoint shipped with the package
       (`DEFAULT_CHECKPOINT`).
     config: how the proposer turns the network's outputs into hypotheses.
+    calibrated: apply the checkpoint's affordance calibration (its ``config.json``'s ``calibration``:
+      ``affordance_temperature``, ``affordance_bias``), replacing ``config``'s; False keeps ``config``'s.
 
   Raises:
     FileNotFoundError: no checkpoint at ``path`` (for None, the message says how to train one).
@@ -408,6 +438,14 @@ def load_fevmf(path: str | os.PathLike | None = None,
     grid = GridSpec.from_dict(record["grid"]) if record.get("grid") is not None else None
   except (KeyError, TypeError, ValueError) as e:
     raise ValueError(f"{where}: bad FE-vMF config ({e})") from None
+  cal = record.get("calibration") or {}
+  if calibrated and cal:
+    try:
+      config = dataclasses.replace(config, affordance_temperature=float(cal["affordance_temperature"]),
+                                   affordance_bias=float(cal["affordance_bias"]))
+    except (KeyError, TypeError, ValueError) as e:
+      raise ValueError(f"{where}: bad \"calibration\" entry {cal!r} (want affordance_temperature and "
+                       f"affordance_bias; {e})") from None
   abstract = nnx.eval_shape(lambda: FEVMF(cfg, rngs=nnx.Rngs(0)))
   graphdef, params_like = nnx.split(abstract, nnx.Param)
   params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]

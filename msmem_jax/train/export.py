@@ -106,7 +106,15 @@ def _markdown(rec: dict, command: str) -> str:
       "The last logged training metrics and the last validation metrics are in `training.json`."
   ]
   cal = rec.get("calibration")
-  if cal:
+  if cal and "affordance_temperature" in cal:
+    lines += [
+        "", f"Calibration: affordance Platt scaling, temperature {cal['affordance_temperature']:.4g} and bias "
+        f"{cal['affordance_bias']:.4g} on the logit of E[q] (`models.fevmf.calibrate_affordance`), fitted on the "
+        f"{cal.get('grasps')} grasps (`msmem evaluate grasps` rules, every E[q] threshold off) executed in the "
+        f"training-range scenes {cal['seeds'][0]}..{cal['seeds'][-1]}: pooled 10-bin ECE {cal['ece_after']:.4f} "
+        f"(uncalibrated {cal['ece_before']:.4f})."
+    ]
+  elif cal:
     lines += [
         "", f"Calibration: occupancy temperature T = {cal['temperature']:g} (`models.cnabu.calibrate_occupancy`), "
         f"fitted on the run's {cal.get('scenes')} validation scenes by their mean 10-bin ECE after all views, with "
@@ -137,9 +145,10 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
     step: the checkpoint step to export (default: the newest).
     max_bytes: refuse an export larger than this many bytes.
     command: the command line recorded in ``TRAINING.md``.
-    calibration: a post-hoc calibration to ship with the weights (`train.calibration.fit_occupancy_temperature`'s
-      result): its ``temperature`` goes into ``config.json`` as ``calibration.occupancy_temperature`` (the
-      loaders apply it), the whole record into ``training.json``.
+    calibration: a post-hoc calibration to ship with the weights: σ_o's (`train.calibration.fit_occupancy_temperature`'s
+      result: its ``temperature`` goes into ``config.json`` as ``calibration.occupancy_temperature``) or FE-vMF's
+      (`eval.grasps.calibration_report`'s: ``affordance_temperature`` and ``affordance_bias``); the loaders apply
+      it, and the whole record goes into ``training.json``.
 
   Raises:
     FileNotFoundError: no checkpoint found.
@@ -163,7 +172,10 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
     full = os.path.join(out, name)
     if name.startswith("step_") and os.path.isdir(full):
       shutil.rmtree(full)
-  if calibration is not None:
+  if calibration is not None and "affordance_temperature" in calibration:  # FE-vMF (eval.grasps.calibration_report)
+    config = dict(config, calibration=dict(affordance_temperature=float(calibration["affordance_temperature"]),
+                                           affordance_bias=float(calibration["affordance_bias"])))
+  elif calibration is not None:
     config = dict(config, calibration=dict(occupancy_temperature=float(calibration["temperature"])))
   written = ckpt.save(out, step_num, {"params": params}, config, metadata=dict(exported_from=_display(folder)))
   size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(written) for n in names)

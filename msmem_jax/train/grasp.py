@@ -73,7 +73,7 @@ SUMMARY_METRICS = ("precision", "recall", "cos_approach", "cos_baseline", "width
 FEVMF_TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "cpu":
         dict(model="cpu",
-             train=dict(learning_rate=1e-3, weight_decay=1e-4, warmup_steps=100, total_steps=4000, final_lr_fraction=0.02,
+             train=dict(learning_rate=1e-3, weight_decay=1e-4, warmup_steps=100, total_steps=3000, final_lr_fraction=0.02,
                         clip_norm=1.0, batch_size=4, eval_every=250, eval_batches=12, log_every=25,
                         checkpoint_every=100, keep_checkpoints=3)),
     "paper":
