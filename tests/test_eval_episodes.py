@@ -226,9 +226,12 @@ def test_grasp_episode_counts_need_a_lift_without_drops():
     from grasp_episodes import grasp_counts
   finally:
     sys.path.pop(0)
-  steps = [S(step=0, action="view", success=True, drops=0), S(step=1, action="grasp", success=True, drops=0),
-           S(step=2, action="view", success=True, drops=0), S(step=3, action="grasp", success=False, drops=0),
-           S(step=4, action="grasp", success=True, drops=1), S(step=5, action="push", success=True, drops=1),
-           S(step=6, action="grasp", success=True, drops=1)]
+  steps = [S(step=0, action="view", success=True, drops=0, removed=0),
+           S(step=1, action="grasp", success=True, drops=0, removed=1),
+           S(step=2, action="view", success=True, drops=0, removed=1),
+           S(step=3, action="grasp", success=False, drops=0, removed=1),
+           S(step=4, action="grasp", success=True, drops=1, removed=2),
+           S(step=5, action="push", success=True, drops=1, removed=2),
+           S(step=6, action="grasp", success=True, drops=1, removed=3)]
   got = grasp_counts(S(steps=steps))
-  assert got == dict(executed=4, successful=2, steps=[1, 3, 4, 6], outcomes=[True, False, False, True])
+  assert got == dict(executed=4, successful=2, steps=[1, 3, 4, 6], outcomes=[True, False, False, True], removed=3)

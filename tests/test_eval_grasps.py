@@ -205,11 +205,8 @@ def test_cli_refusals_in_one_line(tmp_path):
   assert not os.path.exists(tmp_path / "g.json")
 
 
-def test_cli_without_a_shipped_fevmf_checkpoint_says_how_to_train_one(tmp_path):
-  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
-
-  if os.path.isdir(fevmf.DEFAULT_CHECKPOINT):
-    pytest.skip("an FE-vMF checkpoint ships with the package")
+def test_cli_without_an_fevmf_checkpoint_for_the_grid_says_how_to_train_one(tmp_path):
+  """The shipped FE-vMF is the small grid's; the tiny preset has none."""
   argv = ["evaluate", "grasps", "--proposer", "fevmf", "--preset", "tiny", "--scenes", "1", "--json",
           str(tmp_path / "f.json"), "--cache", "", "--antipodal-cache", str(tmp_path / "ap")]
   proc = subprocess.run([sys.executable, "-m", "msmem_jax.cli"] + argv, cwd=ROOT, env=cli_probe.env(),
