@@ -795,14 +795,15 @@ def _train_export(args, argv) -> int:
   return 0
 
 
-def _train_observation(args, argv) -> int:
-  """``msmem train observation``: refusals before JAX loads, then `train.observation.train_observation`."""
+def _check_train_args(args, data_job: str) -> None:
+  """The refusals of a ``msmem train MODEL`` job made before JAX loads (``data_job`` makes its dataset), then
+  JAX's compilation cache."""
   if not args.data or not args.out:
     args.subparser.error("--data and --out are required")
   if (args.steps is not None and args.steps < 1) or args.seed < 0 or not 0.0 <= args.val_fraction < 1.0:
     args.subparser.error("--steps must be positive, --seed non-negative and --val-fraction in [0, 1)")
   if not os.path.isfile(os.path.join(args.data, "manifest.json")):
-    raise UsageError(f"no dataset at --data {args.data} (no manifest.json); make one with msmem generate maps")
+    raise UsageError(f"no dataset at --data {args.data} (no manifest.json); make one with {data_job}")
   held = [p for p in (os.path.join(args.out, n) for n in ("config.json", "metrics.jsonl", "checkpoints"))
           if os.path.exists(p)]
   if held and not args.resume:
@@ -810,6 +811,11 @@ def _train_observation(args, argv) -> int:
                      f"another --out")
   errors.writable_dir(args.out, "--out")
   _configure_jax(args.cache)
+
+
+def _train_observation(args, argv) -> int:
+  """``msmem train observation``: refusals before JAX loads, then `train.observation.train_observation`."""
+  _check_train_args(args, "msmem generate maps")
   from msmem_jax.data.map_data import MapDataset
   from msmem_jax.train import checkpoint, observation
 
@@ -824,28 +830,15 @@ def _train_observation(args, argv) -> int:
 
 def _train_fevmf(args, argv) -> int:
   """``msmem train fevmf``: refusals before JAX loads, then `train.grasp.train_fevmf`."""
-  if not args.data or not args.out:
-    args.subparser.error("--data and --out are required")
-  if (args.steps is not None and args.steps < 1) or args.seed < 0 or not 0.0 <= args.val_fraction < 1.0:
-    args.subparser.error("--steps must be positive, --seed non-negative and --val-fraction in [0, 1)")
-  if not os.path.isfile(os.path.join(args.data, "manifest.json")):
-    raise UsageError(f"no dataset at --data {args.data} (no manifest.json); make one with msmem generate grasps "
-                     f"--preset small")
-  held = [p for p in (os.path.join(args.out, n) for n in ("config.json", "metrics.jsonl", "checkpoints"))
-          if os.path.exists(p)]
-  if held and not args.resume:
-    raise UsageError(f"--out {args.out} already holds a run ({held[0]}); pass --resume to continue it, or choose "
-                     f"another --out")
-  errors.writable_dir(args.out, "--out")
-  _configure_jax(args.cache)
+  _check_train_args(args, "msmem generate grasps --preset small")
   from msmem_jax.data.shards import ShardedDataset
-  from msmem_jax.train import checkpoint, grasp, observation
+  from msmem_jax.train import checkpoint, grasp, runs
 
   done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
   result = grasp.train_fevmf(args.data, args.out, args.preset, resume=args.resume, steps=args.steps,
                              val_fraction=args.val_fraction, seed=args.seed, open_dataset=ShardedDataset,
                              progress=False if args.no_progress else None, command=shlex.join(["msmem"] + argv))
-  print(json.dumps(observation.run_summary(result, done[-1] if done else 0, grasp.SUMMARY_METRICS), sort_keys=True))
+  print(json.dumps(runs.run_summary(result, done[-1] if done else 0, grasp.SUMMARY_METRICS), sort_keys=True))
   return 0
 
 

@@ -415,23 +415,20 @@ def calibration_report(checkpoint=None, preset="small", scenes: int = 20, seed: 
   that the best-ranked grasps of every scene are executed whatever their raw E[q]. Returns the fit with the
   ``seeds``, the ``checkpoint`` record and the executed ``pairs`` of (E[q], success).
   """
-  from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
-
   chosen = resolve_preset(preset)
   ugs = dataclasses.replace(chosen.episode.ugs, min_affordance=0.0,
                             fusion=dataclasses.replace(chosen.episode.ugs.fusion, min_affordance=0.0))
   chosen = dataclasses.replace(chosen, episode=dataclasses.replace(chosen.episode, ugs=ugs))
-  cap = int(chosen.episode.ugs.proposer.capacity)
-  static, params = fevmf.load_fevmf(checkpoint, fevmf.FEVMFProposerConfig(capacity=cap, min_affordance=0.0),
-                                    calibrated=False)
+  _, static, params, record = resolve_proposer("fevmf", checkpoint, chosen.episode)
+  raw = dataclasses.replace(static.config, min_affordance=0.0, affordance_temperature=1.0, affordance_bias=0.0)
+  static = dataclasses.replace(static, config=raw)  # every threshold off, the checkpoint's own calibration not applied
   with warnings.catch_warnings():  # training-range seeds, on purpose
     warnings.simplefilter("ignore")
     report = evaluate_grasps((static, params), chosen, scenes, seed, top=top, antipodal_cache=antipodal_cache,
                              progress=progress)
   pairs = [(g["affordance"], bool(g["success"])) for r in report["per_scene"] for g in r["grasps"]]
   fit = fit_affordance_calibration([a for a, _ in pairs], [ok for _, ok in pairs])
-  return dict(fit, seeds=report["seeds"], preset=chosen.name, pairs=pairs,
-              checkpoint=P.resolve_proposer("fevmf", checkpoint, chosen.episode)[3] if checkpoint else None)
+  return dict(fit, seeds=report["seeds"], preset=chosen.name, pairs=pairs, checkpoint=record)
 
 
 def write_report(report: dict, json_path: str) -> str:

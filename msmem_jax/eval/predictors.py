@@ -112,10 +112,24 @@ def checkpoint_grid(path: str) -> GridSpec | None:
     return None
 
 
+def _shipped(default_checkpoint: str, prefix: str) -> list[str]:
+  """The folders ``prefix*`` beside a network's shipped default checkpoint."""
+  root = os.path.dirname(default_checkpoint)
+  return sorted(p for p in glob.glob(os.path.join(root, f"{prefix}*")) if os.path.isdir(p))
+
+
+def _trained_for(paths: list[str], grid: GridSpec) -> str | None:
+  """The first of ``paths`` whose checkpoint was trained for ``grid`` (None: none)."""
+  for path in paths:
+    g = checkpoint_grid(path)
+    if g is not None and _same_grid(g, grid):
+      return path
+  return None
+
+
 def shipped_checkpoints() -> list[str]:
   """The σ_o checkpoints shipped inside the package: ``msmem_jax/models/checkpoints/sigma_o_*`` folders."""
-  root = os.path.dirname(cnabu.DEFAULT_CHECKPOINT)
-  return sorted(p for p in glob.glob(os.path.join(root, "sigma_o_*")) if os.path.isdir(p))
+  return _shipped(cnabu.DEFAULT_CHECKPOINT, "sigma_o_")
 
 
 def _same_grid(a: GridSpec, b: GridSpec) -> bool:
@@ -125,11 +139,7 @@ def _same_grid(a: GridSpec, b: GridSpec) -> bool:
 
 def shipped_checkpoint(grid: GridSpec) -> str | None:
   """The shipped σ_o checkpoint trained for ``grid`` (None: none ships for it)."""
-  for path in shipped_checkpoints():
-    g = checkpoint_grid(path)
-    if g is not None and _same_grid(g, grid):
-      return path
-  return None
+  return _trained_for(shipped_checkpoints(), grid)
 
 
 def default_predictor(grid: GridSpec) -> str:
@@ -183,6 +193,13 @@ def load_learned(checkpoint: str | None = None, geometric: GeometricPredictor | 
   return pred, params, record
 
 
+def _injected_record(params) -> dict | None:
+  """The record of weights passed in directly (no checkpoint): their sha256 (None for no weights)."""
+  digest = params_sha256(params)
+  return None if digest is None else dict(path=None, resolved=None, sha256=None, params_sha256=digest,
+                                          source="injected")
+
+
 def resolve_predictor(predictor, checkpoint, config):
   """``(name, Predictor, params, checkpoint record or None)`` of a choice on the configuration ``config`` (an
   `EpisodeConfig`: its ``grid`` and its geometric ``predictor``).
@@ -207,9 +224,7 @@ def resolve_predictor(predictor, checkpoint, config):
     pred, params = predictor
     name = ("learned" if isinstance(pred, NNXPredictor) else
             "geometric" if isinstance(pred, GeometricPredictor) else type(pred).__name__)
-    digest = params_sha256(params)
-    record = None if digest is None else dict(path=None, resolved=None, sha256=None, params_sha256=digest,
-                                              source="injected")
+    record = _injected_record(params)
     return name, pred, params, record
   if predictor == "geometric":
     if checkpoint is not None:
@@ -259,17 +274,12 @@ def shipped_proposers() -> list[str]:
   """The FE-vMF checkpoints shipped inside the package: ``msmem_jax/models/checkpoints/fevmf_*`` folders."""
   from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
 
-  root = os.path.dirname(fevmf.DEFAULT_CHECKPOINT)
-  return sorted(p for p in glob.glob(os.path.join(root, "fevmf_*")) if os.path.isdir(p))
+  return _shipped(fevmf.DEFAULT_CHECKPOINT, "fevmf_")
 
 
 def shipped_proposer(grid: GridSpec) -> str | None:
   """The shipped FE-vMF checkpoint trained on ``grid``'s surface points (None: none ships for it)."""
-  for path in shipped_proposers():
-    g = checkpoint_grid(path)
-    if g is not None and _same_grid(g, grid):
-      return path
-  return None
+  return _trained_for(shipped_proposers(), grid)
 
 
 def default_proposer(grid: GridSpec) -> str:
@@ -301,9 +311,7 @@ def resolve_proposer(proposer, checkpoint, config):
     if checkpoint is not None:
       raise ValueError("pass either proposer=(proposer, params) or checkpoint=, not both")
     static, params = proposer
-    digest = params_sha256(params)
-    record = None if digest is None else dict(path=None, resolved=None, sha256=None, params_sha256=digest,
-                                              source="injected")
+    record = _injected_record(params)
     return ("geometric" if static is None else "fevmf"), static, params, record
   if proposer == "geometric":
     if checkpoint is not None:

@@ -41,6 +41,7 @@ from flax import nnx, struct
 from msmem_jax import evidential as E
 from msmem_jax.belief import Belief, expected_occupancy, occupancy_uncertainty
 from msmem_jax.geometry.grid import GridSpec
+from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.models import losses
 from msmem_jax.models._config import jsonable, known_fields
 from msmem_jax.models.ptv3 import PTv3, PTv3Config
@@ -364,8 +365,6 @@ class FEVMFProposer:
 
   def __call__(self, params, belief: Belief, grid: GridSpec, surface, key):
     del key  # deterministic
-    from msmem_jax.grasp.fusion import GraspBuffer  # pylint: disable=import-outside-toplevel
-
     cfg = self.config
     d = self.distributions(params, belief, grid, surface)
     if cfg.affordance_temperature != 1.0 or cfg.affordance_bias != 0.0:

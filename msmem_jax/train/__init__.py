@@ -8,6 +8,9 @@ carry the model's ``config.json`` next to its weights.
   the last checkpoint left off. The module docstring shows how a network plugs in.
 * `checkpoint` — atomic, checksummed checkpoints of any pytree (`save`, `latest`, `steps`, `restore` into a
   target structure with shape / dtype / config checks, `load_config`).
+* `runs` — what the networks' training jobs share around `fit`: presets, the scene split, the run folder's
+  ``config.json`` with every command, the one-line summary.
+* `grasp` — training FE-vMF on the grasp data (``msmem train fevmf``).
 * `observation` — training the observation CNABU σ_o: the recursive loss over view sequences
   (`ObservationLoss`), batches of a map dataset (`SequenceBatches`), presets (`ObservationTrainConfig`) and
   `train_observation` (``msmem train observation``).

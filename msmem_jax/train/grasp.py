@@ -5,7 +5,7 @@ r"""Training FE-vMF (MS-MEM §III-C, Eq. 18) on the grasp data of ``msmem genera
 ``point_occ``, ``point_uncertainty``) and per-point labels (``q``: a ground-truth contact lies within the label
 radius; ``approach``, ``baseline``, ``width`` of that contact). The inputs are built inside the jitted step by
 `models.fevmf.point_features`, the function UGS uses on an episode's belief, so training and planning see one
-convention. The whole dataset is loaded into memory (2048 points × 1000 scenes ≈ 0.1 GB). `split_examples` holds
+convention. The whole dataset is loaded into memory (2048 points × 1000 scenes ≈ 0.1 GB). `runs.split_by_scene` holds
 the last ``round(val_fraction · N)`` scenes by scene index out for validation (a fixed set whatever the seed).
 
 **Loss.** `models.fevmf.fevmf_loss` (Eq. 18): the Bayesian vMF loss of a† and b† and the width's Huber loss on the
@@ -37,11 +37,8 @@ folder and a reader (``open_dataset=msmem_jax.data.shards.ShardedDataset``, whic
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import json
 import math
 import os
-import shlex
 from typing import Any, Callable, Mapping
 
 import jax
@@ -52,21 +49,19 @@ from flax import nnx
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.models.fevmf import FEVMF, FEVMFConfig, fevmf_loss, model_config, point_features
 from msmem_jax.models.ptv3 import PTv3Config, parameter_count
-from msmem_jax.train import checkpoint as ckpt
-from msmem_jax.train.loop import CHECKPOINTS_DIR, METRICS_NAME, RESUMABLE_CHANGES, ArrayBatches, FitResult, TrainConfig, fit
+from msmem_jax.train.loop import ArrayBatches, FitResult, TrainConfig, fit
+from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, holds_run, preset_fields, record_run,
+                                  split_by_scene, train_command)
 
 __all__ = [
     "EXAMPLE_KEYS", "FEVMF_TRAIN_PRESETS", "FEVMFLoss", "FEVMFTrainConfig", "FlaggedBatches", "RUN_CONFIG_NAME",
-    "SUMMARY_METRICS", "check_arrays",
-    "augment", "dataset_grid", "split_examples", "train_fevmf"
+    "SUMMARY_METRICS", "augment", "check_arrays", "dataset_grid", "train_fevmf"
 ]
 
-RUN_CONFIG_NAME = "config.json"
 #: What training reads of an example.
 EXAMPLE_KEYS = ("points", "point_mask", "point_normal", "point_occ", "point_uncertainty", "q", "approach", "baseline",
                 "width")
-_TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
-#: The metrics ``msmem train fevmf`` prints at the end (`observation.run_summary`).
+#: The metrics ``msmem train fevmf`` prints at the end (`runs.run_summary`).
 SUMMARY_METRICS = ("precision", "recall", "cos_approach", "cos_baseline", "width_error")
 
 #: The presets: top-level fields of `FEVMFTrainConfig`, ``train`` those of its `TrainConfig`.
@@ -131,18 +126,7 @@ class FEVMFTrainConfig:
     Raises:
       ValueError: an unknown preset or field, or a bad value.
     """
-    try:
-      spec = FEVMF_TRAIN_PRESETS[name]
-    except KeyError:
-      raise ValueError(f"unknown FE-vMF training preset {name!r}; choose one of {sorted(FEVMF_TRAIN_PRESETS)}") from None
-    own = {f.name for f in dataclasses.fields(cls)} - {"train", "name"}
-    unknown = sorted(set(overrides) - own - _TRAIN_FIELDS)
-    if unknown:
-      raise ValueError(f"unknown FEVMFTrainConfig / TrainConfig field(s) {unknown}")
-    train = {**spec["train"], **{k: v for k, v in overrides.items() if k in _TRAIN_FIELDS and k not in own}}
-    top = {k: v for k, v in spec.items() if k != "train"}
-    top.update({k: v for k, v in overrides.items() if k in own})
-    return cls(name=name, train=TrainConfig(**train), **top)
+    return cls(**preset_fields(cls, FEVMF_TRAIN_PRESETS, name, overrides, "FE-vMF training"))
 
   def network(self) -> FEVMFConfig:
     """The `FEVMFConfig` of the chosen backbone."""
@@ -182,26 +166,6 @@ def check_arrays(arrays: Mapping[str, np.ndarray]) -> int:
     if np.shape(arrays[k])[:2] != (n, p):
       raise ValueError(f"grasp data: {k} has shape {np.shape(arrays[k])}, expected ({n}, {p}, ...)")
   return int(n)
-
-
-def split_examples(scene_index, val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
-  """``(train, val)`` example indices: the last ``round(val_fraction · N)`` scenes by scene index (at least one
-  when ``val_fraction > 0`` and N ≥ 2) are the validation set.
-
-  Raises:
-    ValueError: ``val_fraction`` outside [0, 1); no training example left.
-  """
-  f = val_fraction
-  if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f < 1.0:
-    raise ValueError(f"val_fraction must be a number in [0, 1), got {val_fraction!r}")
-  order = np.argsort(np.asarray(scene_index), kind="stable")
-  n = len(order)
-  n_val = int(round(f * n))
-  if f > 0 and n >= 2:
-    n_val = max(n_val, 1)
-  if n - n_val < 1:
-    raise ValueError(f"val_fraction={f} leaves no training scene of the {n}")
-  return order[:n - n_val], order[n - n_val:]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -291,34 +255,6 @@ class FEVMFLoss:
 
 
 # -------------------------------------------------------------------------------------------------------- train
-def _holds_run(out_dir: str) -> str | None:
-  found = ckpt.latest(os.path.join(out_dir, CHECKPOINTS_DIR))
-  if found is not None:
-    return found
-  for name in (METRICS_NAME, RUN_CONFIG_NAME):
-    if os.path.exists(os.path.join(out_dir, name)):
-      return os.path.join(out_dir, name)
-  return None
-
-
-def _write_json(path: str, obj) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w", encoding="utf-8") as f:
-    json.dump(obj, f, indent=2, sort_keys=True)
-    f.write("\n")
-  os.replace(tmp, path)
-
-
-def _command(data_dir, out_dir, preset, resume, steps, val_fraction, seed) -> str:
-  args = ["msmem", "train", "fevmf", "--data", str(data_dir), "--out", str(out_dir), "--preset", str(preset),
-          "--seed", str(seed), "--val-fraction", repr(float(val_fraction))]
-  if steps is not None:
-    args += ["--steps", str(steps)]
-  if resume:
-    args.append("--resume")
-  return shlex.join(args)
-
-
 def _load(data, open_dataset) -> tuple[dict, dict, str | None, Any]:
   """``(arrays, record, folder, seed)`` of the ``data`` argument of `train_fevmf`."""
   if isinstance(data, (str, os.PathLike)):
@@ -355,7 +291,7 @@ def train_fevmf(data, out_dir: str | os.PathLike, preset: str | FEVMFTrainConfig
     resume: continue the run in ``out_dir`` from its newest checkpoint (start afresh if it has none).
     steps: stop after this global step (checkpointed; ``resume`` continues from it); None: the preset's
       ``total_steps``. The schedule is the preset's either way.
-    val_fraction: the fraction of scenes held out for validation (`split_examples`; 0: none).
+    val_fraction: the fraction of scenes held out for validation (`runs.split_by_scene`; 0: none).
     seed: the seed of the weights, the data order and the augmentation.
     open_dataset: ``folder → dataset`` (`msmem_jax.data.shards.ShardedDataset`) for a folder ``data``.
     progress: override the config's progress bar.
@@ -367,23 +303,20 @@ def train_fevmf(data, out_dir: str | os.PathLike, preset: str | FEVMFTrainConfig
       belief features; bad arguments; the errors of `loop.fit`.
   """
   config = preset if isinstance(preset, FEVMFTrainConfig) else FEVMFTrainConfig.preset(preset)
-  if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-    raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-  if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1):
-    raise ValueError(f"steps must be a positive integer or None, got {steps!r}")
+  check_run_args(seed, steps)
   train_cfg = dataclasses.replace(config.train, seed=int(seed))
   if progress is not None:
     train_cfg = dataclasses.replace(train_cfg, progress=bool(progress))
   config = dataclasses.replace(config, train=train_cfg)
   out_dir = os.fspath(out_dir)
-  existing = _holds_run(out_dir)
+  existing = holds_run(out_dir)
   if existing is not None and not resume:
     raise ValueError(f"{out_dir} already holds a run ({existing}): pass resume=True (--resume) to continue it, or "
                      f"choose another output folder")
   arrays, record, data_dir, data_seed = _load(data, open_dataset)
   n = check_arrays(arrays)
   grid = dataset_grid(record)
-  train_idx, val_idx = split_examples(arrays["scene_index"], val_fraction)
+  train_idx, val_idx = split_by_scene(arrays["scene_index"], val_fraction)
   bs = train_cfg.batch_size
   if len(train_idx) < bs:
     raise ValueError(f"{len(train_idx)} training scenes, fewer than the batch size {bs} (preset {config.name!r})")
@@ -403,42 +336,14 @@ def train_fevmf(data, out_dir: str | os.PathLike, preset: str | FEVMFTrainConfig
                        points=int(np.shape(arrays["points"])[1]),
                        positive_fraction=float(np.mean(np.asarray(arrays["q"])[np.asarray(arrays["point_mask"])]))),
              parameters=parameter_count(module))
-  now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
   if command is None and isinstance(preset, str):
-    command = _command(data_dir if data_dir is not None else "DIR", out_dir, preset, resume, steps, val_fraction, seed)
+    command = train_command("fevmf", data_dir if data_dir is not None else "DIR", out_dir, preset, resume, steps,
+                            val_fraction, seed)
   elif command is None:
     command = (f"python: msmem_jax.train.grasp.train_fevmf({data_dir!r}, {out_dir!r}, <the FEVMFTrainConfig under "
                f"'training'>, resume={bool(resume)}, steps={steps}, val_fraction={float(val_fraction)!r}, "
                f"seed={int(seed)})")
-  run_path = os.path.join(out_dir, RUN_CONFIG_NAME)
-  os.makedirs(out_dir, exist_ok=True)
-  history = []
-  if os.path.exists(run_path):
-    with open(run_path, encoding="utf-8") as f:
-      stored = json.load(f)
-    if ckpt.latest(os.path.join(out_dir, CHECKPOINTS_DIR)) is not None:
-      diffs = [k for k, (a, b) in _comparable(stored, rec).items() if a != b]
-      if diffs:
-        raise ValueError(f"{run_path}: the run was made with another {' / '.join(diffs)} config; resume it with the "
-                         f"same data, preset, seed and val_fraction")
-    history = list(stored.get("commands", []))
-  rec.update(command=history[0]["command"] if history else command,
-             commands=history + [dict(command=command, time=now, resume=bool(resume))])
-  _write_json(run_path, rec)
+  record_run(out_dir, rec, command, resume, "training")
   loss_fn = FEVMFLoss(grid, config)
   return fit(graphdef, params, loss_fn, train_src, train_cfg, workdir=out_dir, model_config=mconfig, val=val_src,
              resume=resume, max_steps=steps)
-
-
-def _comparable(stored: Mapping, record: Mapping) -> dict:
-  """``{part: (stored, now)}`` of the run-config parts a resume must keep."""
-  out = {}
-  for part in ("model", "training", "data"):
-    a, b = (json.loads(json.dumps(r.get(part))) for r in (stored, record))
-    for t in (a, b):
-      if isinstance(t, dict) and part == "training" and isinstance(t.get("train"), dict):
-        t["train"] = {k: v for k, v in t["train"].items() if k not in RESUMABLE_CHANGES}
-      if isinstance(t, dict) and part == "data":
-        t.pop("folder", None)
-    out[part] = (a, b)
-  return out

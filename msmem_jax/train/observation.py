@@ -55,12 +55,9 @@ reads it.
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import json
 import math
 import os
-import shlex
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -73,19 +70,18 @@ from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.models.cnabu import CHECKPOINT_MODEL, CNABUConfig, ObservationCNABU, count_params
 from msmem_jax.models.losses import cnabu_loss
 from msmem_jax.models.observation import encode_observation
-from msmem_jax.train import checkpoint as ckpt
-from msmem_jax.train.loop import CHECKPOINTS_DIR, METRICS_NAME, RESUMABLE_CHANGES, FitResult, TrainConfig, fit
+from msmem_jax.train import runs
+from msmem_jax.train.loop import FitResult, TrainConfig, fit
+from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, holds_run, preset_fields, record_run,
+                                  split_by_scene, train_command)
 
 __all__ = [
     "BATCH_KEYS", "OBSERVATION_PRESETS", "ObservationLoss", "ObservationTrainConfig", "RUN_CONFIG_NAME",
     "SequenceBatches", "data_spec", "model_config", "run_summary", "split_scenes", "train_observation"
 ]
 
-#: The run folder's description (the model, training and data configs and the commands).
-RUN_CONFIG_NAME = "config.json"
 #: What a batch reads of an example.
 BATCH_KEYS = ("depth", "labels", "poses", "occupancy", "class_map")
-_TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
 #: The presets' non-default fields: the top level goes to `ObservationTrainConfig`, ``train`` to its
 #: `TrainConfig`. All use Adam (no weight decay) and MEM's clipping at 0.5. tiny / small are sized for a 2-core CPU
@@ -194,19 +190,7 @@ class ObservationTrainConfig:
     Raises:
       ValueError: an unknown preset or field, or a bad value.
     """
-    try:
-      spec = OBSERVATION_PRESETS[name]
-    except KeyError:
-      raise ValueError(f"unknown observation-training preset {name!r}; choose one of "
-                       f"{sorted(OBSERVATION_PRESETS)}") from None
-    own = {f.name for f in dataclasses.fields(cls)} - {"train", "name"}
-    unknown = sorted(set(overrides) - own - _TRAIN_FIELDS)
-    if unknown:
-      raise ValueError(f"unknown ObservationTrainConfig / TrainConfig field(s) {unknown}")
-    train = {**spec["train"], **{k: v for k, v in overrides.items() if k in _TRAIN_FIELDS and k not in own}}
-    top = {k: v for k, v in spec.items() if k != "train"}
-    top.update({k: v for k, v in overrides.items() if k in own})
-    return cls(name=name, train=TrainConfig(**train), **top)
+    return cls(**preset_fields(cls, OBSERVATION_PRESETS, name, overrides, "observation-training"))
 
   def to_dict(self) -> dict:
     """The config as JSON builtins (its `TrainConfig` nested under ``train``)."""
@@ -240,16 +224,9 @@ def split_scenes(dataset, val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
   Raises:
     ValueError: ``val_fraction`` outside [0, 1); no training scene left.
   """
-  f = _fraction("val_fraction", val_fraction, upper_open=True)
-  n = len(dataset)
-  scene = np.array([int(dataset.example(i, ["scene_index"])["scene_index"]) for i in range(n)], np.int64)
-  order = np.argsort(scene, kind="stable")
-  n_val = int(round(f * n))
-  if f > 0 and n >= 2:
-    n_val = max(n_val, 1)
-  if n - n_val < 1:
-    raise ValueError(f"val_fraction={f} leaves no training scene of the dataset's {n}")
-  return order[:n - n_val].astype(np.int64), order[n - n_val:].astype(np.int64)
+  _fraction("val_fraction", val_fraction, upper_open=True)
+  scene = [int(dataset.example(i, ["scene_index"])["scene_index"]) for i in range(len(dataset))]
+  return split_by_scene(scene, val_fraction)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -463,34 +440,6 @@ def model_config(cnabu: CNABUConfig, grid: GridSpec, intrinsics: Intrinsics, str
               obs_stride=int(stride))
 
 
-def _holds_run(out_dir: str) -> str | None:
-  found = ckpt.latest(os.path.join(out_dir, CHECKPOINTS_DIR))
-  if found is not None:
-    return found
-  for name in (METRICS_NAME, RUN_CONFIG_NAME):
-    if os.path.exists(os.path.join(out_dir, name)):
-      return os.path.join(out_dir, name)
-  return None
-
-
-def _write_json(path: str, obj) -> None:
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w", encoding="utf-8") as f:
-    json.dump(obj, f, indent=2, sort_keys=True)
-    f.write("\n")
-  os.replace(tmp, path)
-
-
-def _command(data_dir, out_dir, preset, resume, steps, val_fraction, seed) -> str:
-  args = ["msmem", "train", "observation", "--data", str(data_dir), "--out", str(out_dir)]
-  args += ["--preset", str(preset), "--seed", str(seed), "--val-fraction", repr(float(val_fraction))]
-  if steps is not None:
-    args += ["--steps", str(steps)]
-  if resume:
-    args.append("--resume")
-  return shlex.join(args)
-
-
 # -------------------------------------------------------------------------------------------------------- train
 def train_observation(data, out_dir: str | os.PathLike, preset: str | ObservationTrainConfig = "small", *,
                       resume: bool = False, steps: int | None = None, val_fraction: float = 0.1, seed: int = 0,
@@ -522,17 +471,14 @@ def train_observation(data, out_dir: str | os.PathLike, preset: str | Observatio
       a folder ``data`` without ``open_dataset``; bad arguments; the errors of `loop.fit`.
   """
   config = preset if isinstance(preset, ObservationTrainConfig) else ObservationTrainConfig.preset(preset)
-  if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-    raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-  if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1):
-    raise ValueError(f"steps must be a positive integer or None, got {steps!r}")
+  check_run_args(seed, steps)
   _fraction("val_fraction", val_fraction, upper_open=True)
   train_cfg = dataclasses.replace(config.train, seed=int(seed))
   if progress is not None:
     train_cfg = dataclasses.replace(train_cfg, progress=bool(progress))
   config = dataclasses.replace(config, train=train_cfg)
   out_dir = os.fspath(out_dir)
-  existing = _holds_run(out_dir)
+  existing = holds_run(out_dir)
   if existing is not None and not resume:
     raise ValueError(f"{out_dir} already holds a run ({existing}): pass resume=True (--resume) to continue it, or "
                      f"choose another output folder")
@@ -572,46 +518,17 @@ def train_observation(data, out_dir: str | os.PathLike, preset: str | Observatio
       data=dict(folder=data_dir, seed=getattr(dataset, "seed", None), scenes=len(dataset),
                 train_scenes=int(len(train_idx)), val_scenes=int(len(val_idx)), val_fraction=float(val_fraction),
                 views_per_scene=spec["num_views"]), parameters=count_params(module))
-  now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
   if command is None and isinstance(preset, str):
-    command = _command(data_dir if data_dir is not None else "DIR", out_dir, preset, resume, steps, val_fraction, seed)
+    command = train_command("observation", data_dir if data_dir is not None else "DIR", out_dir, preset, resume,
+                            steps, val_fraction, seed)
   elif command is None:  # no command line gives a custom config: say so
     command = (f"python: msmem_jax.train.observation.train_observation({data_dir!r}, {out_dir!r}, <the "
                f"ObservationTrainConfig under 'observation'>, resume={bool(resume)}, steps={steps}, "
                f"val_fraction={float(val_fraction)!r}, seed={int(seed)})")
-  run_path = os.path.join(out_dir, RUN_CONFIG_NAME)
-  os.makedirs(out_dir, exist_ok=True)
-  history = []
-  if os.path.exists(run_path):
-    with open(run_path, encoding="utf-8") as f:
-      stored = json.load(f)
-    if ckpt.latest(os.path.join(out_dir, CHECKPOINTS_DIR)) is not None:
-      diffs = [k for k, (a, b) in _comparable(stored, record).items() if a != b]
-      if diffs:
-        raise ValueError(f"{run_path}: the run was made with another {' / '.join(diffs)} config; resume it with the "
-                         f"same data, preset, seed and val_fraction")
-    history = list(stored.get("commands", []))
-  record.update(command=history[0]["command"] if history else command,
-                commands=history + [dict(command=command, time=now, resume=bool(resume))])
-  _write_json(run_path, record)
+  record_run(out_dir, record, command, resume, "observation")
   loss_fn = ObservationLoss.from_config(config, grid, intrinsics, stride)
   return fit(graphdef, params, loss_fn, train_src, train_cfg, workdir=out_dir, model_config=mconfig, val=val_src,
              resume=resume, max_steps=steps)
-
-
-def _comparable(stored: Mapping, record: Mapping) -> dict:
-  """``{part: (stored, now)}`` of the run-config parts a resume must keep (not the logging / checkpoint fields,
-  nor the data folder's path)."""
-  out = {}
-  for part in ("model", "observation", "data"):
-    a, b = (json.loads(json.dumps(r.get(part))) for r in (stored, record))
-    for t in (a, b):
-      if isinstance(t, dict) and part == "observation" and isinstance(t.get("train"), dict):
-        t["train"] = {n: v for n, v in t["train"].items() if n not in RESUMABLE_CHANGES}
-      if isinstance(t, dict) and part == "data":
-        t.pop("folder", None)
-    out[part] = (a, b)
-  return out
 
 
 #: The metrics `run_summary` reports of a σ_o run.
@@ -619,20 +536,5 @@ SUMMARY_METRICS = ("occupancy_accuracy", "semantic_accuracy", "object_accuracy",
 
 
 def run_summary(result: FitResult, start_step: int = 0, metrics: Sequence[str] = SUMMARY_METRICS) -> dict:
-  """A one-line summary of a run: steps, the last losses and ``metrics`` (train and validation), the speed and the
-  checkpoint."""
-  rows = [r for r in result.rows if r["step"] > start_step]
-  last = rows[-1] if rows else (result.rows[-1] if result.rows else {})
-  vals = [r for r in result.rows if r.get("val_loss") is not None]
-  # the first row of a session includes compilation: the speed is over the later rows
-  timed = rows[1:] if len(rows) > 1 else rows
-  speed = [r["samples_per_s"] for r in timed if r.get("samples_per_s")]
-  out = dict(step=int(result.state.step), start_step=int(start_step), checkpoint=result.checkpoint,
-             workdir=result.workdir, loss=last.get("loss"), val_loss=vals[-1]["val_loss"] if vals else None)
-  for k in metrics:
-    if f"train_{k}" in last:
-      out[f"train_{k}"] = last[f"train_{k}"]
-    if vals and f"val_{k}" in vals[-1]:
-      out[f"val_{k}"] = vals[-1][f"val_{k}"]
-  out["samples_per_s"] = float(np.median(speed)) if speed else None
-  return out
+  """`runs.run_summary` of a σ_o run (its accuracies by default)."""
+  return runs.run_summary(result, start_step, metrics)
