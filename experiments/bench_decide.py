@@ -7,8 +7,14 @@ many are valid), so the timing is that of the full candidate set. In the same ru
 same scores computed candidate by candidate (a jitted single-candidate σ + DOIG called in a Python loop,
 plus the jitted VPP) — what a straightforward port of MEM's planner does.
 
-  python experiments/bench_decide.py --preset small            # CPU: 1 cm grid, 300 × 1200 rays, screening
-  python experiments/bench_decide.py --preset paper            # GPU: 5 mm grid, 300 × 4800 rays, 80 + 100
+``--predictor learned`` times `decide` with the learned σ_p / σ_g (`models.cnabu.CNABUPredictor`, every push and
+grasp candidate one batched U-Net call): the checkpoints shipped for the preset's grid, or, where none ships (the
+paper preset), networks of the preset's size with random weights — the same compute, since the timing does not
+depend on the weights (the JSON rows say which: ``weights``).
+
+  python experiments/bench_decide.py --preset small                        # CPU: 1 cm grid, 300 × 1200 rays
+  python experiments/bench_decide.py --preset small --predictor learned    # the same with learned sigma_p, sigma_g
+  python experiments/bench_decide.py --preset paper --predictor learned    # GPU: 5 mm grid, 300 × 4800 rays, 80 + 100
 """
 
 from __future__ import annotations
@@ -55,25 +61,45 @@ def setup(preset: str, seed: int, views=(245, 240, 250)):
   return cfg, agent.belief, cands, pools.views
 
 
-def reference_loop(cfg, belief, cands, pool, params):
+def learned_predictor(preset: str, cfg):
+  """``(CNABUPredictor, params, weights)`` with learned σ_p / σ_g: the shipped checkpoints of the grid, else
+  random-weight networks of the preset's size (``weights`` says which)."""
+  from flax import nnx  # pylint: disable=import-outside-toplevel
+
+  from msmem_jax.eval import predictors as P  # pylint: disable=import-outside-toplevel
+  from msmem_jax.models import action, cnabu  # pylint: disable=import-outside-toplevel
+
+  geometric = cfg.predictor
+  if P.shipped_update("push", cfg.grid) is not None and P.shipped_update("grasp", cfg.grid) is not None:
+    _, pred, params, _ = P.resolve_predictor("learned", None, cfg)
+    return pred, params, "shipped"
+  spec = cnabu.CNABUConfig.preset(preset if preset in cnabu.CNABU_PRESETS else "small", cfg.grid)
+  obs = cnabu.learned_predictor(cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(0)), geometric)
+  nets = [action.ActionCNABU(action.ActionCNABUConfig.preset(preset, skill, cfg.grid), rngs=nnx.Rngs(1))
+          for skill in ("push", "grasp")]
+  pred, params = cnabu.cnabu_predictor(obs, *nets)
+  return pred, params, "random"
+
+
+def reference_loop(cfg, belief, cands, pool, params, pred, pred_params):
   """Candidate-by-candidate scores (jitted single σ + DOIG, Python loop) and the jitted VPP."""
-  pred, grid = cfg.predictor, cfg.grid
+  grid = cfg.grid
 
   @jax.jit
-  def one_push(s, e, sw):
-    return doig(belief, pred.push(None, belief, s, e, sw, grid), pool, grid, params.ig, params.doig).doig
+  def one_push(w, s, e, sw):
+    return doig(belief, pred.push(w, belief, s, e, sw, grid), pool, grid, params.ig, params.doig).doig
 
   @jax.jit
-  def one_grasp(c, sw):
-    return doig(belief, pred.grasp(None, belief, c, sw, grid), pool, grid, params.ig, params.doig).doig
+  def one_grasp(w, c, sw):
+    return doig(belief, pred.grasp(w, belief, c, sw, grid), pool, grid, params.ig, params.doig).doig
 
   view = jax.jit(lambda b: vpp(b, pool, grid, params.ig).value)
   pc, gc = cands.pushes, cands.grasps
 
   def run():
     out = [view(belief)]
-    out += [one_push(pc.start_xy[i], pc.end_xy[i], cands.push_swept[i]) for i in range(pc.capacity)]
-    out += [one_grasp(gc.center_xy[i], gc.swept[i]) for i in range(gc.capacity)]
+    out += [one_push(pred_params, pc.start_xy[i], pc.end_xy[i], cands.push_swept[i]) for i in range(pc.capacity)]
+    out += [one_grasp(pred_params, gc.center_xy[i], gc.swept[i]) for i in range(gc.capacity)]
     return out
 
   return run
@@ -84,10 +110,15 @@ def main(argv=None):
   ap.add_argument("--preset", default="small", choices=("tiny", "small", "paper"))
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--repeats", type=int, default=5)
+  ap.add_argument("--predictor", default="geometric", choices=("geometric", "learned"),
+                  help="sigma_p / sigma_g: the geometric rules or the learned CNABUs (module docstring)")
   ap.add_argument("--no-reference", action="store_true", help="skip the per-candidate loop")
   ap.add_argument("--json", default=None, help="append JSON lines here")
   args = ap.parse_args(argv)
   cfg, belief, cands, pool = setup(args.preset, args.seed)
+  pred, pred_params, weights = cfg.predictor, None, None
+  if args.predictor == "learned":
+    pred, pred_params, weights = learned_predictor(args.preset, cfg)
   dev = device_name()
   rows = []
   variants = [("decide", cfg.decide)]
@@ -95,19 +126,19 @@ def main(argv=None):
     variants.append(("decide, no screening", dataclasses.replace(cfg.decide, screen_every=1)))
   else:
     variants.append(("decide, MEM screening /5", dataclasses.replace(cfg.decide, screen_every=5)))
-  base = dict(preset=args.preset, device=dev, grid=list(cfg.grid.shape), views=pool.num_views,
+  base = dict(preset=args.preset, device=dev, predictor=args.predictor, weights=weights, grid=list(cfg.grid.shape), views=pool.num_views,
               rays_per_view=pool.rays_per_view, pushes=cands.pushes.capacity, grasps=cands.grasps.capacity,
               valid_pushes=int(cands.pushes.valid.sum()), valid_grasps=int(cands.grasps.valid.sum()))
   ref_t = None
   if not args.no_reference:
-    ref_t, ref_first = timed(reference_loop(cfg, belief, cands, pool, cfg.decide), max(1, args.repeats // 2))
+    ref_t, ref_first = timed(reference_loop(cfg, belief, cands, pool, cfg.decide, pred, pred_params), max(1, args.repeats // 2))
     rows.append(dict(base, name="reference: per-candidate loop", seconds=ref_t, first_call=ref_first, ratio=1.0))
   for name, params in variants:
-    fn = lambda p=params: decide_jit(belief, cands, pool, cfg.grid, cfg.predictor, p)  # noqa: E731
+    fn = lambda p=params: decide_jit(belief, cands, pool, cfg.grid, pred, p, predictor_params=pred_params)  # noqa: E731
     t, first = timed(fn, args.repeats)
     rows.append(dict(base, name=name, screen_every=params.screen_every, seconds=t, first_call=first,
                      ratio=(ref_t / t) if ref_t else None))
-  print(f"\n{dev} — preset {args.preset}: grid {base['grid']}, {base['views']} views × {base['rays_per_view']} rays, "
+  print(f"\n{dev} — preset {args.preset}, {args.predictor} sigma_p/sigma_g{f' ({weights} weights)' if weights else ''}: grid {base['grid']}, {base['views']} views × {base['rays_per_view']} rays, "
         f"{base['pushes']} pushes ({base['valid_pushes']} valid) + {base['grasps']} grasps ({base['valid_grasps']} valid)")
   print(f"{'what':<32} {'median':>10} {'first call':>11} {'speed-up':>9}")
   for r in rows:

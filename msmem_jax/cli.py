@@ -11,7 +11,8 @@ scene's final belief (belief.npz, msmem_jax.io.load_belief) and whole episode (e
 msmem_jax.eval.episode_io.load_episode).
 msmem map fuses a folder of recorded RGB-D frames (docs/recorded_frames.md) into a belief and writes it
 (belief.npz), its figure and map.json (msmem_jax.eval.recorded).
-msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one.
+msmem generate grasps runs the FE-vMF training-data job; msmem generate maps the σ_o (observation model) one;
+msmem generate actions the σ_p / σ_g (push and grasp update) one.
 msmem evaluate is the group of evaluations: msmem evaluate mapping scores the belief a σ_o builds from views alone
 (IoU, calibration) on seeded scenes (msmem_jax.eval.mapping); msmem evaluate grasps executes a grasp proposer's best
 grasps on seeded scenes (msmem_jax.eval.grasps). msmem train observation trains σ_o on the maps data
@@ -228,6 +229,7 @@ def _parser() -> argparse.ArgumentParser:
              "  msmem run --policy push-only --scenes 5 --steps 40\n"
              "  msmem generate grasps --out data/grasps     # FE-vMF training data (see its --help)\n"
              "  msmem generate maps --out data/maps         # sigma_o training data: views + ground truth\n"
+             "  msmem generate actions --skill push --out data/actions_push   # sigma_p / sigma_g training data\n"
              "  msmem evaluate mapping --json runs/eval/geometric.json   # view-only mapping metrics (see its --help)\n"
              "  msmem evaluate grasps --json runs/eval/grasps.json   # grasp proposer: success of its best grasps\n"
              "  msmem evaluate table1 --json runs/t1/table1.json --out runs/t1   # Table I: policies x scenes\n"
@@ -274,11 +276,12 @@ def _parser() -> argparse.ArgumentParser:
   r.set_defaults(handler=_run, subparser=r)
   g = sub.add_parser("generate", help="data-generation jobs (sharded, atomic, resumable)", formatter_class=fmt,
                      description="Data-generation jobs. Options of a job: msmem generate grasps --help, "
-                                 "msmem generate maps --help")
-  g.add_argument("dataset", choices=("grasps", "maps"),
+                                 "msmem generate maps --help, msmem generate actions --help")
+  g.add_argument("dataset", choices=("grasps", "maps", "actions"),
                  help="grasps: the FE-vMF training data (MS-MEM App. C); maps: the sigma_o training data (view "
-                      "sequences with ground truth, MEM)")
-  g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps|maps --help)")
+                      "sequences with ground truth, MEM); actions: the sigma_p / sigma_g training data (executed "
+                      "pushes or grasps on partial maps, ground truth before and after)")
+  g.add_argument("job_args", nargs=argparse.REMAINDER, help="job options (msmem generate grasps|maps|actions --help)")
   g.set_defaults(handler=_generate, subparser=g)
   _evaluate_parser(sub, fmt)
   _train_parser(sub, fmt)
@@ -293,10 +296,11 @@ TABLE1_POLICIES = ("grasp-only", "push-only", "no-cdc", "ms-mem")
 
 def _evaluate_parser(sub, fmt) -> None:
   """``msmem evaluate EVALUATION``: one subparser per evaluation; each sets ``handler(args, argv) -> status``."""
-  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|grasps|table1 --help)",
+  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|grasps|predictors|table1 "
+                     "--help)",
                      formatter_class=fmt, description="Evaluations on seeded evaluation scenes (seeds below 1000; "
                      "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help, msmem evaluate "
-                     "grasps --help, msmem evaluate table1 --help")
+                     "grasps --help, msmem evaluate predictors --help, msmem evaluate table1 --help")
   evaluations = e.add_subparsers(dest="evaluation", required=True, metavar="EVALUATION")
   m = evaluations.add_parser(
       "mapping", formatter_class=fmt, help="view-only mapping with one sigma_o: IoU and calibration of the belief",
@@ -330,6 +334,7 @@ def _evaluate_parser(sub, fmt) -> None:
   m.add_argument("--quiet", action="store_true", help="no progress bar")
   m.set_defaults(handler=_evaluate_mapping, subparser=m)
   _evaluate_grasps_parser(evaluations, fmt)
+  _evaluate_predictors_parser(evaluations, fmt)
   t = evaluations.add_parser(
       "table1", formatter_class=fmt, help="Table I: closed-loop episodes of the policies on the same seeded scenes",
       description="Table I of MS-MEM: every policy runs one closed-loop episode on each of N seeded scenes (scene i\n"
@@ -513,6 +518,68 @@ def _evaluate_grasps(args, argv) -> int:
   return 0
 
 
+def _evaluate_predictors_parser(evaluations, fmt) -> None:
+  """``msmem evaluate predictors``: the push / grasp update evaluation (`msmem_jax.eval.updates`)."""
+  u = evaluations.add_parser(
+      "predictors", formatter_class=fmt, help="sigma_p / sigma_g on held-out executed pushes or grasps: changed-voxel "
+                                              "IoU, mIoU after",
+      description="Push / grasp update evaluation: each held-out action (key(seed + i)) is built like an example of\n"
+                  "msmem generate actions: a seeded dense scene, the agent's belief after 1-9 random views (the\n"
+                  "shipped learned sigma_o of the grid), one of the agent's own valid candidates of --skill, executed\n"
+                  "in C MuJoCo. The predictor gets the belief and the action and its prediction is scored against\n"
+                  "the true map after the action: changed_iou (predicted vs true changed voxels, occupied <=> E > 0.5),\n"
+                  "occupancy_miou_after, semantic_miou_after (and the 'nothing changes' scores of the belief before).\n"
+                  "Grasps count only when they succeed (sigma_g applies only then). Rules: msmem_jax.eval.updates.",
+      epilog="examples:\n"
+             "  msmem evaluate predictors --skill push --predictor geometric --actions 20 --json runs/eval/push_geo.json\n"
+             "  msmem evaluate predictors --skill grasp --predictor learned --checkpoint runs/sigma_g --json g.json\n\n"
+             + errors.HELP_EPILOG)
+  u.add_argument("--skill", choices=("push", "grasp"), required=True, help="which update: sigma_p or sigma_g")
+  u.add_argument("--predictor", choices=("learned", "geometric"), default="learned",
+                 help="the learned CNABU or the geometric rule (default: %(default)s)")
+  u.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                 help="grid, scenes, candidates and robot of msmem_jax.configs (default: %(default)s)")
+  u.add_argument("--actions", type=int, default=20, help="held-out actions scored (default: %(default)s)")
+  u.add_argument("--seed", type=int, default=600,
+                 help="action i is drawn from key(seed + i); keep seed + draws below 1000 (default: %(default)s)")
+  u.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="the learned network's checkpoint: a step folder or a training run's folder (default: the one "
+                      "shipped for the grid, msmem_jax/models/checkpoints/sigma_p_small or sigma_g_small)")
+  u.add_argument("--json", required=True, metavar="PATH", help="the report's JSON file (required)")
+  u.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  u.add_argument("--quiet", action="store_true", help="no progress bar")
+  u.set_defaults(handler=_evaluate_predictors, subparser=u)
+
+
+def _evaluate_predictors(args, argv) -> int:
+  """``msmem evaluate predictors``: run `msmem_jax.eval.updates.evaluate_updates`, write the report, print one line."""
+  if args.actions < 1 or args.seed < 0:
+    args.subparser.error("--actions must be positive and --seed non-negative")
+  if args.checkpoint is not None and args.predictor != "learned":
+    args.subparser.error("--checkpoint applies to --predictor learned only")
+  if args.checkpoint is not None and not os.path.exists(args.checkpoint):  # before loading JAX
+    raise UsageError(f"no checkpoint at {args.checkpoint}; train one with `msmem train {args.skill} ...`")
+  errors.writable_file(args.json, "--json")
+  _configure_jax(args.cache)
+  from msmem_jax.eval import updates
+
+  try:
+    report = updates.evaluate_updates(args.skill, args.predictor, args.preset, args.actions, args.seed,
+                                      checkpoint=args.checkpoint, progress=not args.quiet,
+                                      command=shlex.join(["msmem"] + argv))
+  except FileNotFoundError as e:  # no learned checkpoint: the message says how to train one
+    raise UsageError(errors.message(e)) from None
+  path = updates.write_report(report, args.json)
+  m = report["mean"]
+  print(f"{report['predictor']} sigma_{args.skill[0]}, {report['preset']}, {report['actions']} {args.skill}(s): "
+        f"changed_iou {_fmt(m['changed_iou'])}, occupancy mIoU after {_fmt(m['occupancy_miou_after'])} (before "
+        f"{_fmt(m['occupancy_miou_before'])}), semantic mIoU after {_fmt(m['semantic_miou_after'])} (before "
+        f"{_fmt(m['semantic_miou_before'])}), {report['skipped']} failed grasp(s) skipped ({report['seconds']:.1f} s) "
+        f"-> {path}")
+  return 0
+
+
 def _fmt(x) -> str:
   return "n/a" if x is None else f"{x:.3f}"
 
@@ -633,7 +700,7 @@ def _train_parser(sub, fmt) -> None:
   """``msmem train MODEL``: one subparser per network; each sets ``handler(args, argv) -> status``."""
   t = sub.add_parser("train", help="train the networks (msmem train observation --help)", formatter_class=fmt,
                      description="Training jobs. Options of one: msmem train observation --help, msmem train fevmf --help, "
-                     "msmem train export --help")
+                     "msmem train push --help, msmem train grasp --help, msmem train export --help")
   models = t.add_subparsers(dest="model", required=True, metavar="MODEL")
   o = models.add_parser(
       "observation", formatter_class=fmt, help="the observation CNABU sigma_o, on msmem generate maps data",
@@ -694,6 +761,48 @@ def _train_parser(sub, fmt) -> None:
   g.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
   g.set_defaults(handler=_train_fevmf, subparser=g)
+  for skill, sigma, origin in (("push", "sigma_p", "MEM's push CNABU"), ("grasp", "sigma_g", "MS-MEM's grasp CNABU")):
+    a = models.add_parser(
+        skill, formatter_class=fmt, help=f"the {skill} CNABU {sigma}, from a trained sigma_o, on {skill} action data",
+        description=f"Train the {skill} CNABU {sigma} ({origin}): sigma_o's U-Net with\n"
+                    f"the swept volume{' and the start and end cells' if skill == 'push' else ''} as extra inputs "
+                    f"and a change head whose change\nprobability d mixes the network's evidence with the pre-action "
+                    f"belief's. Starts from the\nsigma_o of --init; loss: evidential semantics + occupancy (changed "
+                    f"cells weighted by the\nfocus), evidential change, 1e-3 L1 consistency on unchanged cells."
+                    f"{' Successful grasps only.' if skill == 'grasp' else ''}\nThe last --val-fraction of the scenes "
+                    f"by scene index are the validation set. --out gets\nconfig.json, checkpoints/, metrics.jsonl and "
+                    f"curves.png; load the network with\nmsmem_jax.models.action.load_action_cnabu(OUT). Rules: "
+                    f"msmem_jax.train.action.",
+        epilog="examples:\n"
+               f"  msmem generate actions --skill {skill} --out data/actions_{skill}\n"
+               f"  msmem train {skill} --data data/actions_{skill} --out runs/{sigma} --preset cpu\n"
+               f"  msmem train {skill} --data data/actions_{skill} --out runs/{sigma} --preset cpu --resume\n\n"
+               + errors.HELP_EPILOG)
+    a.add_argument("--data", metavar="DIR", help=f"dataset folder of msmem generate actions --skill {skill} (required)")
+    a.add_argument("--out", metavar="DIR", help="the run's folder (required)")
+    a.add_argument("--preset", default="cpu", choices=("cpu", "paper"),
+                   help="cpu: batches of 8, 1200 steps for a 2-core CPU; paper: MEM's batches of 10, constant lr, "
+                        "for a GPU (default: %(default)s)")
+    a.add_argument("--init", metavar="DIR", default=None,
+                   help="the sigma_o checkpoint to start from: a step folder, checkpoints/ or a msmem train "
+                        "observation run (default: the one shipped for the small grid)")
+    a.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    a.add_argument("--steps", type=int, default=None,
+                   help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
+                        "preset's (default: the preset's total steps)")
+    a.add_argument("--seed", type=int, default=0, help="seed of the data order and augmentation (default: %(default)s)")
+    a.add_argument("--val-fraction", type=float, default=0.1,
+                   help="fraction of the scenes held out for validation, in [0, 1) (default: %(default)s)")
+    a.add_argument("--focus", type=float, default=None, metavar="F",
+                   help="focus f of the loss: changed cells weigh 1 + (f - 1) (default: the preset's, "
+                        "train.action.ACTION_TRAIN_PRESETS)")
+    a.add_argument("--geometric-input", choices=("on", "off"), default=None,
+                   help="also feed the network the geometric rule's prediction (models.action, 'Geometric input') "
+                        "(default: the preset's)")
+    a.add_argument("--no-progress", action="store_true", help="no progress bar")
+    a.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                   help="JAX compilation cache folder; '' for none (default: %(default)s)")
+    a.set_defaults(handler=_train_action, subparser=a)
   x = models.add_parser(
       "export", formatter_class=fmt, help="write a run's weights (no optimiser state) for shipping",
       description="Export the weights of a training run's checkpoint to a folder the loaders read like any\n"
@@ -842,6 +951,30 @@ def _train_fevmf(args, argv) -> int:
   return 0
 
 
+def _train_action(args, argv) -> int:
+  """``msmem train push`` / ``msmem train grasp``: refusals before JAX loads, then `train.action.train_action`."""
+  if args.focus is not None and not args.focus > 0:
+    args.subparser.error(f"--focus must be > 0, got {args.focus}")
+  if args.init is not None and not os.path.exists(args.init):
+    raise UsageError(f"--init {args.init}: no such sigma_o checkpoint (a step folder, checkpoints/ or a msmem train "
+                     f"observation run)")
+  _check_train_args(args, f"msmem generate actions --skill {args.model}")
+  from msmem_jax.data.action_data import ActionDataset
+  from msmem_jax.train import action, checkpoint
+
+  done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
+  over = {} if args.focus is None else dict(focus=args.focus)
+  if args.geometric_input is not None:
+    over["geometric_input"] = args.geometric_input == "on"
+  preset = action.ActionTrainConfig.preset(args.preset, **over) if over else args.preset
+  result = action.train_action(args.data, args.out, args.model, preset, init=args.init, resume=args.resume,
+                               steps=args.steps, val_fraction=args.val_fraction, seed=args.seed,
+                               open_dataset=ActionDataset, progress=False if args.no_progress else None,
+                               command=shlex.join(["msmem"] + argv))
+  print(json.dumps(action.run_summary(result, done[-1] if done else 0), sort_keys=True))
+  return 0
+
+
 def _generate(args, argv) -> int:
   """``msmem generate DATASET ...`` when `main` did not hand the job its arguments directly."""
   del argv
@@ -849,6 +982,10 @@ def _generate(args, argv) -> int:
     from msmem_jax.data.generate_cli import main as generate_grasps
 
     return generate_grasps(list(args.job_args))
+  if args.dataset == "actions":
+    from msmem_jax.data.action_cli import main as generate_actions
+
+    return generate_actions(list(args.job_args))
   from msmem_jax.data.map_cli import main as generate_maps
 
   return generate_maps(list(args.job_args), _preset)
@@ -891,6 +1028,10 @@ def main(argv=None) -> int:
     from msmem_jax.data.map_cli import main as generate_maps
 
     return generate_maps(list(argv[2:]), _preset)
+  if len(argv) >= 2 and argv[0] == "generate" and argv[1] == "actions":
+    from msmem_jax.data.action_cli import main as generate_actions
+
+    return generate_actions(list(argv[2:]))
   args = parser.parse_args(argv)
   return errors.guarded(args.subparser.prog, args.handler, args, list(argv))
 

@@ -20,9 +20,11 @@ def _env():
 
 
 #: Every msmem subcommand (each takes --help).
-SUBCOMMANDS = (["run"], ["generate"], ["generate", "grasps"], ["generate", "maps"], ["evaluate"],
-               ["evaluate", "mapping"], ["evaluate", "table1"], ["evaluate", "grasps"], ["train"],
-               ["train", "observation"], ["train", "fevmf"], ["train", "export"], ["map"])
+SUBCOMMANDS = (["run"], ["generate"], ["generate", "grasps"], ["generate", "maps"], ["generate", "actions"], ["evaluate"],
+               ["evaluate", "mapping"], ["evaluate", "table1"], ["evaluate", "grasps"], ["evaluate", "predictors"],
+               ["train"],
+               ["train", "observation"], ["train", "fevmf"], ["train", "push"], ["train", "grasp"], ["train", "export"],
+               ["map"])
 #: The groups: their help lists commands, not options.
 GROUPS = (["generate"], ["evaluate"], ["train"])
 
@@ -74,7 +76,7 @@ def _job_parsers():
   import argparse  # pylint: disable=import-outside-toplevel
 
   from msmem_jax import cli  # pylint: disable=import-outside-toplevel
-  from msmem_jax.data import generate_cli, map_cli  # pylint: disable=import-outside-toplevel
+  from msmem_jax.data import action_cli, generate_cli, map_cli  # pylint: disable=import-outside-toplevel
 
   out, todo = {}, [cli._parser()]  # pylint: disable=protected-access
   while todo:
@@ -85,6 +87,7 @@ def _job_parsers():
         todo.extend(a.choices.values())
   out["msmem generate grasps"] = generate_cli._parser()  # pylint: disable=protected-access
   out["msmem generate maps"] = map_cli.parser()
+  out["msmem generate actions"] = action_cli.parser()
   return out
 
 

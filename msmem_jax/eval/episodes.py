@@ -88,7 +88,7 @@ from msmem_jax.sim.types import Scene
 logger = logging.getLogger(__name__)
 
 __all__ = ["POLICIES", "EPISODE_DECIDE", "EPISODE_OBSERVATION", "EPISODE_PREDICTOR", "EPISODE_UGS", "EPISODE_UPS",
-           "EpisodeConfig", "EpisodeResult", "StepLog", "run_episode", "run_episodes"]
+           "EpisodeConfig", "EpisodeResult", "StepLog", "episode_stages", "run_episode", "run_episodes"]
 
 POLICIES = A.POLICIES
 
@@ -312,8 +312,10 @@ def _seeds_text(keys) -> str:
 
 # ----------------------------------------------------------------------------------- the stages
 @functools.lru_cache(maxsize=8)
-def _stages(cfg: EpisodeConfig, policy: str, mesh: Mesh, impl: str, n_classes: int):
-  """The batched, sharded programs of one (config, policy, mesh): built (and compiled) once."""
+def episode_stages(cfg: EpisodeConfig, policy: str, mesh: Mesh, impl: str, n_classes: int):
+  """The batched, sharded programs of one (config, policy, mesh), built (and compiled) once: ``propose``, ``choose``,
+  ``update[(observe, manipulate)]`` (`planner.agent` stages vmapped over the scene axis and sharded over ``mesh``;
+  ``update`` renders the view from the scene) and ``view_action``. ``impl``: the PRNG key implementation."""
   acfg = cfg.agent(policy, n_classes)
   library = default_library()
   wrap = functools.partial(jax.random.wrap_key_data, impl=impl)
@@ -455,7 +457,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   logger.info("episodes start: %d scene(s), policy %s, %d steps, seeds %s; grid %s of %.3g cm, sigma_o %s, "
               "%d device(s)", n, policy, steps, _seeds_text(key_list), "x".join(map(str, grid.shape)),
               100 * grid.voxel_size, type(cfg.predictor).__name__, D.mesh_size(mesh))
-  stages = _stages(cfg, policy, mesh, str(jax.random.key_impl(key_list[0])), n_classes)
+  stages = episode_stages(cfg, policy, mesh, str(jax.random.key_impl(key_list[0])), n_classes)
   pools_r = D.replicate(pools, mesh)
   params_r = D.replicate(A.AgentParams(predictor_params, proposer_params), mesh)
   model = ModelConfig(gripper=cfg.gripper)

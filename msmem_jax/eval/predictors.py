@@ -2,10 +2,13 @@ r"""Which σ_o / σ_p / σ_g an evaluation or an episode uses: the named choices
 
 * ``"geometric"`` — the rule-based ray-casting predictor of the configuration (`EpisodeConfig.predictor`, by
   default `eval.episodes.EPISODE_PREDICTOR`); it has no weights (``params`` None).
-* ``"learned"`` — the observation CNABU (`models.cnabu.LearnedPredictor`) restored from a checkpoint; its σ_p /
-  σ_g are the configuration's geometric ones. Without a path, the checkpoint **shipped with the package** for
-  the configuration's grid (`shipped_checkpoint`: a folder ``msmem_jax/models/checkpoints/sigma_o_*`` whose
-  ``config.json`` names that grid).
+* ``"learned"`` — the observation CNABU (`models.cnabu.LearnedPredictor`) restored from a checkpoint. Without a
+  path, the checkpoint **shipped with the package** for the configuration's grid (`shipped_checkpoint`: a folder
+  ``msmem_jax/models/checkpoints/sigma_o_*`` whose ``config.json`` names that grid). Its σ_p / σ_g are the learned
+  push and grasp CNABUs (`models.action`) where a checkpoint ships for the grid (``sigma_p_*``, ``sigma_g_*``;
+  `shipped_update`) or is given (``push_checkpoint`` / ``grasp_checkpoint``): the predictor is then a
+  `models.cnabu.CNABUPredictor` whose params hold the three networks' weights. A skill without a network keeps the
+  configuration's geometric rule (``updates=False``: both do).
 
 `resolve_predictor` turns a choice into ``(name, predictor, params, record)``; the record says which checkpoint
 was read (path, sha256 of its files and of the weights) so that reports can name it. `default_predictor` is the
@@ -36,9 +39,9 @@ from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
     "PREDICTORS", "PROPOSERS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_sha256",
-    "default_predictor", "default_proposer", "load_learned", "params_sha256", "resolve_predictor", "resolve_proposer",
-    "shipped_checkpoint", "shipped_checkpoints", "shipped_proposer", "shipped_proposers", "with_predictor",
-    "with_proposer"
+    "default_predictor", "default_proposer", "load_action_update", "load_learned", "params_sha256", "resolve_predictor",
+    "resolve_proposer", "shipped_checkpoint", "shipped_checkpoints", "shipped_proposer", "shipped_proposers",
+    "shipped_update", "shipped_updates", "with_predictor", "with_proposer"
 ]
 
 PREDICTORS = ("geometric", "learned")
@@ -200,7 +203,8 @@ def _injected_record(params) -> dict | None:
                                           source="injected")
 
 
-def resolve_predictor(predictor, checkpoint, config):
+def resolve_predictor(predictor, checkpoint, config, *, updates: bool = True, push_checkpoint: str | None = None,
+                      grasp_checkpoint: str | None = None):
   """``(name, Predictor, params, checkpoint record or None)`` of a choice on the configuration ``config`` (an
   `EpisodeConfig`: its ``grid`` and its geometric ``predictor``).
 
@@ -209,6 +213,9 @@ def resolve_predictor(predictor, checkpoint, config):
       for an NNX predictor, with ``source`` ``"injected"``).
     checkpoint: the learned σ_o's checkpoint folder; None: the one shipped for ``config.grid``.
     config: the `EpisodeConfig`.
+    updates: ``"learned"`` also takes the learned σ_p / σ_g (``push_checkpoint`` / ``grasp_checkpoint``, else the
+      ones shipped for the grid, else geometric); False keeps both geometric.
+    push_checkpoint, grasp_checkpoint: σ_p / σ_g checkpoint folders (`load_action_update`).
 
   Raises:
     CheckpointMissing: ``"learned"`` and no checkpoint (none given, none ships for the grid).
@@ -248,19 +255,103 @@ def resolve_predictor(predictor, checkpoint, config):
     raise ValueError(f"the sigma_o checkpoint {checkpoint} was trained for the grid {_grid_text(trained)}, but this "
                      f"configuration's grid is {_grid_text(config.grid)}: use a checkpoint of that grid (its preset)")
   pred, params, record = load_learned(checkpoint, geometric)
-  return "learned", pred, params, dict(record, source=source)
+  record = dict(record, source=source)
+  if not updates:
+    if push_checkpoint is not None or grasp_checkpoint is not None:
+      raise ValueError("push_checkpoint / grasp_checkpoint need updates=True")
+    return "learned", pred, params, record
+  modules = {}
+  for skill, path in (("push", push_checkpoint), ("grasp", grasp_checkpoint)):
+    if path is None and shipped_update(skill, config.grid) is None:
+      modules[skill] = None
+      continue
+    module, rec = _load_action_module(skill, path, config.grid)
+    modules[skill] = module
+    record[skill] = rec
+  if modules["push"] is None and modules["grasp"] is None:
+    return "learned", pred, params, record
+  full, full_params = cnabu.cnabu_predictor((pred, params), modules["push"], modules["grasp"])
+  return "learned", full, full_params, record
 
 
 def _grid_text(g: GridSpec) -> str:
   return f"shape {tuple(int(n) for n in g.shape)}, voxel {float(g.voxel_size):g} m"
 
 
-def with_predictor(config, predictor="learned", checkpoint: str | None = None):
+def with_predictor(config, predictor="learned", checkpoint: str | None = None, **updates):
   """``(config with its predictor replaced, params, record)``: `resolve_predictor` applied to an `EpisodeConfig`
-  (``record`` None for the geometric one)."""
-  name, pred, params, record = resolve_predictor(predictor, checkpoint, config)
+  (``record`` None for the geometric one; ``updates``: its σ_p / σ_g keywords)."""
+  name, pred, params, record = resolve_predictor(predictor, checkpoint, config, **updates)
   record = None if record is None else dict(record, predictor=name)
   return dataclasses.replace(config, predictor=pred), params, record
+
+
+# ------------------------------------------------------------------------------------------- σ_p and σ_g
+#: The folder prefixes of the shipped push and grasp CNABU checkpoints.
+UPDATE_PREFIX = {"push": "sigma_p_", "grasp": "sigma_g_"}
+UPDATE_TRAIN_HINT = ("train one with `msmem generate actions --skill {skill}` and `msmem train {skill} ...`, and pass its "
+                     "folder as --checkpoint DIR")
+
+
+def shipped_updates(skill: str) -> list[str]:
+  """The σ_p (``skill="push"``) or σ_g (``"grasp"``) checkpoints shipped inside the package:
+  ``msmem_jax/models/checkpoints/sigma_p_*`` / ``sigma_g_*`` folders."""
+  if skill not in UPDATE_PREFIX:
+    raise ValueError(f"skill must be 'push' or 'grasp', got {skill!r}")
+  return _shipped(cnabu.DEFAULT_CHECKPOINT, UPDATE_PREFIX[skill])
+
+
+def shipped_update(skill: str, grid: GridSpec) -> str | None:
+  """The shipped σ_p / σ_g checkpoint trained for ``grid`` (None: none ships for it)."""
+  return _trained_for(shipped_updates(skill), grid)
+
+
+def _load_action_module(skill: str, checkpoint: str | None, grid: GridSpec):
+  """``(ActionCNABU, record)`` of ``checkpoint`` (None: the one shipped for ``grid``)."""
+  from msmem_jax.models import action  # pylint: disable=import-outside-toplevel
+
+  hint = UPDATE_TRAIN_HINT.format(skill=skill)
+  source = "checkpoint"
+  if checkpoint is None:
+    checkpoint, source = shipped_update(skill, grid), "default"
+    if checkpoint is None:
+      shipped = [os.path.basename(p) for p in shipped_updates(skill)]
+      raise CheckpointMissing(f"no sigma_{skill[0]} checkpoint ships for this grid ({_grid_text(grid)}; shipped: "
+                              f"{', '.join(shipped) or 'none'}): use the geometric predictor, or {hint}")
+  elif not os.path.exists(checkpoint):
+    raise CheckpointMissing(f"no checkpoint at {checkpoint}; {hint}")
+  trained = checkpoint_grid(checkpoint)
+  if trained is not None and not _same_grid(trained, grid):
+    raise ValueError(f"the sigma_{skill[0]} checkpoint {checkpoint} was trained for the grid {_grid_text(trained)}, but "
+                     f"this configuration's grid is {_grid_text(grid)}")
+  try:
+    module = action.load_action_cnabu(checkpoint)
+  except FileNotFoundError as e:
+    raise CheckpointMissing(f"{' '.join(str(e).split())}; {hint}") from None
+  if module.config.skill != skill:
+    raise ValueError(f"{checkpoint} holds a {module.config.skill} CNABU, not a {skill} one")
+  resolved = _step_folder(checkpoint)
+  from flax import nnx  # pylint: disable=import-outside-toplevel
+
+  record = dict(path=os.path.abspath(checkpoint), resolved=os.path.abspath(resolved),
+                sha256=checkpoint_sha256(resolved), params_sha256=params_sha256(nnx.state(module)), source=source)
+  return module, record
+
+
+def load_action_update(skill: str, checkpoint: str | None, grid: GridSpec):
+  """``(static predictor, params, record)`` of the learned σ_p / σ_g alone (`models.seam.nnx_predictor` of the
+  network: its ``push`` / ``grasp`` methods; ``observe`` is not defined), from ``checkpoint`` (None: the one
+  shipped for ``grid``).
+
+  Raises:
+    CheckpointMissing: no checkpoint there (None: none ships for the grid).
+    ValueError: a checkpoint of another skill or grid, or a corrupt one.
+  """
+  from msmem_jax.models.seam import nnx_predictor  # pylint: disable=import-outside-toplevel
+
+  module, record = _load_action_module(skill, checkpoint, grid)
+  pred, params = nnx_predictor(module)
+  return pred, params, dict(record, predictor="learned", skill=skill)
 
 
 # --------------------------------------------------------------------------------------------- grasp proposers

@@ -50,8 +50,9 @@ was trained without it); it is an option for new runs.
 
 **In the planner.** `LearnedPredictor` is the `planner.predictors.Predictor`: the module's `nnx.GraphDef` is its
 static part and its `nnx.State` the traced ``params`` (`models.seam`), so one compiled program serves every
-checkpoint. Its σ_o is the network; σ_p / σ_g delegate to the `GeometricPredictor` until the learned push and grasp
-CNABUs exist (a later issue). `LearnedPredictor.load` rebuilds one from a training run's checkpoint
+checkpoint. Its σ_o is the network; its σ_p / σ_g are the `GeometricPredictor`'s. `CNABUPredictor`
+(`cnabu_predictor`) adds the learned push and grasp CNABUs (`models.action.ActionCNABU`): its params are a dict of
+the three networks' states, and `eval.predictors.resolve_predictor` builds it where σ_p / σ_g checkpoints ship. `LearnedPredictor.load` rebuilds one from a training run's checkpoint
 (`msmem_jax.train.observation`, ``msmem train observation``); without a path, the checkpoint shipped in the
 package for the ``small`` grid (``models/checkpoints/sigma_o_small``, made by ``msmem train export``).
 Its occupancy temperature (``calibration`` in its ``config.json``) is applied (`LearnedPredictor.observe_calibrated`).
@@ -77,9 +78,9 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
-    "CHECKPOINT_MODEL", "CNABUConfig", "CNABU_PRESETS", "ConvBlock", "DEFAULT_CHECKPOINT",
-    "LearnedPredictor", "ObservationCNABU", "UNet2D", "calibrate_occupancy", "count_params", "learned_predictor",
-    "load_learned_predictor", "normalize_evidence", "pack_heights", "unpack_heights"
+    "CHECKPOINT_MODEL", "CNABUConfig", "CNABUPredictor", "CNABU_PRESETS", "ConvBlock", "DEFAULT_CHECKPOINT",
+    "LearnedPredictor", "ObservationCNABU", "UNet2D", "calibrate_occupancy", "cnabu_predictor", "count_params",
+    "learned_predictor", "load_learned_predictor", "normalize_evidence", "pack_heights", "signed_mask", "unpack_heights"
 ]
 
 ACTIVATIONS = {"relu": jax.nn.relu, "gelu": jax.nn.gelu, "silu": jax.nn.silu}
@@ -289,9 +290,12 @@ def normalize_evidence(x, max_value: float, min_value: float = 1.0):
   return a * (jnp.clip(x, min_value, max_value) - min_value) - 1.0
 
 
-def _signed(mask):
-  """``{0, 1}`` → ``{−1, 1}``."""
+def signed_mask(mask):
+  """``{0, 1}`` → ``{−1, 1}``: how the networks see a bool mask (σ_o's view masks, the action CNABUs' swept volume)."""
   return 2.0 * jnp.asarray(mask, jnp.float32) - 1.0
+
+
+_signed = signed_mask
 
 
 # -------------------------------------------------------------------------------------- modules
@@ -500,8 +504,8 @@ def count_params(module: nnx.Module) -> int:
 @dataclasses.dataclass(frozen=True)
 class LearnedPredictor(NNXPredictor):
   """The `planner.predictors.Predictor` of an `ObservationCNABU`: σ_o is the network, with its `nnx.State` as the
-  traced ``params``; σ_p / σ_g are the ``geometric`` predictor's (their ``params`` are not used) until the
-  learned push and grasp CNABUs exist. Hashable: a static argument. Make one with `learned_predictor`.
+  traced ``params``; σ_p / σ_g are the ``geometric`` predictor's (their ``params`` are not used; the learned push
+  and grasp CNABUs join in `CNABUPredictor`). Hashable: a static argument. Make one with `learned_predictor`.
 
   Attributes:
     graphdef: the module's `nnx.GraphDef`.
@@ -612,3 +616,82 @@ def learned_predictor(
     raise ValueError(f"module must be an ObservationCNABU, got {type(module).__name__}")
   graphdef, state = nnx.split(module)
   return LearnedPredictor(graphdef, geometric), state
+
+
+# ------------------------------------------------------------------------ σ_o, σ_p and σ_g together
+@dataclasses.dataclass(frozen=True)
+class CNABUPredictor(NNXPredictor):
+  """The `planner.predictors.Predictor` of the three CNABUs: σ_o (`ObservationCNABU`) and the learned push and grasp
+  updates σ_p, σ_g (`models.action.ActionCNABU`). Hashable: a static argument. Make one with `cnabu_predictor`.
+
+  Its ``params`` (traced) is a dict ``{"observe": σ_o's nnx.State, "push": σ_p's or None, "grasp": σ_g's or
+  None}``. A skill whose graphdef is None (no learned network for it) is the ``geometric`` predictor's, and its
+  entry must be None. Inside `planner.mmas.decide` the push / grasp methods are vmapped over every candidate
+  (`planner.predictors.predict_pushes`): one batched U-Net call on the K candidates' inputs.
+
+  Attributes:
+    graphdef: σ_o's `nnx.GraphDef`.
+    geometric: the rule-based σ_p / σ_g of skills without a network.
+    occupancy_temperature: σ_o's calibration (`LearnedPredictor.observe_calibrated`).
+    push_graphdef, grasp_graphdef: the `nnx.GraphDef` of σ_p / σ_g (None: geometric).
+  """
+
+  geometric: GeometricPredictor = GeometricPredictor()
+  occupancy_temperature: float = 1.0
+  push_graphdef: Any = None
+  grasp_graphdef: Any = None
+
+  @property
+  def observation(self) -> LearnedPredictor:
+    """σ_o alone, as a `LearnedPredictor` (its params: ``params["observe"]``)."""
+    return LearnedPredictor(self.graphdef, self.geometric, self.occupancy_temperature)
+
+  @staticmethod
+  def _part(params, name: str):
+    if not isinstance(params, Mapping) or name not in params:
+      raise ValueError(f"CNABUPredictor params must be a dict with 'observe', 'push' and 'grasp' entries (the "
+                       f"nnx.State of each network, None for a geometric skill), got {type(params).__name__}")
+    return params[name]
+
+  def observe(self, params, belief: Belief, depth, labels, intrinsics: Intrinsics, pose, grid: GridSpec,
+              stride: int = 1) -> Belief:
+    """σ_o: `LearnedPredictor.observe` with ``params["observe"]``."""
+    return self.observation.observe(self._part(params, "observe"), belief, depth, labels, intrinsics, pose, grid,
+                                    stride=stride)
+
+  def push(self, params, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
+    """σ_p: the push CNABU's `ActionCNABU.push` (the geometric rule without one)."""
+    if self.push_graphdef is None:
+      return self.geometric.push(None, belief, start_xy, end_xy, swept, grid)
+    return nnx.merge(self.push_graphdef, self._part(params, "push")).push(belief, start_xy, end_xy, swept, grid)
+
+  def grasp(self, params, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
+    """σ_g: the grasp CNABU's `ActionCNABU.grasp` (the geometric rule without one)."""
+    if self.grasp_graphdef is None:
+      return self.geometric.grasp(None, belief, center_xy, swept, grid)
+    return nnx.merge(self.grasp_graphdef, self._part(params, "grasp")).grasp(belief, center_xy, swept, grid)
+
+
+def cnabu_predictor(observation: tuple[LearnedPredictor, Any], push: nnx.Module | None = None,
+                    grasp: nnx.Module | None = None) -> tuple[CNABUPredictor, dict]:
+  """``(CNABUPredictor, params)`` of a σ_o ``(LearnedPredictor, params)`` pair (e.g. `load_learned_predictor`'s) and
+  the push / grasp CNABUs (`models.action.ActionCNABU`, e.g. `models.action.load_action_cnabu`'s; None: geometric).
+
+  Raises:
+    ValueError: ``observation`` is not a LearnedPredictor pair, or a network is not an action CNABU of its skill.
+  """
+  if not (isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[0], LearnedPredictor)):
+    raise ValueError("observation must be a (LearnedPredictor, params) pair (load_learned_predictor's result)")
+  pred, obs_params = observation
+  graphdefs, params = {}, {"observe": obs_params}
+  for skill, module in (("push", push), ("grasp", grasp)):
+    if module is None:
+      graphdefs[skill], params[skill] = None, None
+      continue
+    got = getattr(getattr(module, "config", None), "skill", None)
+    if not isinstance(module, nnx.Module) or got != skill:
+      raise ValueError(f"{skill} must be an ActionCNABU of skill {skill!r}, got a {type(module).__name__} "
+                       f"(skill {got!r})")
+    graphdefs[skill], params[skill] = nnx.split(module)
+  return CNABUPredictor(pred.graphdef, pred.geometric, pred.occupancy_temperature, graphdefs["push"],
+                        graphdefs["grasp"]), params
