@@ -128,3 +128,20 @@ def test_shipped_updates_lookup(tmp_path, monkeypatch):
   monkeypatch.setattr(cnabu, "DEFAULT_CHECKPOINT", str(tmp_path / "sigma_o_x"))
   with pytest.raises(P.CheckpointMissing, match="no sigma_p checkpoint ships for this grid"):
     P.load_action_update("push", None, GRID)
+
+
+def test_learned_on_the_small_grid_takes_the_shipped_sigma_g():
+  """The shipped σ_g (``sigma_g_small``) joins the shipped σ_o; no σ_p ships, so pushes stay geometric."""
+  from msmem_jax import configs  # pylint: disable=import-outside-toplevel
+
+  ep = configs.get("small").episode
+  assert P.shipped_update("grasp", ep.grid) is not None and P.shipped_update("push", ep.grid) is None
+  config, params, record = P.with_predictor(ep, "learned")
+  pred = config.predictor
+  assert isinstance(pred, cnabu.CNABUPredictor) and pred.grasp_graphdef is not None and pred.push_graphdef is None
+  assert params["push"] is None and record["grasp"]["source"] == "default" and len(record["grasp"]["sha256"]) == 64
+  assert pred.geometric == ep.predictor  # the geometric σ_p is the configuration's rule
+  alone, _, _ = P.with_predictor(ep, "learned", updates=False)
+  assert isinstance(alone.predictor, cnabu.LearnedPredictor)
+  with pytest.raises(ValueError, match="another grid|trained for the grid"):
+    P.load_action_update("grasp", P.shipped_update("grasp", ep.grid), GRID)

@@ -614,6 +614,28 @@ def test_checkpoint_loads_as_the_trained_module(runs):
   assert not np.array_equal(np.asarray(step2.trunk.head.kernel[...]), np.asarray(loaded.trunk.head.kernel[...]))
 
 
+def test_export_ships_the_weights_alone(runs, tmp_path):
+  """`msmem train export` of a σ_p run: the weights and the model's config, which `load_action_cnabu` and
+  `eval.predictors.load_action_update` read as the trained module."""
+  from msmem_jax.eval import predictors as P  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train import export  # pylint: disable=import-outside-toplevel
+
+  out = str(tmp_path / "sigma_p_tiny")
+  written = export.export_checkpoint(runs["part"], out)
+  assert ckpt.read_manifest(written)["step"] == 4
+  text = open(os.path.join(out, export.TRAINING_MD), encoding="utf-8").read()
+  assert "msmem generate actions --skill push" in text
+  loaded = M.load_action_cnabu(out)
+  trained = M.load_action_cnabu(runs["part"])
+  occ, sem, swept = _random_belief(jax.random.key(5))
+  for x, y in zip(_apply(trained, occ, sem, swept, *_maps()), _apply(loaded, occ, sem, swept, *_maps())):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  pred, params, record = P.load_action_update("push", out, GRID)
+  assert record["skill"] == "push" and len(record["sha256"]) == 64
+  with pytest.raises(ValueError, match="push CNABU, not a grasp"):
+    P.load_action_update("grasp", out, GRID)
+
+
 def test_a_corrupt_checkpoint_is_an_error(runs, tmp_path):
   import shutil  # pylint: disable=import-outside-toplevel
 

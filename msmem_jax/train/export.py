@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from flax import nnx
 
-from msmem_jax.models import cnabu, fevmf
+from msmem_jax.models import action, cnabu, fevmf
 from msmem_jax.train import checkpoint as ckpt
 from msmem_jax.train.loop import METRICS_NAME, find_checkpoint, read_metrics, run_folder
 
@@ -70,7 +70,8 @@ def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
     data.update(config_hash=man.get("config_hash"), created=man.get("created"), dataset=man.get("name"), job=dict(
         preset=(man.get("config") or {}).get("preset"), num_scenes=job.get("num_scenes"),
         num_views=job.get("num_views"), vpp_fraction=job.get("vpp_fraction"), depth_dtype=job.get("depth_dtype"),
-        seed=man.get("seed"), grid=job.get("grid"), source=job.get("source"), num_points=job.get("num_points")))
+        seed=man.get("seed"), grid=job.get("grid"), source=job.get("source"), num_points=job.get("num_points"),
+        skill=job.get("skill"), num_samples=job.get("num_samples")))
     data["folder"] = _display(folder)
   return dict(
       step=step, commands=run_cfg.get("commands", []), data=data, model=run_cfg.get("model"),
@@ -92,11 +93,17 @@ def _markdown(rec: dict, command: str) -> str:
   lines += [f"- `{c.get('command')}` ({c.get('time')})" for c in rec.get("commands", [])] or ["- (not recorded)"]
   wall = rec.get("wall_time_s")
   sps = rec.get("samples_per_s")
-  grasps = (rec.get("model") or {}).get("model") == fevmf.CHECKPOINT_MODEL
-  what = (f"`msmem generate grasps` ({data.get('points')} belief surface points per scene)" if grasps else
-          f"`msmem generate maps` ({data.get('views_per_scene')} views each)")
+  kind = (rec.get("model") or {}).get("model")
+  grasps = kind == fevmf.CHECKPOINT_MODEL
+  if kind == action.CHECKPOINT_MODEL:
+    what = f"`msmem generate actions --skill {(rec.get('model') or {}).get('action', {}).get('skill')}`"
+  elif grasps:
+    what = f"`msmem generate grasps` ({data.get('points')} belief surface points per scene)"
+  else:
+    what = f"`msmem generate maps` ({data.get('views_per_scene')} views each)"
+  unit = "actions (one per scene; σ_g: the successful grasps)" if kind == action.CHECKPOINT_MODEL else "scenes"
   lines += [
-      "", f"Data: {data.get('scenes')} scenes of {what} (seed {data.get('seed')}; "
+      "", f"Data: {data.get('scenes')} {unit} of {what} (seed {data.get('seed')}; "
       f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation).",
       *([f"The data job: `{_data_command(data)}` (config hash `{data.get('config_hash')}`, made "
          f"{data.get('created')})."] if data.get("job") else []),
@@ -126,6 +133,9 @@ def _markdown(rec: dict, command: str) -> str:
 
 def _data_command(data: dict) -> str:
   job = data["job"]
+  if data.get("dataset") == "msmem-actions":
+    return (f"msmem generate actions --skill {job.get('skill')} --out {data.get('folder')} --preset "
+            f"{job.get('preset')} --samples {job.get('num_samples')} --seed {job.get('seed')}")
   if data.get("dataset") == "msmem_grasp_data":
     return (f"msmem generate grasps --out {data.get('folder')} --preset {job.get('preset') or 'small'} --scenes "
             f"{job.get('num_scenes')} --seed {job.get('seed')}")
@@ -196,6 +206,9 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
 
 def _abstract_params(config: dict, folder: str):
   """The abstract ``nnx.Param`` state of the network a checkpoint's ``config.json`` describes."""
+  if isinstance(config, dict) and config.get("model") == action.CHECKPOINT_MODEL and "action" in config:
+    spec = action.ActionCNABUConfig.from_dict(config["action"])
+    return nnx.split(nnx.eval_shape(lambda: action.ActionCNABU(spec, rngs=nnx.Rngs(0))), nnx.Param)[1]
   if isinstance(config, dict) and config.get("model") == fevmf.CHECKPOINT_MODEL and "fevmf" in config:
     net = fevmf.FEVMFConfig.from_dict(config["fevmf"])
     return nnx.split(nnx.eval_shape(lambda: fevmf.FEVMF(net, rngs=nnx.Rngs(0))), nnx.Param)[1]
