@@ -67,10 +67,9 @@ batch of examples run in lockstep as one batched program per stage (`eval.episod
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -451,77 +450,22 @@ def generate_action_data(out: str, config: ActionDataConfig | None = None, seed:
 
 
 # ---------------------------------------------------------------------------------------------- reading
-class ActionDataset:
-  """Read an action dataset: examples as dicts of numpy arrays (module docstring's keys).
+class ActionDataset(shard_io.ShardedExamples):
+  """Read an action dataset: examples as dicts of numpy arrays (module docstring's keys; the reading is
+  `shards.ShardedExamples`'). Its ``config`` holds ``data`` (the `ActionDataConfig` as JSON with ``grid``:
+  `GridSpec.to_dict`), ``preset``, ``library`` and ``checkpoints``.
 
-  Args:
-    root: the dataset folder.
-    allow_incomplete: open an unfinished dataset (its completed shards).
-    verify: check every shard's size and sha256 on open.
-    cache_shards: decoded shards kept in memory.
+  Args: as `shards.ShardedExamples`.
 
   Raises:
     ValueError: not an action dataset; see `shards.ShardedDataset`.
   """
 
-  def __init__(self, root: str, allow_incomplete: bool = False, verify: bool = False, cache_shards: int = 4):
-    self.root = root
-    self.data = shard_io.ShardedDataset(root, allow_incomplete=allow_incomplete, verify=verify)
-    if self.data.manifest.get("name") != DATASET_NAME:
-      raise ValueError(f"root: {root!r} holds {self.data.manifest.get('name')!r}, not a {DATASET_NAME} dataset")
-    counts = [self.data.manifest["shards"][str(i)]["num_examples"] for i in self.data.indices]
-    self._starts = np.cumsum([0] + counts)
-    self._cache: collections.OrderedDict = collections.OrderedDict()
-    self._cache_size = max(1, int(cache_shards))
-
-  @property
-  def manifest(self) -> dict:
-    return self.data.manifest
-
-  @property
-  def config(self) -> dict:
-    """The job's record: ``data`` (the `ActionDataConfig` as JSON with ``grid``: `GridSpec.to_dict`),
-    ``preset``, ``library``, ``checkpoints``."""
-    return self.data.config
+  NAME = DATASET_NAME
 
   @property
   def skill(self) -> str:
     return self.config["data"]["skill"]
-
-  @property
-  def seed(self) -> int:
-    return int(self.data.manifest["seed"])
-
-  def __len__(self) -> int:
-    return int(self._starts[-1])
-
-  def _shard(self, position: int, keys: tuple | None) -> dict[str, np.ndarray]:
-    key = (position, keys)
-    if key in self._cache:
-      self._cache.move_to_end(key)
-      return self._cache[key]
-    with np.load(self.data.path(self.data.indices[position]), allow_pickle=False) as z:
-      arrays = {k: np.asarray(z[k]) for k in (keys if keys is not None else z.files)}
-    self._cache[key] = arrays
-    while len(self._cache) > self._cache_size:
-      self._cache.popitem(last=False)
-    return arrays
-
-  def example(self, i: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-    """Example ``i`` (in shard order), optionally only ``keys``."""
-    n = len(self)
-    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -n <= i < n:
-      raise IndexError(f"example index {i!r} outside 0..{n - 1}")
-    i = int(i) % n
-    pos = int(np.searchsorted(self._starts, i, side="right") - 1)
-    arrays = self._shard(pos, None if keys is None else tuple(sorted(keys)))
-    return {k: v[i - int(self._starts[pos])] for k, v in arrays.items()}
-
-  __getitem__ = example
-
-  def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
-    for i in range(len(self)):
-      yield self.example(i)
 
 
 def dataset_summary(root: str) -> dict:

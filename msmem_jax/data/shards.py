@@ -41,6 +41,7 @@ concatenate, `verify`).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import datetime
 import fcntl
@@ -57,9 +58,9 @@ from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["MANIFEST_NAME", "DatasetBusy", "DatasetExists", "ShardJob", "ShardedDataset", "config_hash",
-           "existing_manifests", "file_sha256", "library_versions", "merge_parts", "npz_bytes", "part_manifest_name",
-           "part_shards", "read_manifest", "shard_filename", "write_atomic", "write_shards"]
+__all__ = ["MANIFEST_NAME", "DatasetBusy", "DatasetExists", "ShardJob", "ShardedDataset", "ShardedExamples",
+           "config_hash", "existing_manifests", "file_sha256", "library_versions", "merge_parts", "npz_bytes",
+           "part_manifest_name", "part_shards", "read_manifest", "shard_filename", "write_atomic", "write_shards"]
 
 logger = logging.getLogger(__name__)
 
@@ -728,3 +729,78 @@ class ShardedDataset:
       return {}
     names = keys if keys is not None else sorted(parts[0])
     return {k: np.concatenate([p[k] for p in parts]) for k in names}
+
+
+class ShardedExamples:
+  """Examples of one named dataset of `write_shards` by index: dicts of numpy arrays, decoded shards kept in memory
+  (least recently used first out). Subclasses set `NAME`, the manifest's ``name`` they read
+  (`msmem_jax.data.map_data.MapDataset`, `msmem_jax.data.action_data.ActionDataset`).
+
+  Args:
+    root: the dataset folder.
+    allow_incomplete: open an unfinished dataset (its completed shards).
+    verify: check every shard's size and sha256 on open.
+    cache_shards: decoded shards kept in memory.
+
+  Raises:
+    ValueError: the folder holds another dataset; see `ShardedDataset`.
+  """
+
+  NAME = ""
+
+  def __init__(self, root: str, allow_incomplete: bool = False, verify: bool = False, cache_shards: int = 4):
+    self.data = ShardedDataset(root, allow_incomplete=allow_incomplete, verify=verify)
+    if self.data.manifest.get("name") != self.NAME:
+      raise ValueError(f"root: {root!r} holds {self.data.manifest.get('name')!r}, not a {self.NAME} dataset")
+    counts = [self.data.manifest["shards"][str(i)]["num_examples"] for i in self.data.indices]
+    self._starts = np.cumsum([0] + counts)
+    self._cache: collections.OrderedDict = collections.OrderedDict()
+    self._cache_size = max(1, int(cache_shards))
+
+  @property
+  def manifest(self) -> dict:
+    return self.data.manifest
+
+  @property
+  def config(self) -> dict:
+    """The job's config record (its ``data`` entry: the job's config as JSON)."""
+    return self.data.config
+
+  @property
+  def seed(self) -> int:
+    return int(self.data.manifest["seed"])
+
+  def __len__(self) -> int:
+    return int(self._starts[-1])
+
+  def _shard(self, position: int, keys: tuple | None) -> dict[str, np.ndarray]:
+    key = (position, keys)
+    if key in self._cache:
+      self._cache.move_to_end(key)
+      return self._cache[key]
+    with np.load(self.data.path(self.data.indices[position]), allow_pickle=False) as z:
+      arrays = {k: np.asarray(z[k]) for k in (keys if keys is not None else z.files)}
+    self._cache[key] = arrays
+    while len(self._cache) > self._cache_size:
+      self._cache.popitem(last=False)
+    return arrays
+
+  def _locate(self, i: int) -> tuple[int, int]:
+    n = len(self)
+    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -n <= i < n:
+      raise IndexError(f"example index {i!r} outside 0..{n - 1}")
+    i = int(i) % n
+    pos = int(np.searchsorted(self._starts, i, side="right") - 1)
+    return pos, i - int(self._starts[pos])
+
+  def example(self, i: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Example ``i`` (in shard order), optionally only ``keys``."""
+    pos, j = self._locate(i)
+    arrays = self._shard(pos, None if keys is None else tuple(sorted(keys)))
+    return {k: v[j] for k, v in arrays.items()}
+
+  __getitem__ = example
+
+  def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+    for i in range(len(self)):
+      yield self.example(i)

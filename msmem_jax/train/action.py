@@ -96,8 +96,8 @@ from msmem_jax.models.losses import (annealing, beta_expected_ce, beta_kl_to_uni
                                      kl_to_uniform)
 from msmem_jax.train import runs
 from msmem_jax.train.loop import FitResult, TrainConfig, fit
-from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, holds_run, preset_fields, record_run, split_by_scene,
-                                  train_command)
+from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, open_data, preset_fields, record_run,
+                                  split_by_scene, start_run, train_command)
 
 __all__ = [
     "ACTION_TRAIN_PRESETS", "ActionBatches", "ActionLoss", "ActionTrainConfig", "BATCH_KEYS", "PRELOAD_BYTES",
@@ -555,28 +555,10 @@ def train_action(data, out_dir: str | os.PathLike, skill: str, preset: str | Act
   _check_skill(skill)
   config = preset if isinstance(preset, ActionTrainConfig) else ActionTrainConfig.preset(preset)
   check_run_args(seed, steps)
-  train_cfg = dataclasses.replace(config.train, seed=int(seed))
-  if progress is not None:
-    train_cfg = dataclasses.replace(train_cfg, progress=bool(progress))
-  config = dataclasses.replace(config, train=train_cfg)
-  out_dir = os.fspath(out_dir)
-  existing = holds_run(out_dir)
-  if existing is not None and not resume:
-    raise ValueError(f"{out_dir} already holds a run ({existing}): pass resume=True (--resume) to continue it, or "
-                     f"choose another output folder")
-  if isinstance(data, (str, os.PathLike)):
-    data_dir = os.path.abspath(os.fspath(data))
-    if not os.path.isdir(data_dir):
-      raise FileNotFoundError(f"{data_dir}: no such dataset folder (make one with msmem generate actions --skill "
-                              f"{skill} --out DIR)")
-    if open_dataset is None:
-      raise ValueError("a dataset folder needs open_dataset=msmem_jax.data.action_data.ActionDataset (msmem_jax.train "
-                       "does not import the data side), or pass an opened dataset")
-    dataset = open_dataset(data_dir)
-  else:
-    dataset = data
-    root = getattr(getattr(dataset, "data", None), "root", None) or getattr(dataset, "root", None)
-    data_dir = os.path.abspath(root) if isinstance(root, (str, os.PathLike)) else None
+  config, out_dir = start_run(config, seed, progress, out_dir, resume)
+  train_cfg = config.train
+  dataset, data_dir = open_data(data, open_dataset, f"msmem generate actions --skill {skill}",
+                                "msmem_jax.data.action_data.ActionDataset", "dataset")
 
   spec = data_spec(dataset)
   grid = spec["grid"]

@@ -50,8 +50,8 @@ from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.models.fevmf import FEVMF, FEVMFConfig, fevmf_loss, model_config, point_features
 from msmem_jax.models.ptv3 import PTv3Config, parameter_count
 from msmem_jax.train.loop import ArrayBatches, FitResult, TrainConfig, fit
-from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, holds_run, preset_fields, record_run,
-                                  split_by_scene, train_command)
+from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, preset_fields, record_run, split_by_scene,
+                                  start_run, train_command)
 
 __all__ = [
     "EXAMPLE_KEYS", "FEVMF_TRAIN_PRESETS", "FEVMFLoss", "FEVMFTrainConfig", "FlaggedBatches", "RUN_CONFIG_NAME",
@@ -304,15 +304,8 @@ def train_fevmf(data, out_dir: str | os.PathLike, preset: str | FEVMFTrainConfig
   """
   config = preset if isinstance(preset, FEVMFTrainConfig) else FEVMFTrainConfig.preset(preset)
   check_run_args(seed, steps)
-  train_cfg = dataclasses.replace(config.train, seed=int(seed))
-  if progress is not None:
-    train_cfg = dataclasses.replace(train_cfg, progress=bool(progress))
-  config = dataclasses.replace(config, train=train_cfg)
-  out_dir = os.fspath(out_dir)
-  existing = holds_run(out_dir)
-  if existing is not None and not resume:
-    raise ValueError(f"{out_dir} already holds a run ({existing}): pass resume=True (--resume) to continue it, or "
-                     f"choose another output folder")
+  config, out_dir = start_run(config, seed, progress, out_dir, resume)
+  train_cfg = config.train
   arrays, record, data_dir, data_seed = _load(data, open_dataset)
   n = check_arrays(arrays)
   grid = dataset_grid(record)

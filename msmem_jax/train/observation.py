@@ -72,8 +72,8 @@ from msmem_jax.models.losses import cnabu_loss
 from msmem_jax.models.observation import encode_observation
 from msmem_jax.train import runs
 from msmem_jax.train.loop import FitResult, TrainConfig, fit
-from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, holds_run, preset_fields, record_run,
-                                  split_by_scene, train_command)
+from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, open_data, preset_fields, record_run,
+                                  split_by_scene, start_run, train_command)
 
 __all__ = [
     "BATCH_KEYS", "OBSERVATION_PRESETS", "ObservationLoss", "ObservationTrainConfig", "RUN_CONFIG_NAME",
@@ -473,27 +473,10 @@ def train_observation(data, out_dir: str | os.PathLike, preset: str | Observatio
   config = preset if isinstance(preset, ObservationTrainConfig) else ObservationTrainConfig.preset(preset)
   check_run_args(seed, steps)
   _fraction("val_fraction", val_fraction, upper_open=True)
-  train_cfg = dataclasses.replace(config.train, seed=int(seed))
-  if progress is not None:
-    train_cfg = dataclasses.replace(train_cfg, progress=bool(progress))
-  config = dataclasses.replace(config, train=train_cfg)
-  out_dir = os.fspath(out_dir)
-  existing = holds_run(out_dir)
-  if existing is not None and not resume:
-    raise ValueError(f"{out_dir} already holds a run ({existing}): pass resume=True (--resume) to continue it, or "
-                     f"choose another output folder")
-  if isinstance(data, (str, os.PathLike)):
-    data_dir = os.path.abspath(os.fspath(data))
-    if not os.path.isdir(data_dir):
-      raise FileNotFoundError(f"{data_dir}: no such dataset folder (make one with msmem generate maps --out DIR)")
-    if open_dataset is None:
-      raise ValueError("a dataset folder needs open_dataset=msmem_jax.data.map_data.MapDataset (msmem_jax.train "
-                       "does not import the data side), or pass an opened MapDataset")
-    dataset = open_dataset(data_dir)
-  else:
-    dataset = data
-    root = getattr(getattr(dataset, "data", None), "root", None)
-    data_dir = os.path.abspath(root) if root else None
+  config, out_dir = start_run(config, seed, progress, out_dir, resume)
+  train_cfg = config.train
+  dataset, data_dir = open_data(data, open_dataset, "msmem generate maps", "msmem_jax.data.map_data.MapDataset",
+                                "MapDataset")
 
   spec = data_spec(dataset)
   grid, intrinsics, stride = spec["grid"], spec["intrinsics"], spec["obs_stride"]

@@ -1,9 +1,9 @@
-"""What every network's training job shares around `loop.fit`: its presets, its arguments, the scene split, the
-run folder's ``config.json`` (the record of the model, training and data configs and of every command that ran
-the job) and the one-line summary.
+"""What every network's training job shares around `loop.fit`: its presets, its arguments and start (`start_run`,
+`open_data`), the scene split, the run folder's ``config.json`` (the record of the model, training and data configs
+and of every command that ran the job) and the one-line summary.
 
-`train.observation` (σ_o) and `train.grasp` (FE-vMF) call these; each keeps only what is its own (its losses,
-batches and records).
+`train.observation` (σ_o), `train.grasp` (FE-vMF) and `train.action` (σ_p, σ_g) call these; each keeps only what is
+its own (its losses, batches and records).
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import numpy as np
 from msmem_jax.train import checkpoint as ckpt
 from msmem_jax.train.loop import CHECKPOINTS_DIR, METRICS_NAME, RESUMABLE_CHANGES, FitResult, TrainConfig
 
-__all__ = ["RUN_CONFIG_NAME", "check_run_args", "holds_run", "preset_fields", "record_run", "run_summary",
-           "split_by_scene", "train_command", "write_json"]
+__all__ = ["RUN_CONFIG_NAME", "check_run_args", "holds_run", "open_data", "preset_fields", "record_run",
+           "run_summary", "split_by_scene", "start_run", "train_command", "write_json"]
 
 #: The run folder's description (the model, training and data configs and the commands).
 RUN_CONFIG_NAME = "config.json"
@@ -90,6 +90,51 @@ def holds_run(out_dir: str) -> str | None:
     if os.path.exists(os.path.join(out_dir, name)):
       return os.path.join(out_dir, name)
   return None
+
+
+def start_run(config, seed: int, progress: bool | None, out_dir, resume: bool):
+  """``(config, out_dir)`` of a training job: ``config`` (a trainer's config with a ``train`` `TrainConfig`) with the
+  run's ``seed`` and, unless None, ``progress``; ``out_dir`` as a str.
+
+  Raises:
+    ValueError: ``out_dir`` already holds a run (`holds_run`) and ``resume`` is False.
+  """
+  train_cfg = dataclasses.replace(config.train, seed=int(seed))
+  if progress is not None:
+    train_cfg = dataclasses.replace(train_cfg, progress=bool(progress))
+  config = dataclasses.replace(config, train=train_cfg)
+  out_dir = os.fspath(out_dir)
+  existing = holds_run(out_dir)
+  if existing is not None and not resume:
+    raise ValueError(f"{out_dir} already holds a run ({existing}): pass resume=True (--resume) to continue it, or "
+                     f"choose another output folder")
+  return config, out_dir
+
+
+def open_data(data, open_dataset, job: str, reader: str, opened: str):
+  """``(dataset, folder or None)`` of a trainer's ``data`` argument: a folder opened with ``open_dataset`` (the
+  data side's reader, which `msmem_jax.train` does not import), or an opened dataset (its folder, when it has one,
+  from ``dataset.data.root``).
+
+  Args:
+    job: the data job's command, for the missing-folder message (``msmem generate maps``).
+    reader: the reader to pass, for the message (``msmem_jax.data.map_data.MapDataset``).
+    opened: what may be passed instead, for the message (``MapDataset``).
+
+  Raises:
+    FileNotFoundError: ``data`` is a folder that does not exist.
+    ValueError: a folder without ``open_dataset``.
+  """
+  if isinstance(data, (str, os.PathLike)):
+    folder = os.path.abspath(os.fspath(data))
+    if not os.path.isdir(folder):
+      raise FileNotFoundError(f"{folder}: no such dataset folder (make one with {job} --out DIR)")
+    if open_dataset is None:
+      raise ValueError(f"a dataset folder needs open_dataset={reader} (msmem_jax.train does not import the data side), "
+                       f"or pass an opened {opened}")
+    return open_dataset(folder), folder
+  root = getattr(getattr(data, "data", None), "root", None)
+  return data, (os.path.abspath(root) if root else None)
 
 
 def write_json(path: str, obj) -> None:
