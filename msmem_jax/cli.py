@@ -799,6 +799,9 @@ def _train_parser(sub, fmt) -> None:
     a.add_argument("--geometric-input", choices=("on", "off"), default=None,
                    help="also feed the network the geometric rule's prediction (models.action, 'Geometric input') "
                         "(default: the preset's)")
+    a.add_argument("--voxel-change", choices=("on", "off"), default=None,
+                   help="also predict the change per voxel and mix the occupancy per voxel (models.action, "
+                        "'Voxel change') (default: the preset's)")
     a.add_argument("--no-progress", action="store_true", help="no progress bar")
     a.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                    help="JAX compilation cache folder; '' for none (default: %(default)s)")
@@ -964,8 +967,9 @@ def _train_action(args, argv) -> int:
 
   done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
   over = {} if args.focus is None else dict(focus=args.focus)
-  if args.geometric_input is not None:
-    over["geometric_input"] = args.geometric_input == "on"
+  for name in ("geometric_input", "voxel_change"):
+    if getattr(args, name) is not None:
+      over[name] = getattr(args, name) == "on"
   preset = action.ActionTrainConfig.preset(args.preset, **over) if over else args.preset
   result = action.train_action(args.data, args.out, args.model, preset, init=args.init, resume=args.resume,
                                steps=args.steps, val_fraction=args.val_fraction, seed=args.seed,

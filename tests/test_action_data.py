@@ -155,9 +155,35 @@ def test_job_writes_reads_and_resumes(tmp_path, resources):
     AD.ActionDataset(root)
 
 
+def test_workers_write_the_single_writer_bytes(tmp_path, capsys):
+  """``--workers 2``: two part writers (child processes) and the merge make the dataset a single writer makes."""
+  serial = str(tmp_path / "serial")
+  AD.generate_action_data(serial, _config("push", shard_size=1), seed=1234, progress=False)
+  out = str(tmp_path / "workers")
+  argv = ["generate", "actions", "--skill", "push", "--out", out, "--preset", "tiny", "--samples", "2", "--shard-size",
+          "1", "--views", "1", "3", "--predictor", "geometric", "--proposer", "geometric", "--seed", "1234",
+          "--no-progress", "--workers", "2", "--jax-cache", jax.config.jax_compilation_cache_dir]
+  assert cli.main(argv) == 0, capsys.readouterr().err
+  summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  assert summary["workers"] == 2 and summary["examples"] == 2 and summary["complete"]
+  assert summary["stage_seconds"] and all(v >= 0 for v in summary["stage_seconds"].values())
+  a, b = AD.ActionDataset(serial).manifest, AD.ActionDataset(out).manifest
+  assert {k: v["sha256"] for k, v in a["shards"].items()} == {k: v["sha256"] for k, v in b["shards"].items()}
+  assert sorted(os.listdir(out)) == sorted(os.listdir(serial))  # the part manifests are merged away
+  assert cli.main(argv) == 2 and "--resume" in capsys.readouterr().err
+  assert action_cli._worker_argv(["--out", "d", "--workers", "3", "--seed", "7"], 1, 3) == [
+      "--out", "d", "--seed", "7", "--no-progress", "--process-index", "1", "--process-count", "3"]
+
+
 def test_cli_refusals_before_jax_loads(tmp_path):
   proc, last = cli_probe.probe(["generate", "actions", "--help"])
   assert last == "PROBE 0 []", proc.stderr
+  for bad, match in ((["--workers", "0"], "--workers must be a positive"),
+                     (["--process-index", "0"], "go together"),
+                     (["--process-index", "2", "--process-count", "2"], "must lie in 0..1"),
+                     (["--workers", "2", "--process-index", "0", "--process-count", "2"], "drop --process-index")):
+    bad_proc, bad_last = cli_probe.probe(["generate", "actions", "--skill", "push", "--out", str(tmp_path / "x")] + bad)
+    assert bad_last.startswith("PROBE 2 []") and match in bad_proc.stderr, (bad, bad_proc.stderr)
   assert "--skill" in proc.stdout and "--resume" in proc.stdout
   proc, last = cli_probe.probe(["generate", "actions", "--out", str(tmp_path / "x")])
   assert last == "PROBE 2 []" and "--skill is required" in proc.stderr

@@ -469,6 +469,64 @@ def test_metrics_against_numpy():
   assert float(T.ActionLoss.metrics(out, same)["changed_iou"]) == 1.0
 
 
+def test_voxel_change_mixes_the_occupancy_per_voxel_and_is_trained_per_voxel(sigma_o):
+  """``voxel_change``: the occupancy mixes per voxel with the voxels' own gated d, the Dirichlet with the column's;
+  the module starts as σ_o with every voxel near d_0; the voxel term of the loss and its metric against numpy."""
+  rng = np.random.default_rng(21)
+  shape, nz = (2, 3, 4), 5
+  p_occ, n_occ = (rng.uniform(0.2, 30, shape + (nz, 2)) for _ in range(2))
+  p_sem, n_sem = (rng.uniform(0.2, 30, shape + (C,)) for _ in range(2))
+  change, voxel = rng.uniform(1, 20, shape + (2,)), rng.uniform(1, 20, shape + (nz, 2))
+  d, dv = change[..., 0] / change.sum(-1), voxel[..., 0] / voxel.sum(-1)
+  t = 0.45
+  dv_g, d_g = np.where(dv > t, dv, 0.0), np.where(d > t, d, 0.0)
+  occ, sem = M.mix_evidence(p_occ, p_sem, n_occ, n_sem, change, t, voxel_change=voxel)
+  np.testing.assert_allclose(np.asarray(occ), (1 - dv_g)[..., None] * p_occ + dv_g[..., None] * n_occ, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(sem), (1 - d_g)[..., None] * p_sem + d_g[..., None] * n_sem, rtol=1e-5)
+  assert ((dv <= t) & (d > t)[..., None]).any() and ((dv > t) & (d <= t)[..., None]).any()  # the gates disagree
+
+  cfg = M.ActionCNABUConfig("push", OBS, voxel_change=True)
+  assert cfg.out_features == 2 * OBS.nz + C + 2 + 2 * OBS.nz
+  assert M.ActionCNABUConfig.from_dict(cfg.to_dict()) == cfg
+  old = cfg.to_dict()
+  del old["voxel_change"]  # a checkpoint written before the field existed
+  assert M.ActionCNABUConfig.from_dict(old).voxel_change is False
+  act = M.init_from_observation(cfg, sigma_o, nnx.Rngs(0))
+  occ_in, sem_in, swept = _random_belief(jax.random.key(1))
+  out = _apply(act, occ_in, sem_in, swept, *_maps())
+  ref_occ, _ = _run_sigma_o(*nnx.split(sigma_o), occ_in, sem_in)
+  np.testing.assert_allclose(np.asarray(out.net_occupancy), np.asarray(ref_occ), rtol=1e-5, atol=1e-5)
+  assert out.voxel_change.shape == occ_in.shape
+  v = np.asarray(M.change_probability(out.voxel_change))
+  assert np.abs(v - cfg.initial_change).max() < cfg.initial_change and v.std() > 0  # near d_0, not constant
+  assert np.asarray(out.occupancy).tolist() == np.asarray(occ_in, np.float32).tolist()  # all gated: the prior
+  single = _apply(act, occ_in[0], sem_in[0], swept[0], *(m[0] for m in _maps()))
+  np.testing.assert_allclose(np.asarray(single.voxel_change), np.asarray(out.voxel_change[0]), rtol=1e-5)
+
+  b, nx, ny = 2, 3, 4
+  gt_b, gt_a = rng.uniform(size=(2, b, nx, ny, nz)) < 0.4
+  maps = dict(occupancy=rng.uniform(0.5, 20, (b, nx, ny, nz, 2)), semantic=rng.uniform(0.5, 20, (b, nx, ny, C)),
+              gt_occupancy_before=gt_b, gt_occupancy_after=gt_a, gt_class_after=rng.integers(0, C, (b, nx, ny)),
+              changed=rng.uniform(size=(b, nx, ny)) < 0.3)
+  o = M.ActionOutput(*(jnp.asarray(x, jnp.float32) for x in (
+      rng.uniform(0.5, 20, (b, nx, ny, nz, 2)), rng.uniform(0.5, 20, (b, nx, ny, C)), rng.uniform(1, 10, (b, nx, ny, 2)),
+      rng.uniform(0.5, 20, (b, nx, ny, nz, 2)), rng.uniform(0.5, 20, (b, nx, ny, C)),
+      rng.uniform(1, 10, (b, nx, ny, nz, 2)))))
+  maps = {k: jnp.asarray(x) for k, x in maps.items()}
+  loss_fn = T.ActionLoss(GRID, "push", consistency_weight=0.01, kl_max=0.8, kl_ramp_steps=10)
+  got = loss_fn.terms(o, maps, 5, 2.0)
+  without = loss_fn.terms(o._replace(voxel_change=None), maps, 5, 2.0)
+  vc = np.asarray(o.voxel_change, np.float64)
+  true = gt_a ^ gt_b
+  want = _beta_terms(vc[..., 0], vc[..., 1], true.astype(float), 0.8 * 5 / 10).mean()
+  assert float(got["voxel_change_loss"]) == pytest.approx(want, rel=2e-5)
+  assert "voxel_change_loss" not in without
+  assert float(got["loss"]) == pytest.approx(float(without["loss"]) + want, rel=2e-5)
+  said = vc[..., 0] / vc.sum(-1) > 0.5
+  metric = T.ActionLoss.metrics(o, maps)["voxel_change_iou"]
+  assert float(metric) == pytest.approx((said & true).sum() / (said | true).sum(), rel=1e-6)
+
+
 def test_mirror_flips_every_map_together():
   ds = FakeActions("push", n=2)
   batch = T.ActionBatches(ds, "push", [0, 1], 2, shuffle=False)(0, 0)

@@ -151,6 +151,8 @@ class ActionCNABUConfig:
       "Geometric input"; not in MEM).
     change_threshold: a column whose change probability ``d`` is at most this keeps the prior belief exactly
       (module docstring, "The change gate"; 0: MEM's soft mixing everywhere).
+    voxel_change: also predict a change probability per voxel and mix the occupancy per voxel with it (module
+      docstring, "Voxel change"; not in MEM). The column's ``d`` still mixes the cell's Dirichlet.
   """
 
   skill: str
@@ -160,6 +162,7 @@ class ActionCNABUConfig:
   change_scale: float = 10.0
   geometric_input: bool = False
   change_threshold: float = 0.5
+  voxel_change: bool = False
 
   def __post_init__(self):
     if self.skill not in SKILLS:
@@ -176,8 +179,9 @@ class ActionCNABUConfig:
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= t < 1.0:
       raise ValueError(f"ActionCNABUConfig.change_threshold must be a number in [0, 1), got {t!r}")
     object.__setattr__(self, "change_threshold", float(t))
-    if not isinstance(self.geometric_input, bool):
-      raise ValueError(f"ActionCNABUConfig.geometric_input must be a bool, got {self.geometric_input!r}")
+    for name in ("geometric_input", "voxel_change"):
+      if not isinstance(getattr(self, name), bool):
+        raise ValueError(f"ActionCNABUConfig.{name} must be a bool, got {getattr(self, name)!r}")
 
   # ------------------------------------------------------------------------------------ channels
   @property
@@ -200,9 +204,15 @@ class ActionCNABUConfig:
     return self.observation.in_features + self.extra_features
 
   @property
+  def change_features(self) -> int:
+    """The head's change channels (its last ones): the column's ``(e_c, e_u)``, then with ``voxel_change`` the
+    voxels' (``2·nz``, channel ``2z`` changed and ``2z + 1`` unchanged, like the Beta channels)."""
+    return 2 + (2 * self.nz if self.voxel_change else 0)
+
+  @property
   def out_features(self) -> int:
-    """Head channels: ``2·nz`` (Beta) ``+ C`` (Dirichlet) ``+ 2`` (changed, unchanged evidence)."""
-    return 2 * self.nz + self.n_classes + 2
+    """Head channels: ``2·nz`` (Beta) ``+ C`` (Dirichlet) ``+`` `change_features`."""
+    return 2 * self.nz + self.n_classes + self.change_features
 
   def change_bias(self) -> tuple[float, float]:
     """``(b_c, b_u)``: the change logits that give the change probability ``initial_change`` (module docstring; the
@@ -272,6 +282,7 @@ class ActionOutput(NamedTuple):
     change: ``(…, nx, ny, 2)`` the change evidence ``(e_c, e_u)`` (changed, unchanged).
     net_occupancy: ``(…, nx, ny, nz, 2)`` the network's own Beta evidence (before mixing).
     net_semantic: ``(…, nx, ny, C)`` the network's own Dirichlet (before mixing).
+    voxel_change: ``(…, nx, ny, nz, 2)`` the voxels' change evidence with ``voxel_change``, else None.
   """
 
   occupancy: jax.Array
@@ -279,6 +290,7 @@ class ActionOutput(NamedTuple):
   change: jax.Array
   net_occupancy: jax.Array
   net_semantic: jax.Array
+  voxel_change: jax.Array | None = None
 
 
 def change_probability(change):
@@ -287,23 +299,31 @@ def change_probability(change):
   return change[..., 0] / (change[..., 0] + change[..., 1])
 
 
-def mix_evidence(prior_occupancy, prior_semantic, net_occupancy, net_semantic, change, threshold: float = 0.0):
+def mix_evidence(prior_occupancy, prior_semantic, net_occupancy, net_semantic, change, threshold: float = 0.0,
+                 voxel_change=None):
   r"""MEM's evidence mixing (module docstring): ``(1 − d)·prior + d·net`` per column, ``d`` = `change_probability`,
-  with the change gate: ``d`` is taken as 0 where it is at most ``threshold`` (0: no gate).
+  with the change gate: ``d`` is taken as 0 where it is at most ``threshold`` (0: no gate). With
+  ``voxel_change`` the occupancy mixes per voxel with the voxels' own ``d`` (gated alike) and only the Dirichlet
+  with the column's.
 
   Args:
     prior_occupancy, net_occupancy: ``(…, nx, ny, nz, 2)`` Beta evidence.
     prior_semantic, net_semantic: ``(…, nx, ny, C)`` Dirichlet concentrations.
     change: ``(…, nx, ny, 2)`` change evidence ``(e_c, e_u)``.
     threshold: the gate (`ActionCNABUConfig.change_threshold`).
+    voxel_change: ``(…, nx, ny, nz, 2)`` per-voxel change evidence, or None (per column).
 
   Returns:
     ``(occupancy (…, nx, ny, nz, 2), semantic (…, nx, ny, C))``.
   """
-  d = change_probability(change)
-  if threshold > 0:
-    d = jnp.where(d > threshold, d, 0.0)
-  occ = (1.0 - d)[..., None, None] * prior_occupancy + d[..., None, None] * net_occupancy
+
+  def gated(ch):
+    d = change_probability(ch)
+    return jnp.where(d > threshold, d, 0.0) if threshold > 0 else d
+
+  d = gated(change)
+  dv = d[..., None] if voxel_change is None else gated(voxel_change)
+  occ = (1.0 - dv)[..., None] * prior_occupancy + dv[..., None] * net_occupancy
   sem = (1.0 - d)[..., None] * prior_semantic + d[..., None] * net_semantic
   return occ, sem
 
@@ -359,13 +379,14 @@ class ActionCNABU(nnx.Module):
     kw = dict(norm=o.norm, groups=o.norm_groups, activation=o.activation, rngs=rngs)
     self.trunk = UNet2D(config.in_features, config.out_features, o.widths, **kw)
     head = self.trunk.head
+    n = config.change_features
     kernel = head.kernel[...]
-    head.kernel[...] = kernel.at[..., -2:].set(kernel[..., -2:] / config.change_scale)
-    bias = jnp.asarray(config.change_bias(), jnp.float32) / config.change_scale
-    head.bias[...] = head.bias[...].at[-2:].set(bias.astype(head.bias.dtype))
+    head.kernel[...] = kernel.at[..., -n:].set(kernel[..., -n:] / config.change_scale)
+    bias = jnp.tile(jnp.asarray(config.change_bias(), jnp.float32), n // 2) / config.change_scale
+    head.bias[...] = head.bias[...].at[-n:].set(bias.astype(head.bias.dtype))
     if o.input_skip:
       self.trunk_skip = nnx.Conv(config.in_features, config.out_features, (1, 1), use_bias=False, rngs=rngs)
-      self.trunk_skip.kernel[...] = self.trunk_skip.kernel[...].at[..., -2:].set(0.0)
+      self.trunk_skip.kernel[...] = self.trunk_skip.kernel[...].at[..., -n:].set(0.0)
 
   def _evidence(self, x):
     o = self.config.observation
@@ -447,12 +468,14 @@ class ActionCNABU(nnx.Module):
     k = 2 * o.nz
     net_occ = self._evidence(unpack_heights(y[..., :k], 2))
     net_sem = self._evidence(y[..., k:k + o.n_classes])
-    change = self._evidence(c.change_scale * y[..., k + o.n_classes:])
+    j = k + o.n_classes
+    change = self._evidence(c.change_scale * y[..., j:j + 2])
+    voxel = self._evidence(c.change_scale * unpack_heights(y[..., j + 2:], 2)) if c.voxel_change else None
     occ, sem = mix_evidence(jnp.asarray(occupancy, jnp.float32), jnp.asarray(semantic, jnp.float32), net_occ, net_sem,
-                            change, c.change_threshold if gate else 0.0)
-    out = ActionOutput(occ, sem, change, net_occ, net_sem)
+                            change, c.change_threshold if gate else 0.0, voxel_change=voxel)
+    out = ActionOutput(occ, sem, change, net_occ, net_sem, voxel)
     if single:
-      return ActionOutput(*(a[0] for a in out))
+      return ActionOutput(*(None if a is None else a[0] for a in out))
     return out
 
   # --------------------------------------------------------------------------- predictor methods
@@ -576,22 +599,9 @@ def load_action_cnabu(path: str | os.PathLike) -> ActionCNABU:
     ValueError: the checkpoint is corrupt, its ``config.json`` is not an action CNABU's (``model`` must be
       `CHECKPOINT_MODEL`, ``action`` an `ActionCNABUConfig.to_dict`), or its weights do not fit that config.
   """
-  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
-  from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train.loop import restore_module  # pylint: disable=import-outside-toplevel
 
   if path is None:
     raise FileNotFoundError(f"no trained push / grasp CNABU ships with this installation; train one: {TRAIN_COMMAND}")
-  found = find_checkpoint(path)
-  record = ckpt.load_config(found)
-  where = os.path.join(found, ckpt.CONFIG_NAME)
-  if not isinstance(record, dict) or record.get("model") != CHECKPOINT_MODEL or "action" not in record:
-    raise ValueError(f"{where}: not an {CHECKPOINT_MODEL} checkpoint (config.json needs \"model\": "
-                     f"\"{CHECKPOINT_MODEL}\" and \"action\": the ActionCNABUConfig)")
-  try:
-    config = ActionCNABUConfig.from_dict(record["action"])
-  except (TypeError, ValueError) as e:
-    raise ValueError(f"{where}: bad action CNABU config ({e})") from None
-  abstract = nnx.eval_shape(lambda: ActionCNABU(config, rngs=nnx.Rngs(0)))
-  graphdef, params_like = nnx.split(abstract, nnx.Param)
-  params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
-  return nnx.merge(graphdef, params)
+  return restore_module(path, CHECKPOINT_MODEL, "action", ActionCNABUConfig.from_dict,
+                             lambda c, rngs: ActionCNABU(c, rngs=rngs), "action CNABU").module()

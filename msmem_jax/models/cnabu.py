@@ -571,28 +571,16 @@ def load_learned_predictor(
     ValueError: the checkpoint is corrupt, or its ``config.json`` is not an `ObservationCNABU`'s (``model`` must
       be `CHECKPOINT_MODEL`, ``cnabu`` a `CNABUConfig.to_dict`), or its weights do not fit that config.
   """
-  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train.loop import restore_module  # pylint: disable=import-outside-toplevel
 
   if path is None:
     if not os.path.isdir(DEFAULT_CHECKPOINT):
       raise FileNotFoundError(f"no trained σ_o checkpoint ships with this installation (looked in {DEFAULT_CHECKPOINT}). "
                               f"Train one: {TRAIN_COMMAND}; then load it with LearnedPredictor.load('runs/sigma_o')")
     path = DEFAULT_CHECKPOINT
-  from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
-
-  found = find_checkpoint(path)
-  config = ckpt.load_config(found)
-  where = os.path.join(found, ckpt.CONFIG_NAME)
-  if not isinstance(config, dict) or config.get("model") != CHECKPOINT_MODEL or "cnabu" not in config:
-    raise ValueError(f"{where}: not an {CHECKPOINT_MODEL} checkpoint (config.json needs \"model\": "
-                     f"\"{CHECKPOINT_MODEL}\" and \"cnabu\": the CNABUConfig)")
-  try:
-    cnabu = CNABUConfig.from_dict(config["cnabu"])
-  except (TypeError, ValueError) as e:
-    raise ValueError(f"{where}: bad CNABU config ({e})") from None
-  abstract = nnx.eval_shape(lambda: ObservationCNABU(cnabu, rngs=nnx.Rngs(0)))
-  graphdef, params_like = nnx.split(abstract, nnx.Param)
-  params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
+  got = restore_module(path, CHECKPOINT_MODEL, "cnabu", CNABUConfig.from_dict,
+                            lambda c, rngs: ObservationCNABU(c, rngs=rngs), "CNABU")
+  config, where = got.record, got.where
   calibration = config.get("calibration") or {}
   try:
     temperature = float(calibration.get("occupancy_temperature", 1.0))
@@ -600,7 +588,7 @@ def load_learned_predictor(
     raise ValueError(f"{where}: bad \"calibration\" entry {calibration!r} (want {{\"occupancy_temperature\": T}})") from None
   if not (math.isfinite(temperature) and temperature > 0):
     raise ValueError(f"{where}: calibration.occupancy_temperature must be finite and > 0, got {temperature!r}")
-  pred, state = learned_predictor(nnx.merge(graphdef, params), geometric)
+  pred, state = learned_predictor(got.module(), geometric)
   return dataclasses.replace(pred, occupancy_temperature=temperature), state
 
 

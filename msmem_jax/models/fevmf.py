@@ -418,25 +418,20 @@ def load_fevmf(path: str | os.PathLike | None = None, config: FEVMFProposerConfi
     FileNotFoundError: no checkpoint at ``path`` (for None, the message says how to train one).
     ValueError: the checkpoint is corrupt or not an FE-vMF's, or its weights do not fit its config.
   """
-  from msmem_jax.train import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
-  from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train.loop import restore_module  # pylint: disable=import-outside-toplevel
 
   if path is None:
     if not os.path.isdir(DEFAULT_CHECKPOINT):
       raise FileNotFoundError(f"no trained FE-vMF checkpoint ships with this installation (looked in "
                               f"{DEFAULT_CHECKPOINT}). Train one: {TRAIN_COMMAND}")
     path = DEFAULT_CHECKPOINT
-  found = find_checkpoint(path)
-  record = ckpt.load_config(found)
-  where = os.path.join(found, ckpt.CONFIG_NAME)
-  if not isinstance(record, dict) or record.get("model") != CHECKPOINT_MODEL or "fevmf" not in record:
-    raise ValueError(f"{where}: not an {CHECKPOINT_MODEL} checkpoint (config.json needs \"model\": "
-                     f"\"{CHECKPOINT_MODEL}\" and \"fevmf\": the FEVMFConfig)")
+  got = restore_module(path, CHECKPOINT_MODEL, "fevmf", FEVMFConfig.from_dict,
+                            lambda c, rngs: FEVMF(c, rngs=rngs), "FE-vMF")
+  record, where = got.record, got.where
   try:
-    cfg = FEVMFConfig.from_dict(record["fevmf"])
     grid = GridSpec.from_dict(record["grid"]) if record.get("grid") is not None else None
   except (KeyError, TypeError, ValueError) as e:
-    raise ValueError(f"{where}: bad FE-vMF config ({e})") from None
+    raise ValueError(f"{where}: bad grid ({e})") from None
   cal = record.get("calibration") or {}
   if calibrated and cal:
     try:
@@ -445,7 +440,4 @@ def load_fevmf(path: str | os.PathLike | None = None, config: FEVMFProposerConfi
     except (KeyError, TypeError, ValueError) as e:
       raise ValueError(f"{where}: bad \"calibration\" entry {cal!r} (want affordance_temperature and "
                        f"affordance_bias; {e})") from None
-  abstract = nnx.eval_shape(lambda: FEVMF(cfg, rngs=nnx.Rngs(0)))
-  graphdef, params_like = nnx.split(abstract, nnx.Param)
-  params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
-  return fevmf_proposer(nnx.merge(graphdef, params), config, grid)
+  return fevmf_proposer(got.module(), config, grid)

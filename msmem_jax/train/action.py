@@ -97,7 +97,7 @@ from msmem_jax.models.losses import (annealing, beta_expected_ce, beta_kl_to_uni
 from msmem_jax.train import runs
 from msmem_jax.train.loop import FitResult, TrainConfig, fit
 from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, open_data, preset_fields, record_run,
-                                  split_by_scene, start_run, train_command)
+                                  split_by_scene, start_run, train_command, EpochOrder)
 
 __all__ = [
     "ACTION_TRAIN_PRESETS", "ActionBatches", "ActionLoss", "ActionTrainConfig", "BATCH_KEYS", "PRELOAD_BYTES",
@@ -158,6 +158,8 @@ class ActionTrainConfig:
     mirror: augmentation: probability of the x-mirror of a training example.
     success_only: train σ_g on the successful grasps only (pushes: every example either way).
     geometric_input: the network also sees the geometric rule's prediction (`ActionCNABUConfig.geometric_input`).
+    voxel_change: the network predicts a change per voxel too (`ActionCNABUConfig.voxel_change`), trained by the
+      voxel change term of the loss (module docstring).
     train: the generic loop's `TrainConfig`.
   """
 
@@ -171,6 +173,7 @@ class ActionTrainConfig:
   mirror: float = 0.5
   success_only: bool = True
   geometric_input: bool = False
+  voxel_change: bool = False
   train: TrainConfig = TrainConfig()
 
   def __post_init__(self):
@@ -188,7 +191,7 @@ class ActionTrainConfig:
       raise ValueError(f"ActionTrainConfig.kl_ramp_steps must be a positive integer, got {self.kl_ramp_steps!r}")
     if isinstance(self.mirror, bool) or not isinstance(self.mirror, (int, float)) or not 0 <= self.mirror <= 1:
       raise ValueError(f"ActionTrainConfig.mirror must be a probability in [0, 1], got {self.mirror!r}")
-    for name in ("success_only", "geometric_input"):
+    for name in ("success_only", "geometric_input", "voxel_change"):
       if not isinstance(getattr(self, name), bool):
         raise ValueError(f"ActionTrainConfig.{name} must be a bool, got {getattr(self, name)!r}")
     if not isinstance(self.train, TrainConfig):
@@ -208,7 +211,7 @@ class ActionTrainConfig:
     """The `ActionCNABUConfig` of ``skill`` on the σ_o trunk ``observation``."""
     return ActionCNABUConfig(skill=_check_skill(skill), observation=observation, focus=self.focus,
                              initial_change=self.initial_change, change_scale=self.change_scale,
-                             geometric_input=self.geometric_input)
+                             geometric_input=self.geometric_input, voxel_change=self.voxel_change)
 
   def to_dict(self) -> dict:
     """The config as JSON builtins (its `TrainConfig` nested under ``train``)."""
@@ -278,11 +281,9 @@ PRELOAD_BYTES = 2 * 1024**3
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ActionBatches:
-  """The `loop.BatchSource` of σ_p / σ_g training: batches of an action dataset's examples.
-
-  Epoch ``e`` visits ``examples`` in the order ``numpy.random.default_rng((seed, e)).permutation`` (in the given
-  order when ``shuffle`` is False) and drops the last partial batch, so ``(epoch, index)`` alone fixes a batch.
+class ActionBatches(EpochOrder):
+  """The `loop.BatchSource` of σ_p / σ_g training: batches of an action dataset's examples, in the epoch order of
+  `runs.EpochOrder` (``(epoch, index)`` alone fixes a batch).
   A batch is a dict of numpy arrays with a leading axis of ``batch_size`` examples: `BATCH_KEYS` of the skill
   (``occupancy`` and ``semantic`` float32, ``swept``, the ground truth occupancies and ``changed`` bool,
   ``gt_class_after`` int32, ``start_xy`` / ``end_xy`` float32 for a push), ``index`` (B,) int32 (the dataset's
@@ -313,16 +314,10 @@ class ActionBatches:
 
   def __post_init__(self):
     _check_skill(self.skill)
-    examples = np.asarray(self.examples, np.int64).reshape(-1)
-    if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, (int, np.integer)) or self.batch_size < 1:
-      raise ValueError(f"ActionBatches.batch_size must be a positive integer, got {self.batch_size!r}")
-    if len(examples) < self.batch_size:
-      raise ValueError(f"ActionBatches has {len(examples)} examples, fewer than batch_size={self.batch_size}")
-    object.__setattr__(self, "examples", examples)
-    object.__setattr__(self, "_order", (None, None))
+    self._init_order("ActionBatches")
     memory = None
     if self.preload:
-      stored = np.unique(examples)
+      stored = np.unique(self.examples)
       memory = (stored, self._stack([self.dataset.example(int(i), BATCH_KEYS[self.skill]) for i in stored]))
     object.__setattr__(self, "_memory", memory)
 
@@ -333,25 +328,8 @@ class ActionBatches:
       out[key] = np.stack([np.asarray(e[key]) for e in items]).astype(dtype)
     return out
 
-  @property
-  def steps_per_epoch(self) -> int:
-    """Full batches per epoch."""
-    return len(self.examples) // self.batch_size
-
-  def order(self, epoch: int) -> np.ndarray:
-    """The example indices in ``epoch``'s order."""
-    cached_epoch, cached = self._order
-    if cached_epoch != epoch:
-      cached = self.examples
-      if self.shuffle:
-        cached = cached[np.random.default_rng((int(self.seed), int(epoch))).permutation(len(cached))]
-      object.__setattr__(self, "_order", (epoch, cached))
-    return cached
-
   def __call__(self, epoch: int, index: int) -> dict[str, np.ndarray]:
-    if not 0 <= index < self.steps_per_epoch:
-      raise ValueError(f"batch index {index} out of range [0, {self.steps_per_epoch})")
-    chosen = self.order(epoch)[index * self.batch_size:(index + 1) * self.batch_size]
+    chosen = self.chosen(epoch, index)
     if self._memory is None:
       out = self._stack([self.dataset.example(int(i), BATCH_KEYS[self.skill]) for i in chosen])
     else:
@@ -442,14 +420,20 @@ class ActionLoss:
     ch = out.change
     diff_l = beta_expected_ce(ch[..., 0], ch[..., 1], m) + k * beta_kl_to_uniform(ch[..., 0], ch[..., 1], m)
     l_diff = jnp.mean(diff_l)
+    terms = {}
+    if out.voxel_change is not None:  # per voxel: did its true occupancy flip?
+      v = jnp.asarray(maps["gt_occupancy_after"], bool) ^ jnp.asarray(maps["gt_occupancy_before"], bool)
+      vc, v = out.voxel_change, v.astype(jnp.float32)
+      terms["voxel_change_loss"] = jnp.mean(beta_expected_ce(vc[..., 0], vc[..., 1], v) +
+                                            k * beta_kl_to_uniform(vc[..., 0], vc[..., 1], v))
     keep = 1.0 - m
     gap = (jnp.sum(jnp.abs(occ - maps["occupancy"]), axis=(-2, -1)) +
            jnp.sum(jnp.abs(out.semantic - maps["semantic"]), axis=-1))
     entries = occ.shape[-2] * 2 + out.semantic.shape[-1]
     l_cons = jnp.sum(keep * gap) / (entries * jnp.maximum(jnp.sum(keep), 1.0))
-    loss = l_sem + l_occ + l_diff + self.consistency_weight * l_cons
+    loss = l_sem + l_occ + l_diff + self.consistency_weight * l_cons + terms.get("voxel_change_loss", 0.0)
     return dict(loss=loss, semantic_loss=l_sem, occupancy_loss=l_occ, change_loss=l_diff, consistency=l_cons,
-                kl_weight=k)
+                kl_weight=k, **terms)
 
   @staticmethod
   def metrics(out, maps) -> dict:
@@ -470,7 +454,13 @@ class ActionLoss:
     cell_union = jnp.sum(said | changed)
     n_changed = jnp.sum(changed)
     n_kept = changed.size - n_changed
+    extra = {}
+    if out.voxel_change is not None:
+      said_v = change_probability(out.voxel_change) > 0.5
+      union_v = jnp.sum(said_v | true_changed)
+      extra["voxel_change_iou"] = jnp.where(union_v > 0, jnp.sum(said_v & true_changed) / jnp.maximum(union_v, 1), 1.0)
     return {
+        **extra,
         "changed_iou": jnp.where(union > 0,
                                  jnp.sum(pred_changed & true_changed) / jnp.maximum(union, 1), 1.0),
         "occupancy_accuracy": jnp.mean(after == truth),
@@ -500,7 +490,7 @@ class ActionLoss:
     metrics = dict(terms)
     held = jax.tree.map(jax.lax.stop_gradient, out)
     occ, sem = mix_evidence(maps["occupancy"], maps["semantic"], held.net_occupancy, held.net_semantic, held.change,
-                            model.config.change_threshold)  # the metrics score what the predictor returns: gated
+                            model.config.change_threshold, voxel_change=held.voxel_change)  # the metrics score what the predictor returns: gated
     metrics.update(self.metrics(held._replace(occupancy=occ, semantic=sem), maps))
     return terms["loss"], metrics
 

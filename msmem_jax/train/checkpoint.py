@@ -475,3 +475,4 @@ def restore(path: str | os.PathLike, target, *, config: Mapping[str, Any] | None
     out.append(x)
   return Restored(path=path, step=int(manifest["step"]), state=jax.tree_util.tree_unflatten(treedef, out),
                   config=stored_config, metadata=dict(manifest["metadata"]))
+

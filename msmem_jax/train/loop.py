@@ -81,9 +81,10 @@ from msmem_jax.train import checkpoint as ckpt
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "ArrayBatches", "BatchSource", "CHECKPOINTS_DIR", "CURVES_NAME", "FitResult", "METRICS_NAME", "TrainConfig",
+    "ArrayBatches", "BatchSource", "CHECKPOINTS_DIR", "CURVES_NAME", "FitResult", "METRICS_NAME", "RestoredModule",
+    "TrainConfig",
     "TrainState", "evaluate", "find_checkpoint", "fit", "init_state", "make_eval_step", "make_optimizer",
-    "make_train_step", "plot_curves", "read_metrics", "run_folder"
+    "make_train_step", "plot_curves", "read_metrics", "restore_module", "run_folder"
 ]
 
 CHECKPOINTS_DIR = "checkpoints"
@@ -699,3 +700,66 @@ def fit(graphdef: nnx.GraphDef, params, loss_fn: LossFn, train: BatchSource, con
   finally:
     bar.close()
   return FitResult(state=state, rows=rows, checkpoint=last, workdir=workdir)
+
+
+@dataclasses.dataclass(frozen=True)
+class RestoredModule:
+  """What `restore_module` returns.
+
+  Attributes:
+    path: the checkpoint step folder found.
+    record: its ``config.json``.
+    config: the module's config (``from_dict`` of ``record[key]``).
+    graphdef: the module's `nnx.GraphDef` (of its ``nnx.Param`` split).
+    params: the restored ``nnx.Param`` state.
+  """
+
+  path: str
+  record: dict
+  config: Any
+  graphdef: Any
+  params: Any
+
+  @property
+  def where(self) -> str:
+    """The checkpoint's ``config.json`` (error messages name it)."""
+    return os.path.join(self.path, ckpt.CONFIG_NAME)
+
+  def module(self):
+    """The module with the restored weights (``nnx.merge``)."""
+    return nnx.merge(self.graphdef, self.params)
+
+
+def restore_module(path: str | os.PathLike, model: str, key: str, from_dict, build, label: str) -> RestoredModule:
+  """Rebuild a Flax NNX module from a checkpoint whose ``config.json`` names it: ``"model": model`` and
+  ``key``: its config as JSON (the loaders of σ_o, σ_p / σ_g and FE-vMF).
+
+  Args:
+    path: a checkpoint step folder, a ``checkpoints/`` folder or a training run's folder (`find_checkpoint`:
+      the newest complete checkpoint).
+    model: the ``model`` entry the checkpoint must have.
+    key: the ``config.json`` entry holding the module's config.
+    from_dict: that config's parser (``CNABUConfig.from_dict``); its TypeError / ValueError become this
+      function's ValueError naming the file.
+    build: ``build(config, rngs)`` → the module (shapes only: it runs under `nnx.eval_shape`).
+    label: the config's name in messages (``"CNABU"``).
+
+  Raises:
+    FileNotFoundError: no checkpoint at ``path``.
+    ValueError: the checkpoint is corrupt, its ``config.json`` is not a ``model`` one, its config is bad, or its
+      weights do not fit that config.
+  """
+  found = find_checkpoint(path)
+  record = ckpt.load_config(found)
+  where = os.path.join(found, ckpt.CONFIG_NAME)
+  if not isinstance(record, dict) or record.get("model") != model or key not in record:
+    raise ValueError(f"{where}: not an {model} checkpoint (config.json needs \"model\": \"{model}\" and "
+                     f"\"{key}\": the {label} config)")
+  try:
+    config = from_dict(record[key])
+  except (KeyError, TypeError, ValueError) as e:
+    raise ValueError(f"{where}: bad {label} config ({e})") from None
+  abstract = nnx.eval_shape(lambda: build(config, nnx.Rngs(0)))
+  graphdef, params_like = nnx.split(abstract, nnx.Param)
+  params = ckpt.restore(found, {"params": params_like}, partial=True).state["params"]
+  return RestoredModule(found, record, config, graphdef, params)

@@ -72,7 +72,7 @@ from msmem_jax.models.losses import cnabu_loss
 from msmem_jax.models.observation import encode_observation
 from msmem_jax.train import runs
 from msmem_jax.train.loop import FitResult, TrainConfig, fit
-from msmem_jax.train.runs import (RUN_CONFIG_NAME, check_run_args, open_data, preset_fields, record_run,
+from msmem_jax.train.runs import (RUN_CONFIG_NAME, EpochOrder, check_run_args, open_data, preset_fields, record_run,
                                   split_by_scene, start_run, train_command)
 
 __all__ = [
@@ -230,11 +230,9 @@ def split_scenes(dataset, val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class SequenceBatches:
-  """The `loop.BatchSource` of σ_o training: batches of view sequences of a map dataset.
-
-  Epoch ``e`` visits ``examples`` in the order ``numpy.random.default_rng((seed, e)).permutation`` (in the given
-  order when ``shuffle`` is False) and drops the last partial batch, so ``(epoch, index)`` alone fixes a batch.
+class SequenceBatches(EpochOrder):
+  """The `loop.BatchSource` of σ_o training: batches of view sequences of a map dataset, in the epoch order of
+  `runs.EpochOrder` (``(epoch, index)`` alone fixes a batch).
 
   A batch is a dict of numpy arrays with a leading axis of ``batch_size`` scenes: ``depth`` (B, V, H, W) float32
   (NaN: no return), ``labels`` (B, V, H, W) int8, ``poses`` (B, V, 4, 4) float32, ``occupancy`` (B, nx, ny, nz)
@@ -260,33 +258,10 @@ class SequenceBatches:
   augment: bool = True
 
   def __post_init__(self):
-    examples = np.asarray(self.examples, np.int64).reshape(-1)
-    if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, (int, np.integer)) or self.batch_size < 1:
-      raise ValueError(f"SequenceBatches.batch_size must be a positive integer, got {self.batch_size!r}")
-    if len(examples) < self.batch_size:
-      raise ValueError(f"SequenceBatches has {len(examples)} scenes, fewer than batch_size={self.batch_size}")
-    object.__setattr__(self, "examples", examples)
-    object.__setattr__(self, "_order", (None, None))
-
-  @property
-  def steps_per_epoch(self) -> int:
-    """Full batches per epoch."""
-    return len(self.examples) // self.batch_size
-
-  def order(self, epoch: int) -> np.ndarray:
-    """The example indices in ``epoch``'s order."""
-    cached_epoch, cached = self._order
-    if cached_epoch != epoch:
-      cached = self.examples
-      if self.shuffle:
-        cached = cached[np.random.default_rng((int(self.seed), int(epoch))).permutation(len(cached))]
-      object.__setattr__(self, "_order", (epoch, cached))
-    return cached
+    self._init_order("SequenceBatches", "scenes")
 
   def __call__(self, epoch: int, index: int) -> dict[str, np.ndarray]:
-    if not 0 <= index < self.steps_per_epoch:
-      raise ValueError(f"batch index {index} out of range [0, {self.steps_per_epoch})")
-    chosen = self.order(epoch)[index * self.batch_size:(index + 1) * self.batch_size]
+    chosen = self.chosen(epoch, index)
     items = [self.dataset.example(int(i), BATCH_KEYS) for i in chosen]
     v = self.views
     if v is not None and items[0]["depth"].shape[0] < v:

@@ -20,7 +20,7 @@ import numpy as np
 from msmem_jax.train import checkpoint as ckpt
 from msmem_jax.train.loop import CHECKPOINTS_DIR, METRICS_NAME, RESUMABLE_CHANGES, FitResult, TrainConfig
 
-__all__ = ["RUN_CONFIG_NAME", "check_run_args", "holds_run", "open_data", "preset_fields", "record_run",
+__all__ = ["EpochOrder", "RUN_CONFIG_NAME", "check_run_args", "holds_run", "open_data", "preset_fields", "record_run",
            "run_summary", "split_by_scene", "start_run", "train_command", "write_json"]
 
 #: The run folder's description (the model, training and data configs and the commands).
@@ -79,6 +79,52 @@ def split_by_scene(scene_index, val_fraction: float) -> tuple[np.ndarray, np.nda
   if n - n_val < 1:
     raise ValueError(f"val_fraction={f} leaves no training scene of the dataset's {n}")
   return order[:n - n_val].astype(np.int64), order[n - n_val:].astype(np.int64)
+
+
+class EpochOrder:
+  """The epoch order of a `loop.BatchSource` over example indices (σ_o's `observation.SequenceBatches`, σ_p / σ_g's
+  `action.ActionBatches`): epoch ``e`` visits ``examples`` in the order
+  ``numpy.random.default_rng((seed, e)).permutation`` (in the given order when ``shuffle`` is False) and drops the
+  last partial batch, so ``(epoch, index)`` alone fixes a batch.
+
+  A mixin for frozen dataclasses with the fields ``examples``, ``batch_size``, ``seed`` and ``shuffle``; their
+  ``__post_init__`` calls `_init_order` (checks, and ``examples`` as an int64 array).
+  """
+
+  def _init_order(self, what: str, items: str = "examples") -> None:
+    examples = np.asarray(self.examples, np.int64).reshape(-1)
+    b = self.batch_size
+    if isinstance(b, bool) or not isinstance(b, (int, np.integer)) or b < 1:
+      raise ValueError(f"{what}.batch_size must be a positive integer, got {b!r}")
+    if len(examples) < b:
+      raise ValueError(f"{what} has {len(examples)} {items}, fewer than batch_size={b}")
+    object.__setattr__(self, "examples", examples)
+    object.__setattr__(self, "_order", (None, None))
+
+  @property
+  def steps_per_epoch(self) -> int:
+    """Full batches per epoch."""
+    return len(self.examples) // self.batch_size
+
+  def order(self, epoch: int) -> np.ndarray:
+    """The example indices in ``epoch``'s order."""
+    cached_epoch, cached = self._order
+    if cached_epoch != epoch:
+      cached = self.examples
+      if self.shuffle:
+        cached = cached[np.random.default_rng((int(self.seed), int(epoch))).permutation(len(cached))]
+      object.__setattr__(self, "_order", (epoch, cached))
+    return cached
+
+  def chosen(self, epoch: int, index: int) -> np.ndarray:
+    """The example indices of batch ``index`` of ``epoch``.
+
+    Raises:
+      ValueError: ``index`` outside ``[0, steps_per_epoch)``.
+    """
+    if not 0 <= index < self.steps_per_epoch:
+      raise ValueError(f"batch index {index} out of range [0, {self.steps_per_epoch})")
+    return self.order(epoch)[index * self.batch_size:(index + 1) * self.batch_size]
 
 
 def holds_run(out_dir: str) -> str | None:
