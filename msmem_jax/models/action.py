@@ -84,6 +84,16 @@ same occupancy and semantic mIoU (0.766, 0.448); σ_p 0.30 and 0.34. Setting ``d
 worse for pushes (0.24). Training mixes softly (``gate=False``: every column's ``d`` gets the gradient of the
 occupancy and semantic losses); the predictor methods and the validation metrics gate.
 
+**Voxel change** (``voxel_change``; not in MEM). The head also emits a change evidence per voxel
+``(e_c, e_u)_{ijz}`` (``2·nz`` channels after the column's two, initialised like them), and the occupancy mixes
+per voxel with its own ``d_{ijz}`` (gated alike), the Dirichlet still with the column's ``d_{ij}``. Training adds
+the voxel term ``mean_{ijz} ℓ_Beta(e_c, e_u; o^{after}_{ijz} ≠ o^{before}_{ijz})`` on the true voxel flips
+(`train.action.ActionLoss`). Why: measured on the validation scenes of the small-preset push data with the σ_p of
+the geometric input, the network's own occupancy is right where voxels truly change — taking it in exactly the
+truly changed voxels scores a change-voxel IoU of 0.87, in exactly the truly changed columns 0.67 — while its
+column gate finds the changed columns with a cell IoU of only 0.37 (0.376 overall). A changed column holds both
+changed voxels and unchanged ones, whose network occupancy need not match the belief's.
+
 **The semantic head** must be ``"shared"`` (σ_o's tiny and small presets, and every shipped σ_o). MEM's second
 semantic U-Net (``"unet"``, σ_o's paper preset) is not offered for the action updates: `ActionCNABUConfig.preset`
 uses the preset's widths with the shared head.
