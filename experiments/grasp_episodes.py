@@ -6,7 +6,8 @@
 The scenes (dense `SceneConfig()`, scene i from key ``seed + i``) run in lockstep batches (`run_episodes`). A
 grasp counts as successful when its object was lifted out of the shelf and nothing dropped during it (the
 episode's drop count did not grow at that step). The predictors are the preset's episode defaults (geometric
-σ's); the grasp proposer is ``--proposer``: the geometric antipodal one (default) or FE-vMF (``--checkpoint``,
+σ's) or, with ``--predictor learned``, the learned CNABUs shipped for the grid; the grasp proposer is
+``--proposer``: the geometric antipodal one (default) or FE-vMF (``--checkpoint``,
 default the one shipped for the preset's grid). Prints one line per scene and the totals (executed and successful
 grasps, objects removed); ``--json`` writes both.
 """
@@ -42,6 +43,9 @@ def main(argv=None) -> int:
   ap.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch")
   ap.add_argument("--proposer", choices=("geometric", "fevmf"), default="geometric", help="the UGS grasp proposer")
   ap.add_argument("--checkpoint", default=None, help="FE-vMF checkpoint (default: the one shipped for the grid)")
+  ap.add_argument("--predictor", choices=("geometric", "learned"), default="geometric",
+                  help="sigma_o / sigma_p / sigma_g: the preset's geometric rules (default) or the learned CNABUs "
+                       "shipped for the grid (geometric where none ships)")
   ap.add_argument("--json", default=None, help="write the per-scene counts and totals here")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   args = ap.parse_args(argv)
@@ -61,6 +65,9 @@ def main(argv=None) -> int:
     config = configs.get(args.preset).episode
   except ValueError as e:
     ap.error(str(e))
+  predictor_params, predictor_record = None, None
+  if args.predictor == "learned":
+    config, predictor_params, predictor_record = P.with_predictor(config, "learned")
   config, proposer_params, record = P.with_proposer(config, args.proposer, args.checkpoint)
   t0 = time.time()
   per_scene = []
@@ -68,13 +75,14 @@ def main(argv=None) -> int:
   for lo in range(0, len(seeds), args.batch):
     chunk = seeds[lo:lo + args.batch]
     for seed, r in zip(chunk, run_episodes(chunk, SceneConfig(), "grasp-only", args.steps, config, progress=True,
-                                             proposer_params=proposer_params)):
+                                             predictor_params=predictor_params, proposer_params=proposer_params)):
       rec = dict(seed=seed, **grasp_counts(r))
       per_scene.append(rec)
       print(f"seed {seed}: {rec['successful']}/{rec['executed']} grasps successful at steps {rec['steps']}", flush=True)
   executed = sum(r["executed"] for r in per_scene)
   successful = sum(r["successful"] for r in per_scene)
-  total = dict(preset=args.preset, proposer=args.proposer, checkpoint=record, seeds=[seeds[0], seeds[-1]],
+  total = dict(preset=args.preset, proposer=args.proposer, checkpoint=record, predictor=args.predictor,
+               predictor_checkpoint=predictor_record, seeds=[seeds[0], seeds[-1]],
                steps=args.steps, executed=executed, removed=sum(r["removed"] for r in per_scene),
                successful=successful, success_rate=successful / executed if executed else None,
                successful_per_scene=successful / len(per_scene),

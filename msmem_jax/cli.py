@@ -802,6 +802,9 @@ def _train_parser(sub, fmt) -> None:
     a.add_argument("--voxel-change", choices=("on", "off"), default=None,
                    help="also predict the change per voxel and mix the occupancy per voxel (models.action, "
                         "'Voxel change') (default: the preset's)")
+    a.add_argument("--voxel-focus", type=float, default=None, metavar="F",
+                   help="with --voxel-change on: flipped voxels weigh F in the voxel change term (1 + (F - 1)), "
+                        "moving its decision point to 1/(1 + F) (default: the preset's, 1)")
     a.add_argument("--no-progress", action="store_true", help="no progress bar")
     a.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                    help="JAX compilation cache folder; '' for none (default: %(default)s)")
@@ -956,8 +959,9 @@ def _train_fevmf(args, argv) -> int:
 
 def _train_action(args, argv) -> int:
   """``msmem train push`` / ``msmem train grasp``: refusals before JAX loads, then `train.action.train_action`."""
-  if args.focus is not None and not args.focus > 0:
-    args.subparser.error(f"--focus must be > 0, got {args.focus}")
+  for flag, v in (("--focus", args.focus), ("--voxel-focus", args.voxel_focus)):
+    if v is not None and not v > 0:
+      args.subparser.error(f"{flag} must be > 0, got {v}")
   if args.init is not None and not os.path.exists(args.init):
     raise UsageError(f"--init {args.init}: no such sigma_o checkpoint (a step folder, checkpoints/ or a msmem train "
                      f"observation run)")
@@ -966,7 +970,7 @@ def _train_action(args, argv) -> int:
   from msmem_jax.train import action, checkpoint
 
   done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
-  over = {} if args.focus is None else dict(focus=args.focus)
+  over = {k: v for k, v in (("focus", args.focus), ("voxel_focus", args.voxel_focus)) if v is not None}
   for name in ("geometric_input", "voxel_change"):
     if getattr(args, name) is not None:
       over[name] = getattr(args, name) == "on"

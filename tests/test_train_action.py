@@ -522,9 +522,61 @@ def test_voxel_change_mixes_the_occupancy_per_voxel_and_is_trained_per_voxel(sig
   assert float(got["voxel_change_loss"]) == pytest.approx(want, rel=2e-5)
   assert "voxel_change_loss" not in without
   assert float(got["loss"]) == pytest.approx(float(without["loss"]) + want, rel=2e-5)
+  # voxel_focus f_v: the flipped voxels weigh f_v in a weighted mean (numpy)
+  terms = _beta_terms(vc[..., 0], vc[..., 1], true.astype(float), 0.8 * 5 / 10)
+  w = np.where(true, 4.0, 1.0)
+  focused = T.ActionLoss(GRID, "push", consistency_weight=0.01, kl_max=0.8, kl_ramp_steps=10, voxel_focus=4.0)
+  assert float(focused.terms(o, maps, 5, 2.0)["voxel_change_loss"]) == pytest.approx((w * terms).sum() / w.sum(),
+                                                                                     rel=2e-5)
+  cfg = T.ActionTrainConfig.preset("cpu", voxel_change=True, voxel_focus=4.0)
+  assert T.ActionLoss.from_config(cfg, GRID, "push").voxel_focus == 4.0
+  with pytest.raises(ValueError, match="voxel_focus"):
+    T.ActionTrainConfig.preset("cpu", voxel_focus=0.0)
   said = vc[..., 0] / vc.sum(-1) > 0.5
   metric = T.ActionLoss.metrics(o, maps)["voxel_change_iou"]
   assert float(metric) == pytest.approx((said & true).sum() / (said | true).sum(), rel=1e-6)
+
+
+def test_mirror_average_is_the_mean_of_the_two_runs_and_mirror_equivariant(sigma_o):
+  """``mirror_average``: the predictor's belief is the gated mix (numpy) of the mean raw evidence of the run on the
+  inputs and the mirrored-back run on their x-mirror; it commutes with the mirror, where one run need not."""
+  cfg = M.ActionCNABUConfig("push", OBS, voxel_change=True, change_threshold=0.3, mirror_average=True)
+  assert M.ActionCNABUConfig.from_dict(cfg.to_dict()) == cfg
+  act = _perturb(M.init_from_observation(cfg, sigma_o, nnx.Rngs(0)), 5, scale=0.3)
+  graphdef, state = nnx.split(act)
+  occ_b, sem_b, swept_b = _random_belief(jax.random.key(4), b=1)
+  occ, sem, swept = occ_b[0], sem_b[0], swept_b[0]
+  start_xy, end_xy = jnp.asarray([0.10, 0.05]), jnp.asarray([0.18, 0.06])
+  maps = (M.cell_map(start_xy, GRID), M.cell_map(end_xy, GRID))
+
+  @jax.jit
+  def both(state, occ, sem, swept, start, end):
+    m = nnx.merge(graphdef, state)
+    one = m(occ, sem, swept, start, end, gate=False)
+    other = m(*(jnp.flip(x, 0) for x in (occ, sem, swept, start, end)), gate=False)
+    avg = M.mirrored_average(m, occ, sem, swept, (start, end))
+    return one, other, avg
+
+  one, other, (got_occ, got_sem) = both(state, occ, sem, swept, *maps)
+  f = lambda x: np.flip(np.asarray(x, np.float64), 0)  # noqa: E731
+  mean = [(np.asarray(a, np.float64) + f(b)) / 2 for a, b in zip(
+      (one.net_occupancy, one.net_semantic, one.change, one.voxel_change),
+      (other.net_occupancy, other.net_semantic, other.change, other.voxel_change))]
+  d = mean[2][..., 0] / mean[2].sum(-1)
+  dv = mean[3][..., 0] / mean[3].sum(-1)
+  d, dv = np.where(d > 0.3, d, 0.0), np.where(dv > 0.3, dv, 0.0)
+  assert 0 < (dv > 0).mean() < 1  # the gate keeps some voxels and mixes others: the check is not trivial
+  want_occ = (1 - dv)[..., None] * np.asarray(occ) + dv[..., None] * mean[0]
+  want_sem = (1 - d)[..., None] * np.asarray(sem) + d[..., None] * mean[1]
+  np.testing.assert_allclose(np.asarray(got_occ), want_occ, rtol=2e-4, atol=2e-4)
+  np.testing.assert_allclose(np.asarray(got_sem), want_sem, rtol=2e-4, atol=2e-4)
+
+  _, _, (flip_occ, _) = both(state, *(jnp.flip(x, 0) for x in (occ, sem, swept, *maps)))
+  np.testing.assert_allclose(np.asarray(flip_occ), f(got_occ), rtol=2e-4, atol=2e-4)  # equivariant
+  assert np.abs(np.asarray(one.net_occupancy) - f(other.net_occupancy)).max() > 1e-3  # one run alone is not
+
+  pushed = jax.jit(lambda st, b: nnx.merge(graphdef, st).push(b, start_xy, end_xy, swept, GRID))(state, Belief(occ, sem))
+  np.testing.assert_allclose(np.asarray(pushed.occupancy), np.asarray(got_occ), rtol=1e-5, atol=1e-5)
 
 
 def test_mirror_flips_every_map_together():
@@ -759,6 +811,8 @@ def test_cli_help_and_refusals_before_jax_loads(tmp_path):
   assert last == "PROBE 2 []" and "already holds a run" in proc.stderr and "--resume" in proc.stderr
   proc, last = cli_probe.probe(["train", "push", "--data", str(tmp_path), "--out", str(held), "--steps", "0"])
   assert last == "PROBE 2 []" and "--steps must be positive" in proc.stderr
+  proc, last = cli_probe.probe(["train", "push", "--data", str(tmp_path), "--out", str(held), "--voxel-focus", "0"])
+  assert last == "PROBE 2 []" and "--voxel-focus must be > 0, got 0.0" in proc.stderr
 
 
 def test_cli_trains_and_resumes(sigma_o_dir, tmp_path, capsys, monkeypatch):

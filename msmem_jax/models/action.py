@@ -94,6 +94,13 @@ truly changed voxels scores a change-voxel IoU of 0.87, in exactly the truly cha
 column gate finds the changed columns with a cell IoU of only 0.37 (0.376 overall). A changed column holds both
 changed voxels and unchanged ones, whose network occupancy need not match the belief's.
 
+**Mirror average** (``mirror_average``; not in MEM). The shelf is symmetric about its mid-plane, and training
+augments with the x-mirror (`train.action.ActionLoss.augment`). With this flag the predictor methods run the
+network on the action's inputs and on their x-mirror (the grid's ``nx`` axis reversed; the start and end cell maps
+and the geometric input are computed first and mirrored with the rest), mirror the second run's outputs back,
+average the two runs' raw evidence (network belief, column and voxel change evidence: means of positive numbers),
+and then gate and mix as above (`mirrored_average`, `raw_outputs`). ``__call__`` itself (the training path) is one run.
+
 **The semantic head** must be ``"shared"`` (σ_o's tiny and small presets, and every shipped σ_o). MEM's second
 semantic U-Net (``"unet"``, σ_o's paper preset) is not offered for the action updates: `ActionCNABUConfig.preset`
 uses the preset's widths with the shared head.
@@ -125,7 +132,8 @@ from msmem_jax.models.cnabu import (CNABU_PRESETS, EVIDENCE_ACTIVATIONS, CNABUCo
 
 __all__ = [
     "CHECKPOINT_MODEL", "SKILLS", "ActionCNABU", "ActionCNABUConfig", "ActionOutput", "cell_map", "change_probability",
-    "geometric_inputs", "init_from_observation", "load_action_cnabu", "mix_evidence", "model_config"
+    "geometric_inputs", "init_from_observation", "load_action_cnabu", "mirrored_average", "mix_evidence",
+    "model_config", "raw_outputs"
 ]
 
 #: The ``model`` entry of an `ActionCNABU` checkpoint's ``config.json`` (`load_action_cnabu`).
@@ -163,6 +171,8 @@ class ActionCNABUConfig:
       (module docstring, "The change gate"; 0: MEM's soft mixing everywhere).
     voxel_change: also predict a change probability per voxel and mix the occupancy per voxel with it (module
       docstring, "Voxel change"; not in MEM). The column's ``d`` still mixes the cell's Dirichlet.
+    mirror_average: the predictor methods average the network's run on the belief and on its x-mirror (module
+      docstring, "Mirror average"; not in MEM). Twice the compute per prediction; training is unchanged.
   """
 
   skill: str
@@ -173,6 +183,7 @@ class ActionCNABUConfig:
   geometric_input: bool = False
   change_threshold: float = 0.5
   voxel_change: bool = False
+  mirror_average: bool = False
 
   def __post_init__(self):
     if self.skill not in SKILLS:
@@ -189,7 +200,7 @@ class ActionCNABUConfig:
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0.0 <= t < 1.0:
       raise ValueError(f"ActionCNABUConfig.change_threshold must be a number in [0, 1), got {t!r}")
     object.__setattr__(self, "change_threshold", float(t))
-    for name in ("geometric_input", "voxel_change"):
+    for name in ("geometric_input", "voxel_change", "mirror_average"):
       if not isinstance(getattr(self, name), bool):
         raise ValueError(f"ActionCNABUConfig.{name} must be a bool, got {getattr(self, name)!r}")
 
@@ -511,8 +522,15 @@ class ActionCNABU(nnx.Module):
     geo = None
     if self.config.geometric_input:
       geo = geometric_inputs("push", belief.occupancy, belief.semantic, swept, grid, start_xy=start_xy, end_xy=end_xy)
-    out = self(belief.occupancy, belief.semantic, swept, cell_map(start_xy, grid), cell_map(end_xy, grid), geometric=geo)
-    return Belief(out.occupancy, out.semantic)
+    return self._predict(belief, swept, (cell_map(start_xy, grid), cell_map(end_xy, grid)), geo)
+
+  def _predict(self, belief: Belief, swept, maps: tuple, geo) -> Belief:
+    """The predicted belief of one action: one gated run, or with ``mirror_average`` `mirrored_average`'s."""
+    if not self.config.mirror_average:
+      out = self(belief.occupancy, belief.semantic, swept, *maps, geometric=geo)
+      return Belief(out.occupancy, out.semantic)
+    occ, sem = mirrored_average(self, belief.occupancy, belief.semantic, swept, maps, geo)
+    return Belief(occ, sem)
 
   def grasp(self, belief: Belief, center_xy, swept, grid: GridSpec) -> Belief:
     """σ_g of one grasp: the belief after the gripper sweeps ``swept`` ``(nx, ny, nz)`` and lifts what it holds
@@ -527,8 +545,46 @@ class ActionCNABU(nnx.Module):
     geo = None
     if self.config.geometric_input:
       geo = geometric_inputs("grasp", belief.occupancy, belief.semantic, swept, grid, center_xy=center_xy)
-    out = self(belief.occupancy, belief.semantic, swept, geometric=geo)
-    return Belief(out.occupancy, out.semantic)
+    return self._predict(belief, swept, (), geo)
+
+
+def raw_outputs(model: ActionCNABU, occupancy, semantic, swept, maps: tuple = (), geometric=None,
+                mirror: bool = False) -> tuple:
+  """The network's ungated raw evidence for one action, ``(net_occupancy, net_semantic, change, voxel_change)``
+  (`ActionOutput`'s fields; ``voxel_change`` None without the voxel head), before mixing. With ``mirror``: the
+  mean of the run on the inputs and the run on their x-mirror (axis 0 reversed), mirrored back (module
+  docstring, "Mirror average"). Arguments as `mirrored_average`."""
+
+  def run(flip: bool):
+    f = (lambda x: jnp.flip(jnp.asarray(x), axis=0)) if flip else jnp.asarray
+    out = model(f(occupancy), f(semantic), f(swept), *(f(m) for m in maps),
+                geometric=None if geometric is None else tuple(f(g) for g in geometric), gate=False)
+    return [None if a is None else f(a) for a in (out.net_occupancy, out.net_semantic, out.change, out.voxel_change)]
+
+  outs = run(False)
+  if mirror:
+    outs = [None if x is None else 0.5 * (x + y) for x, y in zip(outs, run(True))]
+  return tuple(outs)
+
+
+def mirrored_average(model: ActionCNABU, occupancy, semantic, swept, maps: tuple = (), geometric=None):
+  """The mirror average of one action (module docstring, "Mirror average"): ``model`` run on the inputs and on
+  their x-mirror (axis 0 of the single-scene arrays reversed), the second run's outputs mirrored back, the raw
+  evidence of the two runs averaged, then gated (``config.change_threshold``) and mixed with the input belief.
+
+  Args:
+    model: an `ActionCNABU` (its ``mirror_average`` flag is not read).
+    occupancy, semantic, swept: the single-scene inputs of `ActionCNABU.__call__` (no batch axis).
+    maps: a push's ``(start_cell_map, end_cell_map)``; ``()`` for a grasp.
+    geometric: `geometric_inputs`'s ``(p, changed)`` with ``geometric_input``, else None.
+
+  Returns:
+    ``(occupancy (nx, ny, nz, 2), semantic (nx, ny, C))``: the predicted belief's evidence.
+  """
+
+  net_occ, net_sem, change, voxel = raw_outputs(model, occupancy, semantic, swept, maps, geometric, mirror=True)
+  return mix_evidence(jnp.asarray(occupancy, jnp.float32), jnp.asarray(semantic, jnp.float32), net_occ, net_sem,
+                      change, model.config.change_threshold, voxel_change=voxel)
 
 
 # ------------------------------------------------------------------------------------ from σ_o

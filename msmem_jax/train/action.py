@@ -38,6 +38,16 @@ with `dirichlet_expected_ce` / `kl_to_uniform`; ``k = annealing(step, kl_max, kl
 evidence and the input evidence on the truly unchanged columns: it asks the network to leave them alone, through
 a small ``d`` or a network belief equal to the prior there.
 
+With ``voxel_change`` the loss adds the voxel change term on the true voxel flips ``v_{ijz} = o^{after}_{ijz}
+≠ o^{before}_{ijz}`` (ground truth after vs before), weighted by ``w^v_{ijz} = 1 + (f_v − 1)·v_{ijz}``
+(``f_v`` = ``voxel_focus``, default 1: the plain mean):
+
+.. math:: L_{\rm vox} = \frac{\sum_{ijz} w^v_{ijz}\,\ell_{\rm Beta}(e^v_{c,ijz}, e^v_{u,ijz}; v_{ijz})}
+                               {\sum_{ijz} w^v_{ijz}}.
+
+A flip is rare (≈ 0.5 % of the voxels of a push), and with ``f_v = 1`` the loss's decision point is ``d = ½``;
+a weight ``f_v`` moves it to ``d = 1/(1 + f_v)``, trading precision for recall of the changed voxels.
+
 **Metrics** (training and validation rows): the loss terms, ``kl_weight``; ``changed_iou``: the IoU of the
 predicted changed voxels, ``(p'_occ > ½) XOR (p_occ > ½)`` (mixed prediction vs input belief), and the true ones,
 ``gt_occupancy_after XOR gt_occupancy_before`` (over the batch; 1 when both are empty); ``occupancy_accuracy``
@@ -160,6 +170,9 @@ class ActionTrainConfig:
     geometric_input: the network also sees the geometric rule's prediction (`ActionCNABUConfig.geometric_input`).
     voxel_change: the network predicts a change per voxel too (`ActionCNABUConfig.voxel_change`), trained by the
       voxel change term of the loss (module docstring).
+    voxel_focus: ``f_v`` of the voxel change term's weight ``1 + (f_v − 1)·flipped`` (module docstring; 1: the
+      plain mean over voxels). A weight ``f_v`` on the flipped voxels moves the loss's decision point from
+      ``d = ½`` to ``d = 1/(1 + f_v)``.
     train: the generic loop's `TrainConfig`.
   """
 
@@ -174,6 +187,7 @@ class ActionTrainConfig:
   success_only: bool = True
   geometric_input: bool = False
   voxel_change: bool = False
+  voxel_focus: float = 1.0
   train: TrainConfig = TrainConfig()
 
   def __post_init__(self):
@@ -181,7 +195,7 @@ class ActionTrainConfig:
       raise ValueError(f"ActionTrainConfig.name must be a string, got {self.name!r}")
     for name in ("consistency_weight", "kl_max"):
       _nonnegative(name, getattr(self, name))
-    for name in ("focus", "change_scale"):
+    for name in ("focus", "change_scale", "voxel_focus"):
       if _nonnegative(name, getattr(self, name)) == 0:
         raise ValueError(f"ActionTrainConfig.{name} must be > 0")
     v = self.initial_change
@@ -357,6 +371,7 @@ class ActionLoss:
     consistency_weight: λ of the L1 consistency term.
     kl_max, kl_ramp_steps: the KL weight's schedule (`losses.annealing`).
     mirror: the x-mirror's probability on batches with ``augment``.
+    voxel_focus: ``f_v`` of the voxel change term (`ActionTrainConfig.voxel_focus`).
   """
 
   grid: GridSpec
@@ -365,11 +380,13 @@ class ActionLoss:
   kl_max: float = 1.0
   kl_ramp_steps: int = 1000
   mirror: float = 0.5
+  voxel_focus: float = 1.0
 
   @classmethod
   def from_config(cls, config: ActionTrainConfig, grid: GridSpec, skill: str) -> "ActionLoss":
     """The loss of an `ActionTrainConfig` on the data's grid."""
-    return cls(grid, _check_skill(skill), config.consistency_weight, config.kl_max, config.kl_ramp_steps, config.mirror)
+    return cls(grid, _check_skill(skill), config.consistency_weight, config.kl_max, config.kl_ramp_steps, config.mirror,
+               config.voxel_focus)
 
   def maps(self, batch) -> dict:
     """The batch's arrays with (nx, ny) axes (`_MAPS`), the push's cell maps (`models.action.cell_map` of
@@ -424,8 +441,9 @@ class ActionLoss:
     if out.voxel_change is not None:  # per voxel: did its true occupancy flip?
       v = jnp.asarray(maps["gt_occupancy_after"], bool) ^ jnp.asarray(maps["gt_occupancy_before"], bool)
       vc, v = out.voxel_change, v.astype(jnp.float32)
-      terms["voxel_change_loss"] = jnp.mean(beta_expected_ce(vc[..., 0], vc[..., 1], v) +
-                                            k * beta_kl_to_uniform(vc[..., 0], vc[..., 1], v))
+      wv = 1.0 + (self.voxel_focus - 1.0) * v
+      lv = beta_expected_ce(vc[..., 0], vc[..., 1], v) + k * beta_kl_to_uniform(vc[..., 0], vc[..., 1], v)
+      terms["voxel_change_loss"] = jnp.sum(wv * lv) / jnp.sum(wv)
     keep = 1.0 - m
     gap = (jnp.sum(jnp.abs(occ - maps["occupancy"]), axis=(-2, -1)) +
            jnp.sum(jnp.abs(out.semantic - maps["semantic"]), axis=-1))
