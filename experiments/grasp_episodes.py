@@ -5,11 +5,15 @@
 
 The scenes (dense `SceneConfig()`, scene i from key ``seed + i``) run in lockstep batches (`run_episodes`). A
 grasp counts as successful when its object was lifted out of the shelf and nothing dropped during it (the
-episode's drop count did not grow at that step). The predictors are the preset's episode defaults (geometric
-σ's) or, with ``--predictor learned``, the learned CNABUs shipped for the grid; the grasp proposer is
-``--proposer``: the geometric antipodal one (default) or FE-vMF (``--checkpoint``,
-default the one shipped for the preset's grid). Prints one line per scene and the totals (executed and successful
-grasps, objects removed); ``--json`` writes both.
+episode's drop count did not grow at that step). Each scene's record also holds every step's best-view utility
+and best-grasp DOIG (None where no grasp was offered). The predictors are the preset's episode defaults
+(geometric σ's); with ``--predictor learned`` the learned CNABUs shipped for the grid, with ``learned-o`` the
+learned σ_o beside the geometric σ_p / σ_g. The grasp proposer is ``--proposer``: the geometric antipodal one
+(default) or FE-vMF (``--checkpoint``, default the one shipped for the preset's grid). Prints one line per scene
+and the totals (executed and successful grasps, objects removed); ``--json`` writes both.
+
+    python experiments/grasp_episodes.py --preset small --proposer fevmf --predictor learned --seed 300 \
+        --scenes 2 --steps 10 --json runs/trace.json     # the utility traces of RESULTS.md
 """
 
 from __future__ import annotations
@@ -31,7 +35,10 @@ def grasp_counts(result) -> dict:
   grasps = [s for s in result.steps if s.action == "grasp"]
   outcomes = [bool(s.success and s.drops == drops[s.step]) for s in grasps]
   return dict(executed=len(grasps), successful=sum(outcomes), steps=[s.step for s in grasps], outcomes=outcomes,
-              removed=int(result.steps[-1].removed) if result.steps else 0)
+              removed=int(result.steps[-1].removed) if result.steps else 0,
+              view_utility=[round(float(s.view_utility), 2) for s in result.steps],
+              best_grasp=[None if s.best_grasp == float("-inf") else round(float(s.best_grasp), 2)
+                          for s in result.steps])
 
 
 def main(argv=None) -> int:
@@ -43,9 +50,10 @@ def main(argv=None) -> int:
   ap.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch")
   ap.add_argument("--proposer", choices=("geometric", "fevmf"), default="geometric", help="the UGS grasp proposer")
   ap.add_argument("--checkpoint", default=None, help="FE-vMF checkpoint (default: the one shipped for the grid)")
-  ap.add_argument("--predictor", choices=("geometric", "learned"), default="geometric",
-                  help="sigma_o / sigma_p / sigma_g: the preset's geometric rules (default) or the learned CNABUs "
-                       "shipped for the grid (geometric where none ships)")
+  ap.add_argument("--predictor", choices=("geometric", "learned", "learned-o"), default="geometric",
+                  help="sigma_o / sigma_p / sigma_g: the preset's geometric rules (default), the learned CNABUs "
+                       "shipped for the grid (geometric where none ships), or learned-o: the learned sigma_o with "
+                       "the geometric sigma_p / sigma_g")
   ap.add_argument("--json", default=None, help="write the per-scene counts and totals here")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   args = ap.parse_args(argv)
@@ -66,8 +74,9 @@ def main(argv=None) -> int:
   except ValueError as e:
     ap.error(str(e))
   predictor_params, predictor_record = None, None
-  if args.predictor == "learned":
-    config, predictor_params, predictor_record = P.with_predictor(config, "learned")
+  if args.predictor != "geometric":
+    config, predictor_params, predictor_record = P.with_predictor(config, "learned",
+                                                                  updates=args.predictor == "learned")
   config, proposer_params, record = P.with_proposer(config, args.proposer, args.checkpoint)
   t0 = time.time()
   per_scene = []
