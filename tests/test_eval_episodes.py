@@ -226,12 +226,14 @@ def test_grasp_episode_counts_need_a_lift_without_drops():
     from grasp_episodes import grasp_counts
   finally:
     sys.path.pop(0)
-  steps = [S(step=0, action="view", success=True, drops=0, removed=0),
-           S(step=1, action="grasp", success=True, drops=0, removed=1),
-           S(step=2, action="view", success=True, drops=0, removed=1),
-           S(step=3, action="grasp", success=False, drops=0, removed=1),
-           S(step=4, action="grasp", success=True, drops=1, removed=2),
-           S(step=5, action="push", success=True, drops=1, removed=2),
-           S(step=6, action="grasp", success=True, drops=1, removed=3)]
+  inf = float("inf")
+  rows = [(0, "view", True, 0, 0, 0.0, -inf), (1, "grasp", True, 0, 1, 500.0, 612.5),
+          (2, "view", True, 0, 1, 480.25, -inf), (3, "grasp", False, 0, 1, 400.0, 401.0),
+          (4, "grasp", True, 1, 2, 390.0, 395.125),
+          (5, "push", True, 1, 2, 380.0, 10.0), (6, "grasp", True, 1, 3, 370.0, 371.0)]
+  steps = [S(step=a, action=b, success=c, drops=d, removed=e, view_utility=f, best_grasp=g)
+           for a, b, c, d, e, f, g in rows]
   got = grasp_counts(S(steps=steps))
-  assert got == dict(executed=4, successful=2, steps=[1, 3, 4, 6], outcomes=[True, False, False, True], removed=3)
+  assert got == dict(executed=4, successful=2, steps=[1, 3, 4, 6], outcomes=[True, False, False, True], removed=3,
+                     view_utility=[0.0, 500.0, 480.25, 400.0, 390.0, 380.0, 370.0],
+                     best_grasp=[None, 612.5, None, 401.0, 395.12, 10.0, 371.0])
