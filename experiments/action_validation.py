@@ -36,40 +36,28 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from msmem_jax.belief import Belief  # noqa: E402
+from msmem_jax.belief import Belief, expected_occupancy  # noqa: E402
 from msmem_jax.data.action_data import ActionDataset  # noqa: E402
+from msmem_jax.eval.updates import changed_iou, changed_voxels  # noqa: E402
 from msmem_jax.geometry.grid import GridSpec  # noqa: E402
 from msmem_jax.models import action as A  # noqa: E402
 from msmem_jax.planner.predictors import GeometricPredictor  # noqa: E402
 from msmem_jax.train.action import BATCH_KEYS, data_spec, select_examples  # noqa: E402
 
 
-def scores(pred_before, pred_after, gt_before, gt_after) -> tuple[float, int, int]:
-  """``(iou, intersection, union)`` of one example's predicted and true changed voxels."""
-  said = (pred_before > 0.5) != (pred_after > 0.5)
-  true = gt_before != gt_after
-  inter, union = int(np.sum(said & true)), int(np.sum(said | true))
-  return (1.0 if union == 0 else inter / union), inter, union
+def scores(belief_before: Belief, belief_after: Belief, gt_before, gt_after) -> tuple[float, int, int]:
+  """``(iou, intersection, union)`` of one example's predicted and true changed voxels (`eval.updates`' rules)."""
+  said = changed_voxels(np.asarray(expected_occupancy(belief_before)), np.asarray(expected_occupancy(belief_after)))
+  true = changed_voxels(np.asarray(gt_before, bool), np.asarray(gt_after, bool))
+  return changed_iou(said, true), int(np.sum(said & true)), int(np.sum(said | true))
 
 
-def expected(occ) -> np.ndarray:
-  occ = np.asarray(occ, np.float64)
-  return occ[..., 0] / (occ[..., 0] + occ[..., 1])
-
-
-def network_outputs(graphdef, params, skill: str, grid: GridSpec, ex: dict, mirror: bool):
-  """`models.action.raw_outputs` of one example (its cell maps and geometric input computed as the predictor does)."""
+def network_outputs(graphdef, params, grid: GridSpec, belief: Belief, swept, xy: dict, mirror: bool):
+  """`models.action.raw_outputs` of one example, its cell maps and geometric input those of the predictor
+  (`ActionCNABU.action_inputs`)."""
   model = nnx.merge(graphdef, params)
-  occ, sem, swept = (jnp.asarray(ex[k], jnp.float32) for k in ("occupancy", "semantic", "swept"))
-  maps = ()
-  if skill == "push":
-    maps = (A.cell_map(jnp.asarray(ex["start_xy"], jnp.float32), grid),
-            A.cell_map(jnp.asarray(ex["end_xy"], jnp.float32), grid))
-  geo = None
-  if model.config.geometric_input:
-    kw = (dict(start_xy=ex["start_xy"], end_xy=ex["end_xy"]) if skill == "push" else dict(center_xy=ex["center_xy"]))
-    geo = A.geometric_inputs(skill, occ, sem, swept, grid, **{k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})
-  return A.raw_outputs(model, occ, sem, swept, maps, geo, mirror=mirror)
+  maps, geo = model.action_inputs(belief, swept, grid, **xy)
+  return A.raw_outputs(model, belief.occupancy, belief.semantic, swept, maps, geo, mirror=mirror)
 
 
 def main(argv=None) -> int:
@@ -102,37 +90,40 @@ def main(argv=None) -> int:
     r["union"] += union
 
   rule = GeometricPredictor()
-  geo_fn = jax.jit(lambda b, *a: (rule.push(None, b, *a, grid) if args.skill == "push" else rule.grasp(None, b, *a, grid)))
+  xy_keys = ("start_xy", "end_xy") if args.skill == "push" else ("center_xy",)
+  geo_fn = jax.jit(lambda b, s, xy: (rule.push(None, b, xy["start_xy"], xy["end_xy"], s, grid) if args.skill == "push"
+                                     else rule.grasp(None, b, xy["center_xy"], s, grid)))
   models = []
   for path in args.runs:
-    m = A.load_action_cnabu(path)
-    graphdef, params = nnx.split(m)
-    fn = jax.jit(lambda p, ex, mirror, g=graphdef: network_outputs(g, p, args.skill, grid, ex, mirror), static_argnums=2)
-    models.append((path, params, fn))
+    model = A.load_action_cnabu(path)
+    graphdef, params = nnx.split(model)
+    fn = jax.jit(lambda p, b, s, xy, mirror, g=graphdef: network_outputs(g, p, grid, b, s, xy, mirror),
+                 static_argnums=4)
+
+    def method(p, b, s, xy, g=graphdef):  # the predictor's own push / grasp, for the check below
+      return getattr(nnx.merge(g, p), args.skill)(b, *(xy[k] for k in xy_keys), s, grid)
+
+    method = jax.jit(method)
+    models.append((path, model.config.change_threshold, params, fn, method))
 
   for n, i in enumerate(val):
     ex = dataset.example(int(i), keys)
-    gt_b, gt_a = np.asarray(ex["gt_occupancy_before"], bool), np.asarray(ex["gt_occupancy_after"], bool)
-    before = expected(ex["occupancy"])
     belief = Belief(jnp.asarray(ex["occupancy"], jnp.float32), jnp.asarray(ex["semantic"], jnp.float32))
-    a = ((ex["start_xy"], ex["end_xy"]) if args.skill == "push" else (ex["center_xy"],))
-    out = geo_fn(belief, *(jnp.asarray(x, jnp.float32) for x in a), jnp.asarray(ex["swept"]))
-    add("geometric", *scores(before, expected(out.occupancy), gt_b, gt_a))
-    jex = {k: jnp.asarray(v) for k, v in ex.items()}
-    for path, params, fn in models:
+    swept = jnp.asarray(ex["swept"])
+    xy = {k: jnp.asarray(ex[k], jnp.float32) for k in xy_keys}
+    truth = (ex["gt_occupancy_before"], ex["gt_occupancy_after"])
+    add("geometric", *scores(belief, geo_fn(belief, swept, xy), *truth))
+    for path, own_gate, params, fn, method in models:
       for mirror in ((False, True) if args.mirror else (False,)):
-        net_occ, net_sem, change, voxel = fn(params, jex, mirror)
+        net_occ, net_sem, change, voxel = fn(params, belief, swept, xy, mirror)
         if n == 0 and not mirror:  # this script's mixing is the predictor's at the checkpoint's own gate
-          m = nnx.merge(nnx.graphdef(A.load_action_cnabu(path)), params)
-          own, _ = A.mix_evidence(belief.occupancy, belief.semantic, net_occ, net_sem, change,
-                                  m.config.change_threshold, voxel_change=voxel)
-          ref = m.push(belief, *(jnp.asarray(x, jnp.float32) for x in a), jnp.asarray(ex["swept"]), grid) \
-              if args.skill == "push" else m.grasp(belief, *(jnp.asarray(x, jnp.float32) for x in a),
-                                                   jnp.asarray(ex["swept"]), grid)
-          np.testing.assert_allclose(np.asarray(own), np.asarray(ref.occupancy), rtol=1e-4, atol=1e-4)
+          own, _ = A.mix_evidence(belief.occupancy, belief.semantic, net_occ, net_sem, change, own_gate,
+                                  voxel_change=voxel)
+          np.testing.assert_allclose(np.asarray(own), np.asarray(method(params, belief, swept, xy).occupancy),
+                                     rtol=1e-4, atol=1e-4)
         for t in args.thresholds:
-          occ, _ = A.mix_evidence(belief.occupancy, belief.semantic, net_occ, net_sem, change, t, voxel_change=voxel)
-          add(f"{path} t={t:g}{' mirror' if mirror else ''}", *scores(before, expected(occ), gt_b, gt_a))
+          occ, sem = A.mix_evidence(belief.occupancy, belief.semantic, net_occ, net_sem, change, t, voxel_change=voxel)
+          add(f"{path} t={t:g}{' mirror' if mirror else ''}", *scores(belief, Belief(occ, sem), *truth))
     if (n + 1) % 25 == 0:
       print(f"  {n + 1}/{len(val)} examples", file=sys.stderr, flush=True)
 

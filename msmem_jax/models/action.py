@@ -519,10 +519,21 @@ class ActionCNABU(nnx.Module):
       ValueError: a grasp CNABU, or a belief / grid the network was not built for.
     """
     self._check("push", belief, grid)
+    return self._predict(belief, swept, *self.action_inputs(belief, swept, grid, start_xy=start_xy, end_xy=end_xy))
+
+  def action_inputs(self, belief: Belief, swept, grid: GridSpec, *, start_xy=None, end_xy=None,
+                    center_xy=None) -> tuple[tuple, tuple | None]:
+    """``(maps, geometric)``: the inputs of one action that `__call__` takes beside the belief and the swept
+    volume — a push's ``(cell_map(start_xy), cell_map(end_xy))`` (``()`` for a grasp) and, with
+    ``geometric_input``, `geometric_inputs` of the action (else None); what `push` / `grasp` pass (single
+    action)."""
+    c = self.config
     geo = None
-    if self.config.geometric_input:
-      geo = geometric_inputs("push", belief.occupancy, belief.semantic, swept, grid, start_xy=start_xy, end_xy=end_xy)
-    return self._predict(belief, swept, (cell_map(start_xy, grid), cell_map(end_xy, grid)), geo)
+    if c.geometric_input:
+      kw = dict(start_xy=start_xy, end_xy=end_xy) if c.skill == "push" else dict(center_xy=center_xy)
+      geo = geometric_inputs(c.skill, belief.occupancy, belief.semantic, swept, grid, **kw)
+    maps = (cell_map(start_xy, grid), cell_map(end_xy, grid)) if c.skill == "push" else ()
+    return maps, geo
 
   def _predict(self, belief: Belief, swept, maps: tuple, geo) -> Belief:
     """The predicted belief of one action: one gated run, or with ``mirror_average`` `mirrored_average`'s."""
@@ -542,10 +553,7 @@ class ActionCNABU(nnx.Module):
       ValueError: a push CNABU, or a belief / grid the network was not built for.
     """
     self._check("grasp", belief, grid)
-    geo = None
-    if self.config.geometric_input:
-      geo = geometric_inputs("grasp", belief.occupancy, belief.semantic, swept, grid, center_xy=center_xy)
-    return self._predict(belief, swept, (), geo)
+    return self._predict(belief, swept, *self.action_inputs(belief, swept, grid, center_xy=center_xy))
 
 
 def raw_outputs(model: ActionCNABU, occupancy, semantic, swept, maps: tuple = (), geometric=None,
