@@ -11,6 +11,8 @@ before), 1 when both are empty — per example, and its mean; ``pooled_iou`` —
 together. Rows:
 
 * ``geometric`` — the rule (`planner.predictors.GeometricPredictor`, default config);
+* each object-level σ_p run (``msmem train push-objects``: `models.object_push.load_object_push`) at each move
+  threshold ``--thresholds`` and its own (its push with that threshold; ``move>T`` rows);
 * each run (a training run folder, ``checkpoints/`` or a step folder: `models.action.load_action_cnabu`) at each
   change gate ``--thresholds`` (the mixing of `models.action.mix_evidence` with that threshold in place of the
   checkpoint's ``change_threshold``), and with ``--mirror`` also the **mirror average**: the network run on the
@@ -41,6 +43,7 @@ from msmem_jax.data.action_data import ActionDataset  # noqa: E402
 from msmem_jax.eval.updates import changed_iou, changed_voxels  # noqa: E402
 from msmem_jax.geometry.grid import GridSpec  # noqa: E402
 from msmem_jax.models import action as A  # noqa: E402
+from msmem_jax.models import object_push as OP  # noqa: E402
 from msmem_jax.planner.predictors import GeometricPredictor  # noqa: E402
 from msmem_jax.train.action import BATCH_KEYS, data_spec, select_examples  # noqa: E402
 
@@ -58,6 +61,25 @@ def network_outputs(graphdef, params, grid: GridSpec, belief: Belief, swept, xy:
   model = nnx.merge(graphdef, params)
   maps, geo = model.action_inputs(belief, swept, grid, **xy)
   return A.raw_outputs(model, belief.occupancy, belief.semantic, swept, maps, geo, mirror=mirror)
+
+
+def _checkpoint_model(path: str) -> str | None:
+  """The ``model`` entry of a run's (or step folder's) checkpoint ``config.json``."""
+  from msmem_jax.train.loop import find_checkpoint  # noqa: PLC0415
+
+  try:
+    with open(os.path.join(find_checkpoint(path), "config.json"), encoding="utf-8") as f:
+      return json.load(f).get("model")
+  except (OSError, ValueError, FileNotFoundError):
+    return None
+
+
+def _object_push(net: OP.ObjectPushNet, belief: Belief, swept, xy: dict, threshold, grid: GridSpec) -> Belief:
+  """The object-level σ_p's push with its move threshold replaced by ``threshold`` (traced)."""
+  comps, tokens = OP.object_push_features(belief, xy["start_xy"], xy["end_xy"], swept, grid, net.config)
+  out = net(tokens, comps.mask)
+  moving = jax.nn.sigmoid(out[:, 0]) > threshold
+  return OP.apply_motions(belief, comps, moving, out[:, 1:], xy["start_xy"], xy["end_xy"], swept, grid, net.config.rule)
 
 
 def main(argv=None) -> int:
@@ -93,8 +115,16 @@ def main(argv=None) -> int:
   xy_keys = ("start_xy", "end_xy") if args.skill == "push" else ("center_xy",)
   geo_fn = jax.jit(lambda b, s, xy: (rule.push(None, b, xy["start_xy"], xy["end_xy"], s, grid) if args.skill == "push"
                                      else rule.grasp(None, b, xy["center_xy"], s, grid)))
-  models = []
+  models, object_models = [], []
   for path in args.runs:
+    if _checkpoint_model(path) == OP.CHECKPOINT_MODEL:  # the object-level σ_p: its own push at each move threshold
+      if args.skill != "push":
+        ap.error(f"{path} holds an object-level push model; --skill must be push")
+      net = OP.load_object_push(path)
+      graphdef, params = nnx.split(net)
+      fn = jax.jit(lambda p, b, s, xy, t, g=graphdef: _object_push(nnx.merge(g, p), b, s, xy, t, grid))
+      object_models.append((path, net.config.move_threshold, params, fn))
+      continue
     model = A.load_action_cnabu(path)
     graphdef, params = nnx.split(model)
     fn = jax.jit(lambda p, b, s, xy, mirror, g=graphdef: network_outputs(g, p, grid, b, s, xy, mirror),
@@ -113,6 +143,9 @@ def main(argv=None) -> int:
     xy = {k: jnp.asarray(ex[k], jnp.float32) for k in xy_keys}
     truth = (ex["gt_occupancy_before"], ex["gt_occupancy_after"])
     add("geometric", *scores(belief, geo_fn(belief, swept, xy), *truth))
+    for path, own_t, params, fn in object_models:
+      for t in sorted(set(args.thresholds) | {own_t}):
+        add(f"{path} move>{t:g}", *scores(belief, fn(params, belief, swept, xy, t), *truth))
     for path, own_gate, params, fn, method in models:
       for mirror in ((False, True) if args.mirror else (False,)):
         net_occ, net_sem, change, voxel = fn(params, belief, swept, xy, mirror)

@@ -700,7 +700,7 @@ def _train_parser(sub, fmt) -> None:
   """``msmem train MODEL``: one subparser per network; each sets ``handler(args, argv) -> status``."""
   t = sub.add_parser("train", help="train the networks (msmem train observation --help)", formatter_class=fmt,
                      description="Training jobs. Options of one: msmem train observation --help, msmem train fevmf --help, "
-                     "msmem train push --help, msmem train grasp --help, msmem train export --help")
+                     "msmem train push --help, msmem train push-objects --help, msmem train grasp --help, msmem train export --help")
   models = t.add_subparsers(dest="model", required=True, metavar="MODEL")
   o = models.add_parser(
       "observation", formatter_class=fmt, help="the observation CNABU sigma_o, on msmem generate maps data",
@@ -809,6 +809,38 @@ def _train_parser(sub, fmt) -> None:
     a.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
                    help="JAX compilation cache folder; '' for none (default: %(default)s)")
     a.set_defaults(handler=_train_action, subparser=a)
+  po = models.add_parser(
+      "push-objects", formatter_class=fmt,
+      help="the object-level sigma_p: a network that moves each belief object rigidly, on push action data",
+      description="Train the object-level sigma_p: the belief's objects (connected components of its occupied\n"
+                  "columns) are tokens of a small transformer that predicts, for each, whether the push moves it\n"
+                  "and its displacement and yaw change; the predicted belief moves each object's voxels and cells\n"
+                  "rigidly and frees what it left. Targets: each object's true motion in the data's ground-truth\n"
+                  "poses. Several --data folders (of one preset) are joined, each split by its own scenes (the last\n"
+                  "--val-fraction by scene index are validation). --out gets config.json, checkpoints/,\n"
+                  "metrics.jsonl and curves.png; load with msmem_jax.models.object_push.load_object_push(OUT), or\n"
+                  "pass OUT to msmem evaluate predictors --skill push --checkpoint. Rules: msmem_jax.train.object_push.",
+      epilog="examples:\n"
+             "  msmem generate actions --skill push --out data/actions_push\n"
+             "  msmem train push-objects --data data/actions_push --out runs/sigma_p_objects\n"
+             "  msmem train push-objects --data data/actions_push --out runs/sigma_p_objects --resume\n\n"
+             + errors.HELP_EPILOG)
+  po.add_argument("--data", metavar="DIR", action="append", default=None,
+                  help="dataset folder of msmem generate actions --skill push; repeat for several (required)")
+  po.add_argument("--out", metavar="DIR", help="the run's folder (required)")
+  po.add_argument("--preset", default="cpu", choices=("cpu", "gpu"),
+                  help="cpu: width 64, 2 blocks, 3000 steps of 32 (minutes on a 2-core CPU); gpu: width 128, 4 "
+                       "blocks, 20000 steps of 128 (default: %(default)s)")
+  po.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+  po.add_argument("--steps", type=int, default=None,
+                  help="stop after this global step, checkpointed (--resume goes on from it) (default: the preset's)")
+  po.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch order (default: %(default)s)")
+  po.add_argument("--val-fraction", type=float, default=0.1,
+                  help="fraction of each dataset's scenes held out for validation, in [0, 1) (default: %(default)s)")
+  po.add_argument("--no-progress", action="store_true", help="no progress bar")
+  po.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  po.set_defaults(handler=_train_push_objects, subparser=po)
   x = models.add_parser(
       "export", formatter_class=fmt, help="write a run's weights (no optimiser state) for shipping",
       description="Export the weights of a training run's checkpoint to a folder the loaders read like any\n"
@@ -980,6 +1012,28 @@ def _train_action(args, argv) -> int:
                                open_dataset=ActionDataset, progress=False if args.no_progress else None,
                                command=shlex.join(["msmem"] + argv))
   print(json.dumps(action.run_summary(result, done[-1] if done else 0), sort_keys=True))
+  return 0
+
+
+def _train_push_objects(args, argv) -> int:
+  """``msmem train push-objects``: refusals before JAX loads, then `train.object_push.train_object_push`."""
+  folders = list(args.data or [])
+  for folder in folders[1:]:
+    if not os.path.isfile(os.path.join(folder, "manifest.json")):
+      raise UsageError(f"no dataset at --data {folder} (no manifest.json); make one with msmem generate actions "
+                       f"--skill push")
+  args.data = folders[0] if folders else None
+  _check_train_args(args, "msmem generate actions --skill push")
+  from msmem_jax.data.action_data import ActionDataset
+  from msmem_jax.train import checkpoint, object_push, runs
+
+  done = checkpoint.steps(os.path.join(args.out, "checkpoints")) if args.resume else []
+  result = object_push.train_object_push(folders, args.out, args.preset, resume=args.resume, steps=args.steps,
+                                         val_fraction=args.val_fraction, seed=args.seed, open_dataset=ActionDataset,
+                                         progress=False if args.no_progress else None,
+                                         command=shlex.join(["msmem"] + argv))
+  print(json.dumps(runs.run_summary(result, done[-1] if done else 0, ("move_accuracy", "displacement_cm")),
+                   sort_keys=True))
   return 0
 
 

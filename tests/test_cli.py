@@ -23,7 +23,7 @@ def _env():
 SUBCOMMANDS = (["run"], ["generate"], ["generate", "grasps"], ["generate", "maps"], ["generate", "actions"], ["evaluate"],
                ["evaluate", "mapping"], ["evaluate", "table1"], ["evaluate", "grasps"], ["evaluate", "predictors"],
                ["train"],
-               ["train", "observation"], ["train", "fevmf"], ["train", "push"], ["train", "grasp"], ["train", "export"],
+               ["train", "observation"], ["train", "fevmf"], ["train", "push"], ["train", "push-objects"], ["train", "grasp"], ["train", "export"],
                ["map"])
 #: The groups: their help lists commands, not options.
 GROUPS = (["generate"], ["evaluate"], ["train"])

@@ -306,9 +306,19 @@ def shipped_update(skill: str, grid: GridSpec) -> str | None:
   return _trained_for(shipped_updates(skill), grid)
 
 
+def _checkpoint_model(path: str) -> str | None:
+  """The ``model`` entry of a checkpoint's ``config.json`` (None: none readable)."""
+  try:
+    with open(os.path.join(_step_folder(os.fspath(path)), "config.json"), encoding="utf-8") as f:
+      return json.load(f).get("model")
+  except (OSError, AttributeError, ValueError):
+    return None
+
+
 def _load_action_module(skill: str, checkpoint: str | None, grid: GridSpec):
-  """``(ActionCNABU, record)`` of ``checkpoint`` (None: the one shipped for ``grid``)."""
-  from msmem_jax.models import action  # pylint: disable=import-outside-toplevel
+  """``(module, record)`` of ``checkpoint`` (None: the one shipped for ``grid``): an `models.action.ActionCNABU`,
+  or for a push the object-level `models.object_push.ObjectPushNet` when the checkpoint holds one."""
+  from msmem_jax.models import action, object_push  # pylint: disable=import-outside-toplevel
 
   hint = UPDATE_TRAIN_HINT.format(skill=skill)
   source = "checkpoint"
@@ -325,7 +335,8 @@ def _load_action_module(skill: str, checkpoint: str | None, grid: GridSpec):
     raise ValueError(f"the sigma_{skill[0]} checkpoint {checkpoint} was trained for the grid {_grid_text(trained)}, but "
                      f"this configuration's grid is {_grid_text(grid)}")
   try:
-    module = action.load_action_cnabu(checkpoint)
+    module = (object_push.load_object_push(checkpoint) if _checkpoint_model(checkpoint) == object_push.CHECKPOINT_MODEL
+              else action.load_action_cnabu(checkpoint))
   except FileNotFoundError as e:
     raise CheckpointMissing(f"{' '.join(str(e).split())}; {hint}") from None
   if module.config.skill != skill:

@@ -134,8 +134,11 @@ def _disturb(belief: Belief, comp, seeds, foot, iterations: int, cfg: GeometricP
   return Belief(occupancy, semantic)
 
 
-def _remove(belief: Belief, comp, swept, cfg: GeometricPredictorConfig):
-  """Free the object's voxels and the swept voxels; its shadow and cells return to the prior."""
+def vacate(belief: Belief, comp, swept, cfg: GeometricPredictorConfig):
+  """``(belief, obj)``: the belief after the object(s) on the cells ``comp`` ``(nx, ny)`` left them — their object
+  voxels (``obj``, ``(nx, ny, nz)``: ``E > occupied`` on ``comp``) and the ``swept`` voxels become free, the voxels
+  they occluded along +y (up to the next occupied voxel) return to the prior, and their cells are vacated
+  (``cfg.vacated``)."""
   prob = expected_occupancy(belief)
   occ3 = prob > cfg.occupied
   obj = comp[..., None] & occ3
@@ -194,7 +197,7 @@ class GeometricPredictor:
     moved_comp = _shift2d(comp, shift[0], shift[1], False)
     hit_cells = jnp.any(swept & (expected_occupancy(belief) > cfg.occupied), -1) | moved_comp
     belief = _disturb(belief, comp, hit_cells, foot, self._iterations(grid), cfg)
-    removed, obj = _remove(belief, comp, swept, cfg)
+    removed, obj = vacate(belief, comp, swept, cfg)
     moved_obj = _shift2d(obj, shift[0], shift[1], False)
     moved_occ = _shift2d(belief.occupancy, shift[0], shift[1], cfg.prior_evidence)
     moved_sem = _shift2d(belief.semantic, shift[0], shift[1], cfg.prior_evidence)
@@ -214,7 +217,7 @@ class GeometricPredictor:
     swept = jnp.asarray(swept, bool)
     hit_cells = jnp.any(swept & (expected_occupancy(belief) > cfg.occupied), -1)
     belief = _disturb(belief, comp, hit_cells, foot, self._iterations(grid), cfg)
-    removed, _ = _remove(belief, comp, swept, cfg)
+    removed, _ = vacate(belief, comp, swept, cfg)
     return removed
 
 
