@@ -7,10 +7,11 @@ many are valid), so the timing is that of the full candidate set. In the same ru
 same scores computed candidate by candidate (a jitted single-candidate σ + DOIG called in a Python loop,
 plus the jitted VPP) — what a straightforward port of MEM's planner does.
 
-``--predictor learned`` times `decide` with the learned σ_p / σ_g (`models.cnabu.CNABUPredictor`, every push and
-grasp candidate one batched U-Net call): the checkpoints shipped for the preset's grid, or, where none ships (the
-paper preset), networks of the preset's size with random weights — the same compute, since the timing does not
-depend on the weights (the JSON rows say which: ``weights``).
+``--predictor learned`` times `decide` with the learned σ_p / σ_g (`models.cnabu.CNABUPredictor`; every push
+candidate one call of the object-level σ_p of `models.object_push`, every grasp one of the grasp U-Net, batched):
+the checkpoints shipped for the preset's grid, or, where none ships (the paper preset), the same networks with
+random weights (the grasp U-Net at the preset's size) — the same compute, since the timing does not depend on the
+weights (the JSON rows say which: ``weights``).
 
   python experiments/bench_decide.py --preset small                        # CPU: 1 cm grid, 300 × 1200 rays
   python experiments/bench_decide.py --preset small --predictor learned    # the same with learned sigma_p, sigma_g
@@ -67,7 +68,7 @@ def learned_predictor(preset: str, cfg):
   from flax import nnx  # pylint: disable=import-outside-toplevel
 
   from msmem_jax.eval import predictors as P  # pylint: disable=import-outside-toplevel
-  from msmem_jax.models import action, cnabu  # pylint: disable=import-outside-toplevel
+  from msmem_jax.models import action, cnabu, object_push  # pylint: disable=import-outside-toplevel
 
   geometric = cfg.predictor
   if P.shipped_update("push", cfg.grid) is not None and P.shipped_update("grasp", cfg.grid) is not None:
@@ -75,9 +76,10 @@ def learned_predictor(preset: str, cfg):
     return pred, params, "shipped"
   spec = cnabu.CNABUConfig.preset(preset if preset in cnabu.CNABU_PRESETS else "small", cfg.grid)
   obs = cnabu.learned_predictor(cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(0)), geometric)
-  nets = [action.ActionCNABU(action.ActionCNABUConfig.preset(preset, skill, cfg.grid), rngs=nnx.Rngs(1))
-          for skill in ("push", "grasp")]
-  pred, params = cnabu.cnabu_predictor(obs, *nets)
+  # the networks that ship for the small grid: the object-level σ_p (models.object_push) and the grasp CNABU
+  push = object_push.ObjectPushNet(object_push.ObjectPushConfig(n_classes=spec.n_classes), rngs=nnx.Rngs(1))
+  grasp = action.ActionCNABU(action.ActionCNABUConfig.preset(preset, "grasp", cfg.grid), rngs=nnx.Rngs(1))
+  pred, params = cnabu.cnabu_predictor(obs, push, grasp)
   return pred, params, "random"
 
 

@@ -166,7 +166,10 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
   if not quiet:
     where = "" if record is None else f" ({record['resolved']})"
     grasp_where = "" if proposer_record is None else f" ({proposer_record['resolved']})"
-    print(f"sigma_o: {predictor}{where}; sigma_p, sigma_g: geometric; grasp proposer: {proposer}{grasp_where}")
+    updates = {s: (f"learned ({(record or {})[s]['resolved']})" if (record or {}).get(s) else "geometric")
+               for s in ("push", "grasp")}
+    print(f"sigma_o: {predictor}{where}; sigma_p: {updates['push']}; sigma_g: {updates['grasp']}; grasp proposer: "
+          f"{proposer}{grasp_where}")
   results, rows = [], []
   t0 = time.time()
   if out:
@@ -696,6 +699,24 @@ def _map(args, argv) -> int:
 
 
 # --------------------------------------------------------------------------------------- msmem train
+def _run_options(p, seed_help: str, held_out: str = "fraction of the scenes") -> None:
+  """A training job's ``--resume``, ``--steps``, ``--seed`` and ``--val-fraction``."""
+  p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+  p.add_argument("--steps", type=int, default=None,
+                 help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
+                      "preset's (default: the preset's total steps)")
+  p.add_argument("--seed", type=int, default=0, help=f"{seed_help} (default: %(default)s)")
+  p.add_argument("--val-fraction", type=float, default=0.1,
+                 help=f"{held_out} held out for validation, in [0, 1) (default: %(default)s)")
+
+
+def _progress_options(p) -> None:
+  """A training job's ``--no-progress`` and ``--cache``."""
+  p.add_argument("--no-progress", action="store_true", help="no progress bar")
+  p.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+
+
 def _train_parser(sub, fmt) -> None:
   """``msmem train MODEL``: one subparser per network; each sets ``handler(args, argv) -> status``."""
   t = sub.add_parser("train", help="train the networks (msmem train observation --help)", formatter_class=fmt,
@@ -719,16 +740,8 @@ def _train_parser(sub, fmt) -> None:
   o.add_argument("--out", metavar="DIR", help="the run's folder (required)")
   o.add_argument("--preset", default="small", choices=("tiny", "small", "paper"),
                  help="network size, views, batch and schedule; the data set the grid (default: %(default)s)")
-  o.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-  o.add_argument("--steps", type=int, default=None,
-                 help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
-                      "preset's (default: the preset's total steps)")
-  o.add_argument("--seed", type=int, default=0, help="seed of the weights, data order and noise (default: %(default)s)")
-  o.add_argument("--val-fraction", type=float, default=0.1,
-                 help="fraction of the scenes held out for validation, in [0, 1) (default: %(default)s)")
-  o.add_argument("--no-progress", action="store_true", help="no progress bar")
-  o.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
-                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  _run_options(o, "seed of the weights, data order and noise")
+  _progress_options(o)
   o.set_defaults(handler=_train_observation, subparser=o)
   g = models.add_parser(
       "fevmf", formatter_class=fmt, help="the FE-vMF grasp network (PTv3 + vMF/Beta heads), on msmem generate grasps data",
@@ -749,17 +762,8 @@ def _train_parser(sub, fmt) -> None:
   g.add_argument("--preset", default="cpu", choices=("cpu", "paper"),
                  help="cpu: the small PTv3 that trains on a 2-core CPU; paper: the 46 M-parameter PTv3 for a GPU "
                       "(default: %(default)s)")
-  g.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-  g.add_argument("--steps", type=int, default=None,
-                 help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
-                      "preset's (default: the preset's total steps)")
-  g.add_argument("--seed", type=int, default=0,
-                 help="seed of the weights, data order and augmentation (default: %(default)s)")
-  g.add_argument("--val-fraction", type=float, default=0.1,
-                 help="fraction of the scenes held out for validation, in [0, 1) (default: %(default)s)")
-  g.add_argument("--no-progress", action="store_true", help="no progress bar")
-  g.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
-                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  _run_options(g, "seed of the weights, data order and augmentation")
+  _progress_options(g)
   g.set_defaults(handler=_train_fevmf, subparser=g)
   for skill, sigma, origin in (("push", "sigma_p", "MEM's push CNABU"), ("grasp", "sigma_g", "MS-MEM's grasp CNABU")):
     a = models.add_parser(
@@ -786,13 +790,7 @@ def _train_parser(sub, fmt) -> None:
     a.add_argument("--init", metavar="DIR", default=None,
                    help="the sigma_o checkpoint to start from: a step folder, checkpoints/ or a msmem train "
                         "observation run (default: the one shipped for the small grid)")
-    a.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-    a.add_argument("--steps", type=int, default=None,
-                   help="stop after this global step, checkpointed (--resume goes on from it); the schedule stays the "
-                        "preset's (default: the preset's total steps)")
-    a.add_argument("--seed", type=int, default=0, help="seed of the data order and augmentation (default: %(default)s)")
-    a.add_argument("--val-fraction", type=float, default=0.1,
-                   help="fraction of the scenes held out for validation, in [0, 1) (default: %(default)s)")
+    _run_options(a, "seed of the data order and augmentation")
     a.add_argument("--focus", type=float, default=None, metavar="F",
                    help="focus f of the loss: changed cells weigh 1 + (f - 1) (default: the preset's, "
                         "train.action.ACTION_TRAIN_PRESETS)")
@@ -805,9 +803,7 @@ def _train_parser(sub, fmt) -> None:
     a.add_argument("--voxel-focus", type=float, default=None, metavar="F",
                    help="with --voxel-change on: flipped voxels weigh F in the voxel change term (1 + (F - 1)), "
                         "moving its decision point to 1/(1 + F) (default: the preset's, 1)")
-    a.add_argument("--no-progress", action="store_true", help="no progress bar")
-    a.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
-                   help="JAX compilation cache folder; '' for none (default: %(default)s)")
+    _progress_options(a)
     a.set_defaults(handler=_train_action, subparser=a)
   po = models.add_parser(
       "push-objects", formatter_class=fmt,
@@ -831,15 +827,8 @@ def _train_parser(sub, fmt) -> None:
   po.add_argument("--preset", default="cpu", choices=("cpu", "gpu"),
                   help="cpu: width 64, 2 blocks, 3000 steps of 32 (minutes on a 2-core CPU); gpu: width 128, 4 "
                        "blocks, 20000 steps of 128 (default: %(default)s)")
-  po.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-  po.add_argument("--steps", type=int, default=None,
-                  help="stop after this global step, checkpointed (--resume goes on from it) (default: the preset's)")
-  po.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch order (default: %(default)s)")
-  po.add_argument("--val-fraction", type=float, default=0.1,
-                  help="fraction of each dataset's scenes held out for validation, in [0, 1) (default: %(default)s)")
-  po.add_argument("--no-progress", action="store_true", help="no progress bar")
-  po.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
-                  help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  _run_options(po, "seed of the weights and the batch order", "fraction of each dataset's scenes")
+  _progress_options(po)
   po.set_defaults(handler=_train_push_objects, subparser=po)
   x = models.add_parser(
       "export", formatter_class=fmt, help="write a run's weights (no optimiser state) for shipping",

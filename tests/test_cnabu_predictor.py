@@ -130,18 +130,49 @@ def test_shipped_updates_lookup(tmp_path, monkeypatch):
     P.load_action_update("push", None, GRID)
 
 
-def test_learned_on_the_small_grid_takes_the_shipped_sigma_g():
-  """The shipped σ_g (``sigma_g_small``) joins the shipped σ_o; no σ_p ships, so pushes stay geometric."""
+def test_learned_on_the_small_grid_takes_the_shipped_sigma_p_and_sigma_g():
+  """The shipped σ_g (``sigma_g_small``, an action CNABU) and σ_p (``sigma_p_small``, the object-level model of
+  `models.object_push`) join the shipped σ_o; the composed predictor's push is the object model's."""
   from msmem_jax import configs  # pylint: disable=import-outside-toplevel
+  from msmem_jax.models import object_push  # pylint: disable=import-outside-toplevel
 
   ep = configs.get("small").episode
-  assert P.shipped_update("grasp", ep.grid) is not None and P.shipped_update("push", ep.grid) is None
+  assert P.shipped_update("grasp", ep.grid) is not None and P.shipped_update("push", ep.grid) is not None
   config, params, record = P.with_predictor(ep, "learned")
   pred = config.predictor
-  assert isinstance(pred, cnabu.CNABUPredictor) and pred.grasp_graphdef is not None and pred.push_graphdef is None
-  assert params["push"] is None and record["grasp"]["source"] == "default" and len(record["grasp"]["sha256"]) == 64
-  assert pred.geometric == ep.predictor  # the geometric σ_p is the configuration's rule
+  assert isinstance(pred, cnabu.CNABUPredictor) and pred.grasp_graphdef is not None and pred.push_graphdef is not None
+  assert record["grasp"]["source"] == record["push"]["source"] == "default" and len(record["push"]["sha256"]) == 64
+  assert pred.geometric == ep.predictor
+  net = object_push.load_object_push(P.shipped_update("push", ep.grid))
+  rng = np.random.default_rng(0)
+  nx, ny, nz = ep.grid.shape
+  occ = np.ones((nx, ny, nz, 2), np.float32)
+  occ[20:30, 10:18, :6, 0] = 20.0  # a box, known, in an otherwise unknown shelf
+  sem = np.ones((nx, ny, 15), np.float32)
+  sem[20:30, 10:18, 3] = 20.0
+  belief = Belief(jnp.asarray(occ), jnp.asarray(sem))
+  start = np.asarray(ep.grid.origin[:2]) + np.array([0.255, 0.05])
+  end = start + np.array([0.0, 0.1 + 0.01 * rng.uniform()])
+  swept = jnp.zeros(ep.grid.shape, bool)
+  got = jax.jit(lambda p, b: pred.push(p, b, start, end, swept, ep.grid))(params, belief)
+  want = net.push(belief, start, end, swept, ep.grid)
+  np.testing.assert_allclose(np.asarray(got.occupancy), np.asarray(want.occupancy), rtol=1e-5, atol=1e-5)
   alone, _, _ = P.with_predictor(ep, "learned", updates=False)
   assert isinstance(alone.predictor, cnabu.LearnedPredictor)
   with pytest.raises(ValueError, match="another grid|trained for the grid"):
     P.load_action_update("grasp", P.shipped_update("grasp", ep.grid), GRID)
+
+
+def test_geometric_update_evaluation_takes_the_rule_beside_a_learned_predictor():
+  """`msmem evaluate predictors --predictor geometric` builds its beliefs with the learned σ_o, whose configuration
+  then holds the learned predictor: the geometric σ_p / σ_g under test is the rule it keeps beside it."""
+  from msmem_jax import configs  # pylint: disable=import-outside-toplevel
+  from msmem_jax.eval.updates import resolve_update_predictor  # pylint: disable=import-outside-toplevel
+
+  ep = configs.get("small").episode
+  config, _, _ = P.with_predictor(ep, "learned")
+  for skill in ("push", "grasp"):
+    name, pred, params, record = resolve_update_predictor(skill, "geometric", None, config)
+    assert name == "geometric" and pred == ep.predictor and params is None and record is None
+    name, pred, _, record = resolve_update_predictor(skill, "geometric", None, ep)
+    assert pred == ep.predictor

@@ -427,3 +427,18 @@ def test_loss_against_numpy():
   np.testing.assert_allclose(float(total), want, rtol=1e-5)
   np.testing.assert_allclose(float(metrics["displacement_cm"]), np.linalg.norm(err, axis=-1)[moved].mean(), rtol=1e-5)
   np.testing.assert_allclose(float(metrics["move_accuracy"]), ((z > 0) == batch["moved"])[matched].mean(), rtol=1e-6)
+
+
+def test_export_writes_the_weights_and_how_they_were_made(trained, tmp_path):
+  from msmem_jax.train import export  # pylint: disable=import-outside-toplevel
+
+  run, result = trained
+  out = tmp_path / "sigma_p_x"
+  export.export_checkpoint(run, str(out))
+  net = OP.load_object_push(str(out))
+  for a, b in zip(jax.tree.leaves(nnx.state(net, nnx.Param)), jax.tree.leaves(result.state.params)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  text = (out / "TRAINING.md").read_text()
+  assert "training pushes" in text and "Steps: 30" in text
+  record = json.loads((out / "training.json").read_text())
+  assert record["model"]["model"] == OP.CHECKPOINT_MODEL and record["step"] == 30

@@ -49,6 +49,7 @@ import numpy as np
 
 from msmem_jax.belief import Belief, estimated_class, expected_occupancy
 from msmem_jax.eval.metrics import occupancy_iou, semantic_iou
+from msmem_jax.planner.predictors import GeometricPredictor
 
 logger = logging.getLogger(__name__)
 
@@ -110,7 +111,8 @@ def resolve_update_predictor(skill: str, predictor, checkpoint, config):
 
   Args:
     skill: ``"push"`` or ``"grasp"``.
-    predictor: ``"geometric"`` (the preset's `GeometricPredictor`), ``"learned"`` (the σ_p / σ_g checkpoint
+    predictor: ``"geometric"`` (the preset's `GeometricPredictor`; where ``config``'s predictor is a learned one,
+      the rule it holds as ``geometric``), ``"learned"`` (the σ_p / σ_g checkpoint
       ``checkpoint``, None: the one shipped for the grid) or a ``(static predictor, params)`` pair.
     checkpoint: the learned network's checkpoint folder.
     config: the preset's `EpisodeConfig`.
@@ -128,7 +130,12 @@ def resolve_update_predictor(skill: str, predictor, checkpoint, config):
   if predictor == "geometric":
     if checkpoint is not None:
       raise ValueError("checkpoint applies to the learned predictor only (predictor='learned')")
-    return "geometric", config.predictor, None, None
+    rule = config.predictor
+    if not isinstance(rule, GeometricPredictor):  # a learned predictor (the beliefs' σ_o) keeps its rule beside it
+      rule = getattr(rule, "geometric", None)
+      if not isinstance(rule, GeometricPredictor):
+        raise ValueError(f"the configuration's predictor ({type(config.predictor).__name__}) has no geometric rule")
+    return "geometric", rule, None, None
   if predictor != "learned":
     raise ValueError(f"predictor must be one of {PREDICTORS} or a (predictor, params) pair, got {predictor!r}")
   try:

@@ -15,11 +15,15 @@ kept, largest first); its result is a *slot map* ``(nx, ny)`` int32, ``K = max_c
 object lies. Objects closer than a cell merge into one component, as in the rule.
 
 **Features** (`component_features`), in the push frame: origin at the push start, ``u`` along the push, ``v``
-= ``u`` turned +90° about z; lengths in units of `FEATURE_SCALE` metres. Per object (token): its cells'
-mean, min and max along ``u`` and ``v``; its area; its top height and mean column fill; the share of its
-cells the tool sweeps; whether it is the object the tool touches first (the rule's contact: `first_contact`)
-and where along the push that contact lies; its centroid in the grid (the shelf's walls bound motion); and,
-for every token, the push's length, direction and end points. A token per empty slot is masked out.
+= ``u`` turned +90° about z; lengths in units of `FEATURE_SCALE` metres. Per object (token): its cells' mean, min
+and max along ``u`` and ``v`` (columns 0–5); its area (column 6), top height and mean column fill; the share of
+its cells the tool sweeps; whether it is the object the tool touches first (the rule's contact: `first_contact`)
+and where along the push that contact lies; its centroid in the grid (the shelf's walls bound motion); its
+distance from the centre line and its extents; its relation to the touched object and the tool (the gap from the
+touched object's far face to its near face, the share of its width the touched object and the swept corridor
+overlap, and the tool's travel past the contact if it is the touched one); the push (length, travel past the
+contact, direction, end points in the grid); and its mean class probabilities (``n_classes``). A token per empty
+slot is zero and masked out.
 
 **Network** (`ObjectPushNet`): a linear embedding, ``depth`` pre-norm transformer blocks (masked multi-head
 self-attention across the objects, so that a push's chain through its neighbours can be represented, and an
@@ -270,7 +274,7 @@ def object_push_features(belief: Belief, start_xy, end_xy, swept, grid: GridSpec
 
 
 def apply_motions(belief: Belief, comps: Components, moving, motion, start_xy, end_xy, swept, grid: GridSpec,
-                  rule: GeometricPredictorConfig, land=None) -> Belief:
+                  rule: GeometricPredictorConfig) -> Belief:
   """The belief after the objects ``moving`` ``(K,)`` bool made the rigid motions ``motion`` ``(K, 3)`` (centroid
   displacement along the push's ``u`` and ``v`` in metres, yaw change in radians); module docstring, "Update"."""
   k = comps.mask.shape[0]
@@ -290,8 +294,7 @@ def apply_motions(belief: Belief, comps: Components, moving, motion, start_xy, e
   sx = cos * p[..., 0] - sin * p[..., 1] + c[:, 0, None, None]
   sy = sin * p[..., 0] + cos * p[..., 1] + c[:, 1, None, None]
   si, sj, ok = grid.cell_of(jnp.stack([sx, sy], -1))
-  landing = moving if land is None else moving & jnp.asarray(land, bool)
-  lands = ok & (comps.slots[si, sj] == jnp.arange(k)[:, None, None]) & landing[:, None, None]  # (K, nx, ny)
+  lands = ok & (comps.slots[si, sj] == jnp.arange(k)[:, None, None]) & moving[:, None, None]  # (K, nx, ny)
   any_lands = jnp.any(lands, 0)
   who = jnp.argmax(lands, 0)  # the first (largest) object landing on a cell
   src_i = jnp.take_along_axis(si, who[None], 0)[0]

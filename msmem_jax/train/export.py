@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from flax import nnx
 
-from msmem_jax.models import action, cnabu, fevmf
+from msmem_jax.models import action, cnabu, fevmf, object_push
 from msmem_jax.train import checkpoint as ckpt
 from msmem_jax.train.loop import METRICS_NAME, find_checkpoint, read_metrics, run_folder
 
@@ -73,6 +73,19 @@ def training_record(run_dir: str, step_folder: str) -> dict[str, Any]:
         seed=man.get("seed"), grid=job.get("grid"), source=job.get("source"), num_points=job.get("num_points"),
         skill=job.get("skill"), num_samples=job.get("num_samples")))
     data["folder"] = _display(folder)
+  jobs = []
+  for extra in data.get("folders") or []:  # a run on several datasets (msmem train push-objects)
+    extra_path = os.path.join(extra, "manifest.json") if extra else None
+    if extra_path and os.path.isfile(extra_path):
+      with open(extra_path, encoding="utf-8") as f:
+        man = json.load(f)
+      job = (man.get("config") or {}).get("data") or {}
+      jobs.append(dict(command=_data_command(dict(dataset=man.get("name"), folder=_display(extra), job=dict(
+          skill=job.get("skill"), preset=(man.get("config") or {}).get("preset"), num_samples=job.get("num_samples"),
+          seed=man.get("seed")))), config_hash=man.get("config_hash"), created=man.get("created")))
+  if jobs:
+    data["jobs"] = jobs
+    data["folders"] = [_display(f) for f in data["folders"]]
   return dict(
       step=step, commands=run_cfg.get("commands", []), data=data, model=run_cfg.get("model"),
       observation=run_cfg.get("observation"), training=run_cfg.get("training"), parameters=run_cfg.get("parameters"),
@@ -102,6 +115,16 @@ def _markdown(rec: dict, command: str) -> str:
   else:
     what = f"`msmem generate maps` ({data.get('views_per_scene')} views each)"
   unit = "actions (one per scene; σ_g: the successful grasps)" if kind == action.CHECKPOINT_MODEL else "scenes"
+  if kind == object_push.CHECKPOINT_MODEL:
+    lines += ["", f"Data: {data.get('train_examples')} training pushes (each dataset's scenes but the last "
+              f"{data.get('val_fraction')} by scene index, with their x-mirrored copies) and {data.get('val_examples')} "
+              f"validation pushes of `msmem generate actions --skill push`, from these data jobs:", ""]
+    lines += [f"- `{j['command']}` (config hash `{j['config_hash']}`, made {j['created']})" for j in data.get("jobs", [])]
+    lines += ["", f"Parameters: {rec.get('parameters')}. Steps: {rec['step']}. Wall time: "
+              f"{'n/a' if wall is None else f'{wall:.0f} s ({wall / 3600:.2f} h)'}; median samples/s: "
+              f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
+              "The last logged training metrics and the last validation metrics are in `training.json`."]
+    return "\n".join(lines) + "\n"
   lines += [
       "", f"Data: {data.get('scenes')} {unit} of {what} (seed {data.get('seed')}; "
       f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation).",
@@ -206,6 +229,9 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
 
 def _abstract_params(config: dict, folder: str):
   """The abstract ``nnx.Param`` state of the network a checkpoint's ``config.json`` describes."""
+  if isinstance(config, dict) and config.get("model") == object_push.CHECKPOINT_MODEL and "object_push" in config:
+    spec = object_push.ObjectPushConfig.from_dict(config["object_push"])
+    return nnx.split(nnx.eval_shape(lambda: object_push.ObjectPushNet(spec, rngs=nnx.Rngs(0))), nnx.Param)[1]
   if isinstance(config, dict) and config.get("model") == action.CHECKPOINT_MODEL and "action" in config:
     spec = action.ActionCNABUConfig.from_dict(config["action"])
     return nnx.split(nnx.eval_shape(lambda: action.ActionCNABU(spec, rngs=nnx.Rngs(0))), nnx.Param)[1]
@@ -214,7 +240,8 @@ def _abstract_params(config: dict, folder: str):
     return nnx.split(nnx.eval_shape(lambda: fevmf.FEVMF(net, rngs=nnx.Rngs(0))), nnx.Param)[1]
   if not isinstance(config, dict) or config.get("model") != cnabu.CHECKPOINT_MODEL or "cnabu" not in config:
     raise ValueError(f"{os.path.join(folder, ckpt.CONFIG_NAME)}: not a checkpoint of a network this command exports "
-                     f"(config.json needs \"model\": \"{cnabu.CHECKPOINT_MODEL}\" or \"{fevmf.CHECKPOINT_MODEL}\")")
+                     f"(config.json needs \"model\": \"{cnabu.CHECKPOINT_MODEL}\", \"{fevmf.CHECKPOINT_MODEL}\", "
+                     f"\"{action.CHECKPOINT_MODEL}\" or \"{object_push.CHECKPOINT_MODEL}\")")
   spec = cnabu.CNABUConfig.from_dict(config["cnabu"])
   abstract = nnx.eval_shape(lambda: cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(0)))
   return nnx.split(abstract, nnx.Param)[1]
