@@ -76,10 +76,7 @@ def _checkpoint_model(path: str) -> str | None:
 
 def _object_push(net: OP.ObjectPushNet, belief: Belief, swept, xy: dict, threshold, grid: GridSpec) -> Belief:
   """The object-level σ_p's push with its move threshold replaced by ``threshold`` (traced)."""
-  comps, tokens = OP.object_push_features(belief, xy["start_xy"], xy["end_xy"], swept, grid, net.config)
-  out = net(tokens, comps.mask)
-  moving = jax.nn.sigmoid(out[:, 0]) > threshold
-  return OP.apply_motions(belief, comps, moving, out[:, 1:], xy["start_xy"], xy["end_xy"], swept, grid, net.config.rule)
+  return net.push(belief, xy["start_xy"], xy["end_xy"], swept, grid, move_threshold=threshold)
 
 
 def main(argv=None) -> int:

@@ -8,10 +8,10 @@ same scores computed candidate by candidate (a jitted single-candidate σ + DOIG
 plus the jitted VPP) — what a straightforward port of MEM's planner does.
 
 ``--predictor learned`` times `decide` with the learned σ_p / σ_g (`models.cnabu.CNABUPredictor`; every push
-candidate one call of the object-level σ_p of `models.object_push`, every grasp one of the grasp U-Net, batched):
-the checkpoints shipped for the preset's grid, or, where none ships (the paper preset), the same networks with
-random weights (the grasp U-Net at the preset's size) — the same compute, since the timing does not depend on the
-weights (the JSON rows say which: ``weights``).
+candidate one call of the object-level σ_p of `models.object_push` with its vacate U-Net, every grasp one of the
+grasp U-Net, batched): the checkpoints shipped for the preset's grid, or, where none ships (the paper preset), the
+same networks with random weights (the U-Nets at the preset's size) — the same compute, since the timing does not
+depend on the weights (the JSON rows say which: ``weights``).
 
   python experiments/bench_decide.py --preset small                        # CPU: 1 cm grid, 300 × 1200 rays
   python experiments/bench_decide.py --preset small --predictor learned    # the same with learned sigma_p, sigma_g
@@ -77,7 +77,9 @@ def learned_predictor(preset: str, cfg):
   spec = cnabu.CNABUConfig.preset(preset if preset in cnabu.CNABU_PRESETS else "small", cfg.grid)
   obs = cnabu.learned_predictor(cnabu.ObservationCNABU(spec, rngs=nnx.Rngs(0)), geometric)
   # the networks that ship for the small grid: the object-level σ_p (models.object_push) and the grasp CNABU
-  push = object_push.ObjectPushNet(object_push.ObjectPushConfig(n_classes=spec.n_classes), rngs=nnx.Rngs(1))
+  push = object_push.with_vacate(
+      object_push.ObjectPushNet(object_push.ObjectPushConfig(n_classes=spec.n_classes), rngs=nnx.Rngs(1)),
+      action.ActionCNABU(action.ActionCNABUConfig.preset(preset, "push", cfg.grid), rngs=nnx.Rngs(2)))
   grasp = action.ActionCNABU(action.ActionCNABUConfig.preset(preset, "grasp", cfg.grid), rngs=nnx.Rngs(1))
   pred, params = cnabu.cnabu_predictor(obs, push, grasp)
   return pred, params, "random"

@@ -58,7 +58,7 @@ def main(argv=None) -> int:
   cg, cs = nnx.split(cnn)
   fns = {
       "geometric rule (reference)": lambda st, b, s, e, w: rule.push(None, b, s, e, w, grid),
-      "object-level sigma_p": lambda st, b, s, e, w: nnx.merge(og, st[0]).push(b, s, e, w, grid),
+      "object-level sigma_p (" + weights + ")": lambda st, b, s, e, w: nnx.merge(og, st[0]).push(b, s, e, w, grid),
       "per-voxel push CNABU": lambda st, b, s, e, w: nnx.merge(cg, st[1]).push(b, s, e, w, grid),
   }
   print(f"{device_name()} — grid {list(grid.shape)}, object model weights: {weights}")

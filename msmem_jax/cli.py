@@ -850,6 +850,10 @@ def _train_parser(sub, fmt) -> None:
                  help="FE-vMF --calibrate: scenes whose grasps are executed (default: %(default)s)")
   x.add_argument("--data", metavar="DIR", default=None,
                  help="with --calibrate: the run's dataset folder (default: the one its config.json names)")
+  x.add_argument("--vacate-from", metavar="DIR", default=None,
+                 help="an object-level sigma_p run only: a msmem train push run (per-voxel push CNABU) whose vacated "
+                      "voxels join the predictions (models.object_push, 'Vacated voxels'); shipped in the same "
+                      "checkpoint (default: none)")
   x.set_defaults(handler=_train_export, subparser=x)
 
 
@@ -917,13 +921,15 @@ def _train_export(args, argv) -> int:
     args.subparser.error("--run and --out are required")
   if not os.path.exists(args.run):
     raise UsageError(f"--run {args.run}: no such training run, checkpoints/ or step folder")
+  if args.vacate_from is not None and not os.path.exists(args.vacate_from):
+    raise UsageError(f"--vacate-from {args.vacate_from}: no such push CNABU run, checkpoints/ or step folder")
   errors.writable_dir(args.out, "--out")
   from msmem_jax.train import export
 
   try:
     calibration = _fit_calibration(args) if args.calibrate else None
     path = export.export_checkpoint(args.run, args.out, step=args.step, command=shlex.join(["msmem"] + argv),
-                                    calibration=calibration)
+                                    calibration=calibration, vacate_from=args.vacate_from)
   except FileNotFoundError as e:  # what --run or --data names is not there: the user's input
     raise UsageError(errors.message(e)) from None
   size = sum(os.path.getsize(os.path.join(r, n)) for r, _, names in os.walk(path) for n in names)

@@ -442,3 +442,54 @@ def test_export_writes_the_weights_and_how_they_were_made(trained, tmp_path):
   assert "training pushes" in text and "Steps: 30" in text
   record = json.loads((out / "training.json").read_text())
   assert record["model"]["model"] == OP.CHECKPOINT_MODEL and record["step"] == 30
+
+
+def test_add_vacated_against_numpy():
+  rng = np.random.default_rng(7)
+  shape = GRID.shape
+  def rand_belief():
+    occ = rng.uniform(0.5, 5.0, size=shape + (2,)).astype(np.float32)
+    return Belief(jnp.asarray(occ), jnp.asarray(rng.uniform(0.5, 5.0, size=shape[:2] + (C,)).astype(np.float32)))
+
+  before, objects, voxels = rand_belief(), rand_belief(), rand_belief()
+  got = OP.add_vacated(before, objects, voxels)
+  e = [np.asarray(b.occupancy[..., 0] / b.occupancy.sum(-1)) > 0.5 for b in (before, objects, voxels)]
+  take = e[0] & e[1] & ~e[2]
+  assert 0 < take.sum() < take.size
+  want = np.where(take[..., None], np.asarray(voxels.occupancy), np.asarray(objects.occupancy))
+  np.testing.assert_array_equal(np.asarray(got.occupancy), want)
+  np.testing.assert_array_equal(np.asarray(got.semantic), np.asarray(objects.semantic))
+
+
+def test_with_vacate_combines_the_two_networks_and_exports(trained, tmp_path):
+  from msmem_jax.models import action  # pylint: disable=import-outside-toplevel
+  from msmem_jax.models.cnabu import CNABUConfig  # pylint: disable=import-outside-toplevel
+  from msmem_jax.train import export  # pylint: disable=import-outside-toplevel
+
+  run, _ = trained
+  net = OP.load_object_push(run)
+  obs = CNABUConfig.preset("tiny", grid=GRID, n_classes=C, widths=(8, 16), semantic_head="shared")
+  cnn = action.ActionCNABU(action.ActionCNABUConfig(skill="push", observation=obs), rngs=nnx.Rngs(2))
+  combined = OP.with_vacate(net, cnn)
+  assert combined.config.vacate == cnn.config and net.config.vacate is None
+  ex = FakePushes(1).example(0)
+  b = Belief(jnp.asarray(ex["occupancy"]), jnp.asarray(ex["semantic"]))
+  args = (ex["start_xy"], ex["end_xy"], jnp.asarray(ex["swept"]), GRID)
+  want = OP.add_vacated(b, net.push(b, *args), cnn.push(b, *args))
+  got = combined.push(b, *args)
+  np.testing.assert_allclose(np.asarray(got.occupancy), np.asarray(want.occupancy), rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="already"):
+    OP.with_vacate(combined, cnn)
+  # the export with --vacate-from ships both networks; the loader rebuilds the combination
+  cnn_dir = str(tmp_path / "cnn" / "checkpoints")
+  ckpt.save(cnn_dir, 3, {"params": nnx.state(cnn, nnx.Param)},
+            dict(model=action.CHECKPOINT_MODEL, action=cnn.config.to_dict(), grid=GRID.to_dict()))
+  out = tmp_path / "sigma_p_v"
+  export.export_checkpoint(run, str(out), vacate_from=cnn_dir)
+  loaded = OP.load_object_push(str(out))
+  assert loaded.config.vacate == cnn.config
+  np.testing.assert_allclose(np.asarray(loaded.push(b, *args).occupancy), np.asarray(got.occupancy), rtol=1e-5,
+                             atol=1e-5)
+  assert "Vacated voxels" in (out / "TRAINING.md").read_text()
+  with pytest.raises(ValueError, match="object-level"):
+    export.export_checkpoint(cnn_dir, str(tmp_path / "bad"), vacate_from=cnn_dir)

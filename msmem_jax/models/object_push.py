@@ -37,6 +37,13 @@ object's inverse rigid motion (rotation about the object's centroid, then transl
 column's object voxels and Dirichlet (nearest cell). The swept voxels become free. All functions are pure
 and single-push: batch with `jax.vmap`.
 
+**Vacated voxels** (optional: ``config.vacate``, `with_vacate`, ``msmem train export --vacate-from``). A trained
+per-voxel push CNABU (`models.action`) runs beside the object model. Where it says a voxel that is occupied
+before the push is left free, and the object model keeps that voxel occupied, the voxel takes the CNABU's
+evidence (`add_vacated`). This catches what rigid objects cannot express: a part of a merged component that
+moved while the rest stayed, or an object that toppled. The two networks are trained apart; the CNABU's weights
+travel in the same checkpoint.
+
 **Training** (`motion_targets`, `train.object_push`): each object is matched to the scene object it holds
 (the object whose pre-push position lies in its cells, nearest its centroid; else the nearest within
 ``match_radius``); its target is that object's yaw change and the displacement of the component's centroid
@@ -58,11 +65,12 @@ from flax import nnx
 from msmem_jax.belief import Belief, expected_occupancy
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.models._config import jsonable, known_fields
+from msmem_jax.models.action import ActionCNABU, ActionCNABUConfig
 from msmem_jax.planner.predictors import GeometricPredictorConfig, footprint, vacate
 
 __all__ = ["BASE_FEATURES", "CHECKPOINT_MODEL", "Components", "FEATURE_SCALE", "MIXERS", "ObjectPushConfig",
-           "ObjectPushNet", "apply_motions", "component_features", "first_contact", "label_components", "load_object_push",
-           "motion_targets", "object_push_features", "pair_relations", "push_frame"]
+           "ObjectPushNet", "add_vacated", "apply_motions", "component_features", "first_contact", "label_components", "load_object_push",
+           "motion_targets", "object_push_features", "pair_relations", "push_frame", "with_vacate"]
 
 #: ``config.json``'s ``model`` of an object-level σ_p checkpoint.
 CHECKPOINT_MODEL = "object_push"
@@ -87,6 +95,8 @@ class ObjectPushConfig:
     match_radius, move_epsilon, turn_epsilon: the training targets' matching radius (m) and what counts as
       moved (m, rad).
     rule: the geometric rule's config (what is an object voxel, free and prior evidence, the contact search).
+    vacate: the config of a per-voxel push CNABU whose vacated voxels join the prediction (module docstring,
+      "Vacated voxels"; `with_vacate`), or None.
   """
 
   max_components: int = 24
@@ -101,6 +111,7 @@ class ObjectPushConfig:
   move_epsilon: float = 0.01
   turn_epsilon: float = 0.1
   rule: GeometricPredictorConfig = GeometricPredictorConfig()
+  vacate: ActionCNABUConfig | None = None
 
   def __post_init__(self):
     for name in ("max_components", "n_classes", "label_iterations", "width", "depth", "heads"):
@@ -116,6 +127,8 @@ class ObjectPushConfig:
     for name in ("match_radius", "move_epsilon", "turn_epsilon"):
       if getattr(self, name) <= 0:
         raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+    if self.vacate is not None and (not isinstance(self.vacate, ActionCNABUConfig) or self.vacate.skill != "push"):
+      raise ValueError(f"vacate must be a push ActionCNABUConfig or None, got {self.vacate!r}")
 
   @property
   def skill(self) -> str:
@@ -133,6 +146,8 @@ class ObjectPushConfig:
   @classmethod
   def from_dict(cls, data: Mapping[str, Any]) -> "ObjectPushConfig":
     data = dict(known_fields(cls, data, "object push config"))
+    if isinstance(data.get("vacate"), Mapping):
+      data["vacate"] = ActionCNABUConfig.from_dict(data["vacate"])
     if isinstance(data.get("rule"), Mapping):
       rule = dict(data["rule"])
       rule.pop("observation", None)  # σ_o's parameters play no part in a push
@@ -369,6 +384,7 @@ class ObjectPushNet(nnx.Module):
                             for _ in range(config.depth)])
     self.norm = nnx.LayerNorm(config.width, rngs=rngs)
     self.head = nnx.Linear(config.width, 4, rngs=rngs)
+    self.vacate_net = None if config.vacate is None else ActionCNABU(config.vacate, rngs=rngs)
 
   def __call__(self, tokens, mask):
     x = self.embed(tokens)
@@ -378,8 +394,9 @@ class ObjectPushNet(nnx.Module):
     out = self.head(self.norm(x))
     return jnp.concatenate([out[..., :1], out[..., 1:3] * FEATURE_SCALE, out[..., 3:]], -1)
 
-  def push(self, belief: Belief, start_xy, end_xy, swept, grid: GridSpec) -> Belief:
-    """σ_p of one push (`planner.predictors.Predictor.push` without ``params``).
+  def push(self, belief: Belief, start_xy, end_xy, swept, grid: GridSpec, move_threshold=None) -> Belief:
+    """σ_p of one push (`planner.predictors.Predictor.push` without ``params``); ``move_threshold`` (may be traced)
+    replaces the config's.
 
     Raises:
       ValueError: a belief with another number of classes than the network's.
@@ -390,8 +407,41 @@ class ObjectPushNet(nnx.Module):
                        f"{c.n_classes}")
     comps, tokens = object_push_features(belief, start_xy, end_xy, swept, grid, c)
     out = self(tokens, comps.mask)
-    moving = jax.nn.sigmoid(out[:, 0]) > c.move_threshold
-    return apply_motions(belief, comps, moving, out[:, 1:], start_xy, end_xy, swept, grid, c.rule)
+    moving = jax.nn.sigmoid(out[:, 0]) > (c.move_threshold if move_threshold is None else move_threshold)
+    after = apply_motions(belief, comps, moving, out[:, 1:], start_xy, end_xy, swept, grid, c.rule)
+    if self.vacate_net is None:
+      return after
+    return add_vacated(belief, after, self.vacate_net.push(belief, start_xy, end_xy, swept, grid), c.rule.occupied)
+
+
+def add_vacated(before: Belief, objects: Belief, voxels: Belief, occupied: float = 0.5) -> Belief:
+  """The object model's prediction ``objects`` with the voxels that the per-voxel prediction ``voxels`` vacates
+  added: where a voxel is occupied (``E > occupied``) before the push and in ``objects`` but not in ``voxels``,
+  it takes ``voxels``' evidence (module docstring, "Vacated voxels"); cells keep ``objects``' semantics."""
+  e0, e1, e2 = (expected_occupancy(b) > occupied for b in (before, objects, voxels))
+  vacated = e0 & e1 & ~e2
+  return Belief(jnp.where(vacated[..., None], voxels.occupancy, objects.occupancy), objects.semantic)
+
+
+def with_vacate(net: ObjectPushNet, cnabu: ActionCNABU) -> ObjectPushNet:
+  """A new `ObjectPushNet` with ``net``'s weights whose predictions also vacate what the push CNABU ``cnabu`` vacates
+  (its config's ``vacate`` is ``cnabu``'s config; ``msmem train export --vacate-from``).
+
+  Raises:
+    ValueError: ``cnabu`` is not a push CNABU, or ``net`` has a vacate network already.
+  """
+  if not isinstance(cnabu, ActionCNABU) or cnabu.config.skill != "push":
+    raise ValueError(f"the vacate network must be a push ActionCNABU, got {type(cnabu).__name__}")
+  if net.config.vacate is not None:
+    raise ValueError("this object push model already has a vacate network")
+  config = dataclasses.replace(net.config, vacate=cnabu.config)
+  combined = nnx.eval_shape(lambda: ObjectPushNet(config, rngs=nnx.Rngs(0)))
+  graphdef, _ = nnx.split(combined, nnx.Param)
+  own = nnx.to_pure_dict(nnx.state(net, nnx.Param))
+  own["vacate_net"] = nnx.to_pure_dict(nnx.state(cnabu, nnx.Param))
+  state = nnx.state(combined, nnx.Param)
+  nnx.replace_by_pure_dict(state, own)
+  return nnx.merge(graphdef, state)
 
 
 def load_object_push(path) -> ObjectPushNet:

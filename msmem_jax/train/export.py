@@ -124,6 +124,11 @@ def _markdown(rec: dict, command: str) -> str:
               f"{'n/a' if wall is None else f'{wall:.0f} s ({wall / 3600:.2f} h)'}; median samples/s: "
               f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
               "The last logged training metrics and the last validation metrics are in `training.json`."]
+    vac = rec.get("vacate")
+    if vac:
+      lines += ["", f"Vacated voxels (`models.object_push.with_vacate`): the per-voxel push CNABU of `{vac['source']}` "
+                f"(step {vac['step']}), made by:", ""]
+      lines += [f"- `{c.get('command')}` ({c.get('time')})" for c in vac.get("commands", [])] or ["- (not recorded)"]
     return "\n".join(lines) + "\n"
   lines += [
       "", f"Data: {data.get('scenes')} {unit} of {what} (seed {data.get('seed')}; "
@@ -169,7 +174,7 @@ def _data_command(data: dict) -> str:
 
 def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: int | None = None,
                       max_bytes: int = MAX_BYTES, command: str | None = None,
-                      calibration: dict | None = None) -> str:
+                      calibration: dict | None = None, vacate_from: str | os.PathLike | None = None) -> str:
   """Write the weights of a training run's checkpoint to ``out`` (module docstring); returns the step folder.
 
   Args:
@@ -182,6 +187,9 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
       result: its ``temperature`` goes into ``config.json`` as ``calibration.occupancy_temperature``) or FE-vMF's
       (`eval.grasps.calibration_report`'s: ``affordance_temperature`` and ``affordance_bias``); the loaders apply
       it, and the whole record goes into ``training.json``.
+    vacate_from: an object-level σ_p run only: a per-voxel push CNABU checkpoint (`models.action`) whose vacated
+      voxels join the predictions (`models.object_push.with_vacate`); its weights go into the export, and its
+      run's commands into ``TRAINING.md``.
 
   Raises:
     FileNotFoundError: no checkpoint found.
@@ -200,6 +208,21 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
   params = ckpt.restore(folder, {"params": _abstract_params(config, folder)}, partial=True,
                         check=False).state["params"]
   step_num = int(manifest["step"])
+  vacate_rec = None
+  if vacate_from is not None:
+    if config.get("model") != object_push.CHECKPOINT_MODEL:
+      raise ValueError(f"--vacate-from applies to an object-level sigma_p run (msmem train push-objects), not a "
+                       f"{config.get('model')} checkpoint")
+    cnn_folder = find_checkpoint(os.fspath(vacate_from))
+    combined = object_push.with_vacate(object_push.load_object_push(folder), action.load_action_cnabu(cnn_folder))
+    params = nnx.state(combined, nnx.Param)
+    config = dict(config, object_push=combined.config.to_dict())
+    cnn_cfg = os.path.join(run_folder(cnn_folder), _RUN_CONFIG)
+    commands = []
+    if os.path.exists(cnn_cfg):
+      with open(cnn_cfg, encoding="utf-8") as f:
+        commands = json.load(f).get("commands", [])
+    vacate_rec = dict(source=_display(cnn_folder), step=int(ckpt.read_manifest(cnn_folder)["step"]), commands=commands)
   os.makedirs(out, exist_ok=True)
   for name in os.listdir(out):  # one checkpoint per export folder
     full = os.path.join(out, name)
@@ -218,6 +241,7 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
   rec = training_record(run_dir, folder)
   rec["exported_bytes"] = int(size)
   rec["calibration"] = calibration
+  rec["vacate"] = vacate_rec
   command = command or f"msmem train export --run {run} --out {out}"
   with open(os.path.join(out, TRAINING_JSON), "w", encoding="utf-8") as f:
     json.dump(dict(rec, export_command=command), f, indent=2, sort_keys=True)
