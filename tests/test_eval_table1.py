@@ -51,7 +51,11 @@ def test_summary_means_stds_actions_and_paired_differences():
   assert "| push-only |" in md and "| ms-mem |" in md and "Paired differences" in md
   assert "25.000 ± 5.000" in md  # push-only's displacement in cm
   assert "seeds 100–101" in md and "`msmem evaluate table1 ...`" in md
+  assert "geometric predictors" in md
   json.dumps(s)  # plain JSON
+  # the note names the updates the learned predictor used: its record holds the learned σ_p / σ_g
+  learned = dict(s, predictor="learned", checkpoint=dict(path="o", push=dict(path="p"), grasp=None))
+  assert "learned σ_o (observation CNABU), learned σ_p, geometric σ_g" in T.markdown(learned)
 
 
 def test_resume_reuses_the_same_table_only(tmp_path):

@@ -225,7 +225,10 @@ def markdown(summary: dict, command: str | None = None) -> str:
   if timed:
     lines += ["", "Wall time per lockstep step of a batch (s): candidates / decide / skills / update:", ""]
     lines += [f"- {p}: " + " / ".join(f"{t[k]:.2f}" for k in _TIMES) for p, t in timed.items()]
-  sigma = ("learned σ_o (observation CNABU), geometric σ_p/σ_g" if summary.get("predictor") == "learned" else
+  record = summary.get("checkpoint") or {}
+  updates = ", ".join(f"{'learned' if record.get(skill) else 'geometric'} {name}"
+                      for skill, name in (("push", "σ_p"), ("grasp", "σ_g")))
+  sigma = (f"learned σ_o (observation CNABU), {updates}" if summary.get("predictor") == "learned" else
            "geometric predictors (rule-based σ_o/σ_p/σ_g)")
   note = (f"\n{summary['scenes']} scenes (seeds {summary['seed']}–{summary['seed'] + summary['scenes'] - 1}) × "
           f"{summary['steps']} steps, `{summary['preset']}` preset, last step; {sigma}; "
