@@ -40,6 +40,7 @@ from flax import nnx  # noqa: E402
 
 from msmem_jax.belief import Belief, expected_occupancy  # noqa: E402
 from msmem_jax.data.action_data import ActionDataset  # noqa: E402
+from msmem_jax.eval.predictors import checkpoint_model  # noqa: E402
 from msmem_jax.eval.updates import changed_iou, changed_voxels  # noqa: E402
 from msmem_jax.geometry.grid import GridSpec  # noqa: E402
 from msmem_jax.models import action as A  # noqa: E402
@@ -61,22 +62,6 @@ def network_outputs(graphdef, params, grid: GridSpec, belief: Belief, swept, xy:
   model = nnx.merge(graphdef, params)
   maps, geo = model.action_inputs(belief, swept, grid, **xy)
   return A.raw_outputs(model, belief.occupancy, belief.semantic, swept, maps, geo, mirror=mirror)
-
-
-def _checkpoint_model(path: str) -> str | None:
-  """The ``model`` entry of a run's (or step folder's) checkpoint ``config.json``."""
-  from msmem_jax.train.loop import find_checkpoint  # noqa: PLC0415
-
-  try:
-    with open(os.path.join(find_checkpoint(path), "config.json"), encoding="utf-8") as f:
-      return json.load(f).get("model")
-  except (OSError, ValueError, FileNotFoundError):
-    return None
-
-
-def _object_push(net: OP.ObjectPushNet, belief: Belief, swept, xy: dict, threshold, grid: GridSpec) -> Belief:
-  """The object-level σ_p's push with its move threshold replaced by ``threshold`` (traced)."""
-  return net.push(belief, xy["start_xy"], xy["end_xy"], swept, grid, move_threshold=threshold)
 
 
 def main(argv=None) -> int:
@@ -114,12 +99,13 @@ def main(argv=None) -> int:
                                      else rule.grasp(None, b, xy["center_xy"], s, grid)))
   models, object_models = [], []
   for path in args.runs:
-    if _checkpoint_model(path) == OP.CHECKPOINT_MODEL:  # the object-level σ_p: its own push at each move threshold
+    if checkpoint_model(path) == OP.CHECKPOINT_MODEL:  # the object-level σ_p: its own push at each move threshold
       if args.skill != "push":
         ap.error(f"{path} holds an object-level push model; --skill must be push")
       net = OP.load_object_push(path)
       graphdef, params = nnx.split(net)
-      fn = jax.jit(lambda p, b, s, xy, t, g=graphdef: _object_push(nnx.merge(g, p), b, s, xy, t, grid))
+      fn = jax.jit(lambda p, b, s, xy, t, g=graphdef: nnx.merge(g, p).push(b, xy["start_xy"], xy["end_xy"], s, grid,
+                                                                          move_threshold=t))
       object_models.append((path, net.config.move_threshold, params, fn))
       continue
     model = A.load_action_cnabu(path)

@@ -937,6 +937,12 @@ def _train_export(args, argv) -> int:
   return 0
 
 
+def _require_dataset(folder: str, data_job: str) -> None:
+  """UsageError unless ``folder`` holds a dataset (its ``manifest.json``); ``data_job`` makes one."""
+  if not os.path.isfile(os.path.join(folder, "manifest.json")):
+    raise UsageError(f"no dataset at --data {folder} (no manifest.json); make one with {data_job}")
+
+
 def _check_train_args(args, data_job: str) -> None:
   """The refusals of a ``msmem train MODEL`` job made before JAX loads (``data_job`` makes its dataset), then
   JAX's compilation cache."""
@@ -944,8 +950,7 @@ def _check_train_args(args, data_job: str) -> None:
     args.subparser.error("--data and --out are required")
   if (args.steps is not None and args.steps < 1) or args.seed < 0 or not 0.0 <= args.val_fraction < 1.0:
     args.subparser.error("--steps must be positive, --seed non-negative and --val-fraction in [0, 1)")
-  if not os.path.isfile(os.path.join(args.data, "manifest.json")):
-    raise UsageError(f"no dataset at --data {args.data} (no manifest.json); make one with {data_job}")
+  _require_dataset(args.data, data_job)
   held = [p for p in (os.path.join(args.out, n) for n in ("config.json", "metrics.jsonl", "checkpoints"))
           if os.path.exists(p)]
   if held and not args.resume:
@@ -1013,12 +1018,11 @@ def _train_action(args, argv) -> int:
 def _train_push_objects(args, argv) -> int:
   """``msmem train push-objects``: refusals before JAX loads, then `train.object_push.train_object_push`."""
   folders = list(args.data or [])
+  job = "msmem generate actions --skill push"
   for folder in folders[1:]:
-    if not os.path.isfile(os.path.join(folder, "manifest.json")):
-      raise UsageError(f"no dataset at --data {folder} (no manifest.json); make one with msmem generate actions "
-                       f"--skill push")
+    _require_dataset(folder, job)
   args.data = folders[0] if folders else None
-  _check_train_args(args, "msmem generate actions --skill push")
+  _check_train_args(args, job)
   from msmem_jax.data.action_data import ActionDataset
   from msmem_jax.train import checkpoint, object_push, runs
 

@@ -38,7 +38,8 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
-    "PREDICTORS", "PROPOSERS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_sha256",
+    "PREDICTORS", "PROPOSERS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_model",
+    "checkpoint_sha256",
     "default_predictor", "default_proposer", "load_action_update", "load_learned", "params_sha256", "resolve_predictor",
     "resolve_proposer", "shipped_checkpoint", "shipped_checkpoints", "shipped_proposer", "shipped_proposers",
     "shipped_update", "shipped_updates", "with_predictor", "with_proposer"
@@ -104,15 +105,31 @@ def _step_folder(path: str) -> str:
     return path
 
 
+def _checkpoint_config(path: str) -> dict | None:
+  """The ``config.json`` of the checkpoint a path names (step folder, ``checkpoints/`` or run folder); None when
+  there is none or it is not a JSON object."""
+  try:
+    with open(os.path.join(_step_folder(os.fspath(path)), "config.json"), encoding="utf-8") as f:
+      record = json.load(f)
+  except (OSError, ValueError):
+    return None
+  return record if isinstance(record, dict) else None
+
+
 def checkpoint_grid(path: str) -> GridSpec | None:
   """The `GridSpec` a σ_o checkpoint (step folder, ``checkpoints/`` or run folder) was trained for; None when its
   ``config.json`` names none or there is no checkpoint."""
-  cfg_path = os.path.join(_step_folder(os.fspath(path)), "config.json")
   try:
-    with open(cfg_path, encoding="utf-8") as f:
-      return GridSpec.from_dict(json.load(f)["grid"])
-  except (OSError, KeyError, TypeError, ValueError):
+    return GridSpec.from_dict((_checkpoint_config(path) or {})["grid"])
+  except (KeyError, TypeError, ValueError):
     return None
+
+
+def checkpoint_model(path: str) -> str | None:
+  """The ``model`` entry of a checkpoint's ``config.json`` (step folder, ``checkpoints/`` or run folder): which
+  network it holds (``models.object_push.CHECKPOINT_MODEL``, ``models.action.CHECKPOINT_MODEL``, …); None when there
+  is none."""
+  return (_checkpoint_config(path) or {}).get("model")
 
 
 def _shipped(default_checkpoint: str, prefix: str) -> list[str]:
@@ -306,15 +323,6 @@ def shipped_update(skill: str, grid: GridSpec) -> str | None:
   return _trained_for(shipped_updates(skill), grid)
 
 
-def _checkpoint_model(path: str) -> str | None:
-  """The ``model`` entry of a checkpoint's ``config.json`` (None: none readable)."""
-  try:
-    with open(os.path.join(_step_folder(os.fspath(path)), "config.json"), encoding="utf-8") as f:
-      return json.load(f).get("model")
-  except (OSError, AttributeError, ValueError):
-    return None
-
-
 def _load_action_module(skill: str, checkpoint: str | None, grid: GridSpec):
   """``(module, record)`` of ``checkpoint`` (None: the one shipped for ``grid``): an `models.action.ActionCNABU`,
   or for a push the object-level `models.object_push.ObjectPushNet` when the checkpoint holds one."""
@@ -335,7 +343,7 @@ def _load_action_module(skill: str, checkpoint: str | None, grid: GridSpec):
     raise ValueError(f"the sigma_{skill[0]} checkpoint {checkpoint} was trained for the grid {_grid_text(trained)}, but "
                      f"this configuration's grid is {_grid_text(grid)}")
   try:
-    module = (object_push.load_object_push(checkpoint) if _checkpoint_model(checkpoint) == object_push.CHECKPOINT_MODEL
+    module = (object_push.load_object_push(checkpoint) if checkpoint_model(checkpoint) == object_push.CHECKPOINT_MODEL
               else action.load_action_cnabu(checkpoint))
   except FileNotFoundError as e:
     raise CheckpointMissing(f"{' '.join(str(e).split())}; {hint}") from None

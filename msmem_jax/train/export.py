@@ -107,39 +107,39 @@ def _markdown(rec: dict, command: str) -> str:
   wall = rec.get("wall_time_s")
   sps = rec.get("samples_per_s")
   kind = (rec.get("model") or {}).get("model")
-  grasps = kind == fevmf.CHECKPOINT_MODEL
-  if kind == action.CHECKPOINT_MODEL:
-    what = f"`msmem generate actions --skill {(rec.get('model') or {}).get('action', {}).get('skill')}`"
-  elif grasps:
-    what = f"`msmem generate grasps` ({data.get('points')} belief surface points per scene)"
-  else:
-    what = f"`msmem generate maps` ({data.get('views_per_scene')} views each)"
-  unit = "actions (one per scene; σ_g: the successful grasps)" if kind == action.CHECKPOINT_MODEL else "scenes"
   if kind == object_push.CHECKPOINT_MODEL:
-    lines += ["", f"Data: {data.get('train_examples')} training pushes (each dataset's scenes but the last "
-              f"{data.get('val_fraction')} by scene index, with their x-mirrored copies) and {data.get('val_examples')} "
-              f"validation pushes of `msmem generate actions --skill push`, from these data jobs:", ""]
-    lines += [f"- `{j['command']}` (config hash `{j['config_hash']}`, made {j['created']})" for j in data.get("jobs", [])]
-    lines += ["", f"Parameters: {rec.get('parameters')}. Steps: {rec['step']}. Wall time: "
-              f"{'n/a' if wall is None else f'{wall:.0f} s ({wall / 3600:.2f} h)'}; median samples/s: "
-              f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
-              "The last logged training metrics and the last validation metrics are in `training.json`."]
-    vac = rec.get("vacate")
-    if vac:
-      lines += ["", f"Vacated voxels (`models.object_push.with_vacate`): the per-voxel push CNABU of `{vac['source']}` "
-                f"(step {vac['step']}), made by:", ""]
-      lines += [f"- `{c.get('command')}` ({c.get('time')})" for c in vac.get("commands", [])] or ["- (not recorded)"]
-    return "\n".join(lines) + "\n"
+    data_lines = [f"Data: {data.get('train_examples')} training pushes (each dataset's scenes but the last "
+                  f"{data.get('val_fraction')} by scene index, with their x-mirrored copies) and "
+                  f"{data.get('val_examples')} validation pushes of `msmem generate actions --skill push`, from these "
+                  "data jobs:", ""]
+    data_lines += [f"- `{j['command']}` (config hash `{j['config_hash']}`, made {j['created']})"
+                   for j in data.get("jobs", [])]
+    data_lines.append("")
+  else:
+    if kind == action.CHECKPOINT_MODEL:
+      what = f"`msmem generate actions --skill {(rec.get('model') or {}).get('action', {}).get('skill')}`"
+    elif kind == fevmf.CHECKPOINT_MODEL:
+      what = f"`msmem generate grasps` ({data.get('points')} belief surface points per scene)"
+    else:
+      what = f"`msmem generate maps` ({data.get('views_per_scene')} views each)"
+    unit = "actions (one per scene; σ_g: the successful grasps)" if kind == action.CHECKPOINT_MODEL else "scenes"
+    data_lines = [
+        f"Data: {data.get('scenes')} {unit} of {what} (seed {data.get('seed')}; "
+        f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation).",
+        *([f"The data job: `{_data_command(data)}` (config hash `{data.get('config_hash')}`, made "
+           f"{data.get('created')})."] if data.get("job") else [])]
   lines += [
-      "", f"Data: {data.get('scenes')} {unit} of {what} (seed {data.get('seed')}; "
-      f"{data.get('train_scenes')} for training, the last {data.get('val_scenes')} by scene index for validation).",
-      *([f"The data job: `{_data_command(data)}` (config hash `{data.get('config_hash')}`, made "
-         f"{data.get('created')})."] if data.get("job") else []),
+      "", *data_lines,
       f"Parameters: {rec.get('parameters')}. Steps: {rec['step']}. Wall time: "
       f"{'n/a' if wall is None else f'{wall:.0f} s ({wall / 3600:.2f} h)'}; median samples/s: "
       f"{'n/a' if sps is None else f'{sps:.3f}'}.", "",
       "The last logged training metrics and the last validation metrics are in `training.json`."
   ]
+  vac = rec.get("vacate")
+  if vac:
+    lines += ["", f"Vacated voxels (`models.object_push.with_vacate`): the per-voxel push CNABU of `{vac['source']}` "
+              f"(step {vac['step']}), made by:", ""]
+    lines += [f"- `{c.get('command')}` ({c.get('time')})" for c in vac.get("commands", [])] or ["- (not recorded)"]
   cal = rec.get("calibration")
   if cal and "affordance_temperature" in cal:
     lines += [
@@ -217,12 +217,8 @@ def export_checkpoint(run: str | os.PathLike, out: str | os.PathLike, *, step: i
     combined = object_push.with_vacate(object_push.load_object_push(folder), action.load_action_cnabu(cnn_folder))
     params = nnx.state(combined, nnx.Param)
     config = dict(config, object_push=combined.config.to_dict())
-    cnn_cfg = os.path.join(run_folder(cnn_folder), _RUN_CONFIG)
-    commands = []
-    if os.path.exists(cnn_cfg):
-      with open(cnn_cfg, encoding="utf-8") as f:
-        commands = json.load(f).get("commands", [])
-    vacate_rec = dict(source=_display(cnn_folder), step=int(ckpt.read_manifest(cnn_folder)["step"]), commands=commands)
+    cnn_rec = training_record(run_folder(cnn_folder), cnn_folder)
+    vacate_rec = dict(source=cnn_rec["source"], step=cnn_rec["step"], commands=cnn_rec["commands"])
   os.makedirs(out, exist_ok=True)
   for name in os.listdir(out):  # one checkpoint per export folder
     full = os.path.join(out, name)
