@@ -27,11 +27,10 @@ TINY_PRESET = configs.get("tiny")
 TINY, TINY_SCENE = TINY_PRESET.episode, TINY_PRESET.scene
 # any manipulation with a finite utility beats the view: every allowed step tries the manipulation
 EAGER = dataclasses.replace(TINY, decide=dataclasses.replace(TINY.decide, manipulation_factor=0.0))
-TIMINGS = ("t_candidates", "t_decide", "t_execute", "t_observe")
 
 
-def _strip(result):
-  return [{k: v for k, v in s._asdict().items() if k not in TIMINGS} for s in result.steps]
+def _strip(result):  # every field but the wall times (t_candidates, t_decide, ..., t_step)
+  return [{k: v for k, v in s._asdict().items() if not k.startswith("t_")} for s in result.steps]
 
 
 @pytest.fixture(scope="module")

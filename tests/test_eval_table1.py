@@ -18,7 +18,7 @@ def _rec(policy, scene, occ, disp, actions, success=None, moved=(0, 0, 0, 0)):
               occupancy_miou=occ, occupancy_iou_occupied=occ, semantic_miou=[0.1, 0.2, 0.3, 0.4],
               displacement=disp, drops=[0, 0, 0, 0], removed=[0, 0, 0, 1], moved=list(moved),
               t_candidates=[0.0, 1.0, 1.0, 1.0], t_decide=[0.0, 2.0, 2.0, 4.0], t_execute=[0.0] * 4,
-              t_observe=[0.5] * 4, view_utility=[None] * 4, best_push=[None] * 4, best_grasp=[None] * 4)
+              t_observe=[0.5] * 4, t_world=[0.0, 0.25, 0.25, 0.25], t_step=[0.0, 4.0, 4.0, 6.0], view_utility=[None] * 4, best_push=[None] * 4, best_grasp=[None] * 4)
 
 
 RESULTS = {
@@ -41,7 +41,8 @@ def test_summary_means_stds_actions_and_paired_differences():
   assert po["actions"] == {"view": 1.5, "push": 1.5, "grasp": 0.0}  # step 0 (the first view) not counted
   assert mm["actions"] == {"view": 2.0, "push": 0.0, "grasp": 1.0}
   assert (mm["grasps_executed"], mm["grasps_successful"]) == (2, 1)
-  assert mm["seconds_per_step"] == pytest.approx(dict(t_candidates=1.0, t_decide=8 / 3, t_execute=0.0, t_observe=0.5))
+  assert mm["seconds_per_step"] == pytest.approx(dict(t_candidates=1.0, t_decide=8 / 3, t_execute=0.0, t_observe=0.5,
+                                                        t_world=0.25, t_step=14 / 3))
   d = s["paired"]["push-only"]
   assert d["mean"]["displacement"] == pytest.approx(np.mean([0.1 - 0.3, 0.05 - 0.2]))
   assert d["std"]["occupancy_miou"] == pytest.approx(np.std([0.75 - 0.8, 0.65 - 0.6]))

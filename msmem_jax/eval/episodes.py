@@ -17,8 +17,11 @@ lockstep. `run_episode(key, ...)` is the B = 1 case of the same loop. An episode
 
 Where the work runs:
 
-- **Host, per scene** (numpy and C MuJoCo): scene sampling and settling, push and grasp execution, ground
-  truth, metrics, drops.
+- **Host, per scene, on threads** (``host_threads``, default the CPU count; C MuJoCo releases the GIL): scene
+  sampling and settling, and each scene's push or grasp execution. Every scene keeps its own MuJoCo model and
+  data, so the results do not depend on the thread count.
+- **Ground truth** (jitted, per changed scene) and the **step metrics** (occupancy and semantic IoU, drops,
+  displacement: one jitted call for the whole batch, on the belief where it lies).
 - **Device, batched**: the agent's stages and the rendering. Each is one `distributed.sharded_vmap` call over
   the scene axis, padded to a multiple of the mesh size.
 - A stage that no scene needs in a step is skipped: no candidates when every scene observes a pending
@@ -51,7 +54,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, NamedTuple, Sequence
 
 import jax
@@ -209,6 +214,10 @@ class StepLog(NamedTuple):
   grasp_center: tuple[float, float, float] | None = None  # the grasp-frame origin (midway between the pads)
   grasp_baseline: tuple[float, float, float] | None = None  # unit closing direction, finger to finger
   grasp_width: float | None = None  # the opening before closing
+  # wall times of the whole lockstep step (shared by the batch): the world's host work (the skills on threads,
+  # ground truth, metrics) and the step from candidates to metrics
+  t_world: float = 0.0
+  t_step: float = 0.0
 
 
 @dataclasses.dataclass
@@ -360,27 +369,45 @@ class _World:
   log: list = dataclasses.field(default_factory=list)
 
 
-def _metrics(belief: Belief, gt, n_classes: int):
-  # unknown voxels (E = 0.5, e.g. object interiors and unseen space) count as occupied: the map claims free
-  # only what it has seen free
-  occ = occupancy_iou(expected_occupancy(belief) >= 0.5, gt.occupancy)
-  sem = semantic_iou(estimated_class(belief), gt.class_map, n_classes)
-  return float(occ.miou), float(occ.occupied), float(sem.miou)
+@functools.lru_cache(maxsize=8)
+def _world_programs(grid: GridSpec, shelf: ShelfSpec, n_classes: int):
+  """The jitted ground truth of one scene, and the step metrics of the whole batch (one call per step)."""
+  library = default_library()
+  truth = jax.jit(lambda scene: ground_truth(scene, grid, library, shelf))
+
+  def metrics(belief, occupancy, class_map, scene, start, grasped):
+    # unknown voxels (E = 0.5, e.g. object interiors and unseen space) count as occupied: the map claims free
+    # only what it has seen free
+    occ = occupancy_iou(expected_occupancy(belief) >= 0.5, occupancy)
+    sem = semantic_iou(estimated_class(belief), class_map, n_classes)
+    drops = dropped_objects(scene, shelf, start) & ~grasped
+    still = jnp.asarray(scene.valid, bool) & ~grasped
+    return occ.miou, occ.occupied, sem.miou, jnp.sum(drops), object_displacement(start, scene, still)
+
+  return truth, jax.jit(jax.vmap(metrics))
 
 
-def _log_step(world: _World, belief: Belief, n_classes: int, shelf: ShelfSpec, step, action, index, next_view,
-              value=0.0, view_u=0.0, best_p=-np.inf, best_g=-np.inf, cdc=0.0, success=True, allowed=False, tc=0.0,
-              td=0.0, te=0.0, to=0.0, moved=0, geometry=None) -> StepLog:
-  """The step's `StepLog` (the action's fields, the belief's metrics against the ground truth, drops and the
-  displacement since the start of objects not removed by grasps), appended to the world's log. ``geometry``:
-  the executed manipulation's `StepLog` geometry fields (`_manipulation_geometry`)."""
-  occ_miou, occ_occ, sem_miou = _metrics(belief, world.gt, n_classes)
-  drops = np.asarray(dropped_objects(world.scene, shelf, world.start)) & ~world.grasped
-  still = np.asarray(world.scene.valid) & ~world.grasped
-  disp = float(object_displacement(world.start, world.scene, still))
+def _parallel(fn: Callable, items: Sequence, workers: int) -> list:
+  """``[fn(x) for x in items]``, on up to ``workers`` threads (C MuJoCo and XLA release the GIL while they run)."""
+  items = list(items)
+  if workers <= 1 or len(items) <= 1:
+    return [fn(x) for x in items]
+  with ThreadPoolExecutor(max_workers=min(workers, len(items))) as pool:
+    return list(pool.map(fn, items))
+
+
+def _log_step(world: _World, metrics: tuple, step, action, index, next_view, value=0.0, view_u=0.0,
+              best_p=-np.inf, best_g=-np.inf, cdc=0.0, success=True, allowed=False, tc=0.0, td=0.0, te=0.0, to=0.0,
+              moved=0, geometry=None, tw=0.0, ts=0.0) -> StepLog:
+  """The step's `StepLog` (the action's fields and ``metrics``: occupancy mIoU, occupied IoU, semantic mIoU,
+  drops and the displacement since the start of objects not removed by grasps, from `_world_programs`),
+  appended to the world's log. ``geometry``: the executed manipulation's `StepLog` geometry fields
+  (`_manipulation_geometry`)."""
+  occ_miou, occ_occ, sem_miou, drops, disp = (float(v) for v in metrics)
   rec = StepLog(int(step), action, int(index), int(next_view), float(value), float(view_u), float(best_p),
                 float(best_g), float(cdc), bool(success), int(moved), occ_miou, occ_occ, sem_miou, disp,
-                int(drops.sum()), int(world.grasped.sum()), bool(allowed), tc, td, te, to, **(geometry or {}))
+                int(drops), int(world.grasped.sum()), bool(allowed), tc, td, te, to, **(geometry or {}),
+                t_world=tw, t_step=ts)
   world.dropped = world.dropped or rec.drops > 0
   world.log.append(rec)
   return rec
@@ -410,7 +437,8 @@ def _stack(items):
 def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy: str = "ms-mem", steps: int = 40,
                  config: EpisodeConfig | None = None, mesh: Mesh | None = None, progress: bool = False,
                  predictor_params=None, proposer_params=None, scenes: Sequence[Scene] | None = None,
-                 callback: Callable[[int, StepLog], None] | None = None) -> list[EpisodeResult]:
+                 callback: Callable[[int, StepLog], None] | None = None,
+                 host_threads: int | None = None) -> list[EpisodeResult]:
   r"""Run one closed-loop episode per key, all in lockstep, the JAX work sharded over ``mesh`` (module docstring).
 
   Args:
@@ -428,6 +456,8 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
       pytrees, replicated on every device and traced; None for the geometric ones).
     scenes: use these (unsettled) scenes instead of sampling one per key.
     callback: called as ``callback(episode_index, step_log)`` with every `StepLog` as it is produced.
+    host_threads: threads for the per-scene host work (settling, each scene's push or grasp in C MuJoCo;
+      default: the CPU count). Results do not depend on it: every scene has its own world and MuJoCo data.
 
   Returns:
     A list of B `EpisodeResult`\ s in the order of ``keys`` (``compiles``: traces of `decide` during the
@@ -444,6 +474,9 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   D.mesh_size(mesh)  # a Mesh with one axis, else ValueError
   key_list = episode_keys(keys)
   n = len(key_list)
+  workers = (os.cpu_count() or 1) if host_threads is None else int(host_threads)
+  if workers < 1:
+    raise ValueError(f"host_threads must be a positive integer or None, got {host_threads!r}")
   if scenes is not None and len(scenes) != n:
     raise ValueError(f"scenes must hold one scene per key ({n}), got {len(scenes)}")
   library, shelf, grid = default_library(), cfg.shelf, cfg.grid
@@ -468,26 +501,39 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   def host(tree):
     return D.unshard(tree, n)
 
-  # ---- per scene on the host: sample, settle, ground truth, the key schedule
-  worlds: list[_World] = []
-  for b, k in enumerate(key_list):
-    k_scene, k_run = jax.random.split(k)
+  truth, step_metrics = _world_programs(grid, shelf, n_classes)
+
+  # ---- per scene on the host (threads): sample, settle, ground truth, the key schedule
+  def make_world(b: int) -> _World:
+    k_scene, k_run = jax.random.split(key_list[b])
     scene = sample_scene(k_scene, scene_config or SceneConfig(), library, shelf) if scenes is None else scenes[b]
-    state, _ = phys.settle(phys.init_state(scene, library, shelf, config=model), cfg.settle_time)
+    state, _ = phys.settle(phys.init_state(scene, library, shelf, config=model), cfg.settle_time, nthread=1)
     start = state.scene(0)
-    gt = ground_truth(start, grid, library, shelf)
+    gt = jax.device_get(truth(start))
     data = np.asarray(jax.random.key_data(jax.random.split(k_run, steps)))  # (steps, 2): one key per step
-    worlds.append(_World(state, start, start, gt, gt, np.zeros(start.valid.shape, bool), data))
     logger.debug("scene %d: %d objects settled", b, int(np.asarray(start.valid).sum()))
+    return _World(state, start, start, gt, gt, np.zeros(start.valid.shape, bool), data)
+
+  worlds = _parallel(make_world, range(n), workers)
   if len({w.start.capacity for w in worlds}) != 1:
     raise ValueError(f"all scenes must have the same slot capacity, got {sorted({w.start.capacity for w in worlds})}")
   compiles0 = trace_count()
+  starts = _stack([w.start for w in worlds])
+  now = starts  # the stacked scenes as they are now (restacked after every step with a manipulation)
 
-  def scenes_now():
-    return place(_stack([w.scene for w in worlds]))
+  def measure():
+    """Every scene's metrics of this step, in one call (the belief stays on the device)."""
+    rows = jax.tree.leaves(states.belief)[0].shape[0]  # the sharded batch, padded to the mesh
+
+    def pad(x):
+      return np.concatenate([x, np.repeat(x[:1], rows - n, 0)]) if rows > n else x
+
+    args = jax.tree.map(pad, (np.stack([w.gt.occupancy for w in worlds]), np.stack([w.gt.class_map for w in worlds]),
+                              now, starts, np.stack([w.grasped for w in worlds])))
+    return [np.asarray(v)[:n] for v in step_metrics(states.belief, *args)]
 
   def log(b, *fields, **kw):
-    rec = _log_step(worlds[b], beliefs[b], n_classes, shelf, *fields, **kw)
+    rec = _log_step(worlds[b], tuple(m[b] for m in metrics), *fields, **kw)
     if callback is not None:
       callback(b, rec)
 
@@ -497,12 +543,13 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
   first = _stack([A.view_action(cfg.initial_view, acfg)] * n)
   no_success = np.zeros(n, bool)
   t = time.perf_counter()
-  states = stages["update"][(True, False)](states, place(first), scenes_now(), place(no_success), params_r, pools_r)
+  states = stages["update"][(True, False)](states, place(first), place(now), place(no_success), params_r, pools_r)
   jax.block_until_ready(states)
   t_obs = time.perf_counter() - t
-  beliefs = [_row(host(states.belief), b) for b in range(n)]
+  first_beliefs = host(states.belief)
+  metrics = measure()
   for b, w in enumerate(worlds):
-    w.belief_start = beliefs[b]
+    w.belief_start = _row(first_beliefs, b)
     log(b, 0, "view", cfg.initial_view, cfg.initial_view, to=t_obs)
 
   bar = None
@@ -531,18 +578,27 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
     act = host((actions.skill, actions.index, actions.view, actions.push_start_xy, actions.push_end_xy,
                 actions.push_height, actions.grasp_pos, actions.grasp_rot, actions.grasp_width))
     skill, index, view = act[0], act[1], act[2]
-    # ---- the world executes the manipulations: each scene's own C MuJoCo call
+    # ---- the world executes the manipulations: each scene's own C MuJoCo call, the scenes on threads
     success = np.zeros(n, bool)
     outcome: dict[int, tuple] = {}
-    for b in np.flatnonzero(skill != VIEW):
-      w, i = worlds[b], int(index[b])
+
+    def execute(b):
       t = time.perf_counter()
       if skill[b] == PUSH:
-        res = sk.execute_push(w.state, act[3][b], act[4][b], float(act[5][b]), cfg.skill, warn=False)
+        res = sk.execute_push(worlds[b].state, act[3][b], act[4][b], float(act[5][b]), cfg.skill, warn=False,
+                              nthread=1)
+      else:
+        pose = GraspPose(np.asarray(act[6][b]), np.asarray(act[7][b]), np.asarray(act[8][b]), np.asarray(False))
+        res = sk.execute_grasp(worlds[b].state, pose, cfg.skill, warn=False, nthread=1)
+      return res, time.perf_counter() - t
+
+    t = time.perf_counter()
+    manipulating = np.flatnonzero(skill != VIEW)
+    for b, (res, te) in zip(manipulating, _parallel(execute, manipulating, workers)):
+      w, i = worlds[b], int(index[b])
+      if skill[b] == PUSH:
         cdc = float(dec.push.cdc[b, i])
       else:
-        pose = GraspPose(jnp.asarray(act[6][b]), jnp.asarray(act[7][b]), jnp.asarray(act[8][b]), jnp.asarray(False))
-        res = sk.execute_grasp(w.state, pose, cfg.skill, warn=False)
         if bool(res.success[0]):
           w.grasped[int(res.held[0])] = True
         cdc = float(dec.grasp.cdc[b, i])
@@ -551,20 +607,27 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
         logger.info("scene %d, step %d, %s: %s", b, step, SKILLS[int(skill[b])], problem)
       w.state = res.state
       w.scene = w.state.scene(0)
-      outcome[b] = (int(np.asarray(res.moved[0]).sum()), cdc, time.perf_counter() - t)
+      outcome[b] = (int(np.asarray(res.moved[0]).sum()), cdc, te)
+    if outcome:
+      now = _stack([w.scene for w in worlds])
+    t_skills = time.perf_counter() - t
     # ---- the agent takes in what happened: σ_o for views, σ_p / σ_g for manipulations (one batched call)
     observe, manipulate = bool((skill == VIEW).any()), bool((skill != VIEW).any())
     t = time.perf_counter()
-    states = stages["update"][(observe, manipulate)](states, actions, scenes_now(), place(success), params_r,
+    states = stages["update"][(observe, manipulate)](states, actions, place(now), place(success), params_r,
                                                       pools_r)
-    beliefs = [_row(host(states.belief), b) for b in range(n)]
+    jax.block_until_ready(states)
     t_view = time.perf_counter() - t
+    t = time.perf_counter()
     for b in outcome:
-      worlds[b].gt = ground_truth(worlds[b].scene, grid, library, shelf)
+      worlds[b].gt = jax.device_get(truth(worlds[b].scene))
+    metrics = measure()
+    t_end = time.perf_counter()
+    tw, ts = t_skills + t_end - t, t_end - t0
     # ---- the step records, per scene
     for b in range(n):
       if forced[b]:
-        log(b, step, "view", view[b], view[b], to=t_view)
+        log(b, step, "view", view[b], view[b], to=t_view, tw=tw, ts=ts)
         continue
       s = int(skill[b])
       best_p = float(np.max(dec.push_utility[b])) if dec.push_utility.shape[1] else -np.inf
@@ -574,7 +637,8 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
       else:
         (moved, cdc, te), to = outcome[b], 0.0
       log(b, step, SKILLS[s], dec.index[b], dec.next_view[b], dec.value[b], dec.view_utility[b], best_p, best_g, cdc,
-          bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved, geometry=_manipulation_geometry(s, act, b))
+          bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved, geometry=_manipulation_geometry(s, act, b),
+          tw=tw, ts=ts)
     logger.debug("step %d in %.2f s: the action per scene: %s", step, time.perf_counter() - t0,
                  " ".join(w.log[-1].action for w in worlds))
     if bar is not None:
@@ -593,8 +657,9 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
               np.mean([w.log[-1].occupancy_miou for w in worlds]), np.mean([w.log[-1].semantic_miou for w in worlds]),
               compiles)
   as_jax = functools.partial(jax.tree.map, jnp.asarray)
-  return [EpisodeResult(policy, w.log, w.start, w.scene, as_jax(w.belief_start), as_jax(beliefs[b]), w.gt_start, w.gt,
-                        compiles) for b, w in enumerate(worlds)]
+  last = host(states.belief)
+  return [EpisodeResult(policy, w.log, w.start, w.scene, as_jax(w.belief_start), as_jax(_row(last, b)),
+                        as_jax(w.gt_start), as_jax(w.gt), compiles) for b, w in enumerate(worlds)]
 
 
 def run_episode(key, scene_config: SceneConfig | None = None, policy: str = "ms-mem", steps: int = 40,

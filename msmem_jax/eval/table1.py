@@ -15,8 +15,9 @@ into the JSON summary that ``msmem evaluate table1 --json`` writes::
 Metrics (`METRICS`) are taken at the last step, except ``moved`` (objects moved, summed over the episode);
 ``displacement`` is in metres (Σ planar displacement of the objects still in the shelf that were not grasped),
 ``removed`` counts the grasped objects. ``actions`` are the mean counts per episode, step 0 (the initial view)
-not counted; ``seconds_per_step`` splits a lockstep step's wall time of a batch into candidates, decide, the
-skills' execution and the update (σ's and rendering). `markdown` is the table, `write_outputs` writes it with ``summary.json`` and Fig. 5-style curves.
+not counted; ``seconds_per_step`` splits a lockstep step's wall time of a batch into candidates, decide, one
+scene's skill execution, the update (σ's and rendering) and the batch's host work (skills on threads, ground
+truth, metrics), beside the whole step (``t_step``). `markdown` is the table, `write_outputs` writes it with ``summary.json`` and Fig. 5-style curves.
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ METRICS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupi
            ("drops", "Drops ↓", 1.0), ("removed", "Grasped", 1.0), ("moved", "Objects moved (Σ) ↓", 1.0))
 ACTIONS = ("view", "push", "grasp")
 _TRACE = ("view_utility", "best_push", "best_grasp")
-#: the per-step wall times of a `StepLog` (seconds): candidates, decide, the skill's execution, the update
-_TIMES = ("t_candidates", "t_decide", "t_execute", "t_observe")
+#: the per-step wall times of a `StepLog` (seconds): candidates, decide, one scene's skill execution, the update
+#: (σ's and rendering), the world's host work for the batch (skills on threads, ground truth, metrics), the step
+_TIMES = ("t_candidates", "t_decide", "t_execute", "t_observe", "t_world", "t_step")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,7 +225,8 @@ def markdown(summary: dict, command: str | None = None) -> str:
       lines.append(f"| {policy} | " + " | ".join(cells) + " |")
   timed = {p: v["seconds_per_step"] for p, v in summary["policies"].items() if "seconds_per_step" in v}
   if timed:
-    lines += ["", "Wall time per lockstep step of a batch (s): candidates / decide / skills / update:", ""]
+    lines += ["", "Wall time per lockstep step of a batch (s): candidates / decide / one scene's skill / update / "
+              "host work of the batch (skills on threads, ground truth, metrics) / whole step:", ""]
     lines += [f"- {p}: " + " / ".join(f"{t[k]:.2f}" for k in _TIMES) for p, t in timed.items()]
   record = summary.get("checkpoint") or {}
   updates = ", ".join(f"{'learned' if record.get(skill) else 'geometric'} {name}"

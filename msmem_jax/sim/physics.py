@@ -29,6 +29,7 @@ import dataclasses
 import functools
 import importlib.util
 import os
+import threading
 import warnings
 
 import jax
@@ -424,13 +425,18 @@ def check_state(state: SimState, reference: SimState | None = None, drop_toleran
 
 
 # ------------------------------------------------------------------------------ C stepping
-_POOLS: dict[int, mj_rollout.Rollout] = {}
+# One set of rollout pools per Python thread: callers may step different worlds from threads of their own
+# (`eval.episodes` executes each scene's skill on a thread); a pool is never shared between two threads.
+_POOLS = threading.local()
 
 
 def _pool(nthread: int) -> mj_rollout.Rollout:
-  if nthread not in _POOLS:
-    _POOLS[nthread] = mj_rollout.Rollout(nthread=nthread)
-  return _POOLS[nthread]
+  pools = getattr(_POOLS, "pools", None)
+  if pools is None:
+    pools = _POOLS.pools = {}
+  if nthread not in pools:
+    pools[nthread] = mj_rollout.Rollout(nthread=nthread)
+  return pools[nthread]
 
 
 def default_threads(batch: int) -> int:
