@@ -71,18 +71,31 @@ def main(argv=None) -> int:
       e0 = np.asarray(expected_occupancy(before))
       own = grasp_own_cells(before, jnp.asarray(ex["center_xy"]), grid, ep.decide.doig)
       row = dict(seed=args.seed + j, num_views=int(ex["num_views"]), entropy_bits_before=binary_entropy(e0))
+      # the removed object's true voxels (occupied before, free after): what the view after the grasp looks through
+      removed = np.asarray(ex["gt_occupancy_before"]) & ~np.asarray(ex["gt_occupancy_after"])
+      row["removed_voxels"] = int(removed.sum())
       for name, (fn, params) in programs.items():
         after = fn(params, before, jnp.asarray(ex["center_xy"]), jnp.asarray(ex["swept"]))
-        s = score(before, after, own)
-        e1 = np.asarray(expected_occupancy(after))
-        moved = np.abs(e1 - e0) > 0.1
-        toward = moved & (np.abs(e1 - 0.5) < np.abs(e0 - 0.5))
-        row[name] = dict(ig=float(s.view_gain), entropy=float(s.entropy_term), cdc=float(s.cdc), doig=float(s.doig),
-                         toward_prior=int(toward.sum()), sharpened=int((moved & ~toward).sum()),
-                         entropy_bits=binary_entropy(e1))
+        variants = {name: after}
+        if name == "learned":  # diagnostic oracle: the learned prediction with the removed voxels made certainly free
+          free = jnp.asarray(removed)[..., None]
+          occ = jnp.where(free, jnp.asarray([1.0, 50.0], after.occupancy.dtype), after.occupancy)
+          variants["learned_true_removal"] = after.replace(occupancy=occ)
+        for key, b1 in variants.items():
+          s = score(before, b1, own)
+          e1 = np.asarray(expected_occupancy(b1))
+          moved = np.abs(e1 - e0) > 0.1
+          toward = moved & (np.abs(e1 - 0.5) < np.abs(e0 - 0.5))
+          row[key] = dict(ig=float(s.view_gain), entropy=float(s.entropy_term), cdc=float(s.cdc), doig=float(s.doig),
+                          toward_prior=int(toward.sum()), sharpened=int((moved & ~toward).sum()),
+                          entropy_bits=binary_entropy(e1),
+                          removed_mean_e=float(e1[removed].mean()) if removed.any() else float("nan"),
+                          removed_free=float((e1[removed] < 0.2).mean()) if removed.any() else float("nan"),
+                          removed_before_e=float(e0[removed].mean()) if removed.any() else float("nan"))
       rows.append(row)
       print(json.dumps(row), flush=True)
-  mean = {name: {k: float(np.mean([r[name][k] for r in rows])) for k in rows[0][name]} for name in programs}
+  names = [k for k in rows[0] if isinstance(rows[0][k], dict)]
+  mean = {name: {k: float(np.nanmean([r[name][k] for r in rows])) for k in rows[0][name]} for name in names}
   print(json.dumps(dict(mean=mean, grasps=len(rows))))
   if args.json:
     with open(args.json, "w", encoding="utf-8") as f:

@@ -346,7 +346,10 @@ def _evaluate_parser(sub, fmt) -> None:
                   "grasped and moved objects, mean +- std over the scenes, the paired differences ms-mem - policy,\n"
                   "and the action counts. Writes the JSON (--json), and table1.md, summary.json, curves.png and\n"
                   "episodes.jsonl (one line per finished episode; --resume continues from it) to --out. Rules:\n"
-                  "msmem_jax.eval.table1. sigma_p / sigma_g are the geometric ones until the learned ones ship.",
+                  "msmem_jax.eval.table1. With --predictor learned (the default where checkpoints ship for the grid) the\n"
+                  "sigma_o, sigma_p and sigma_g are the shipped CNABUs and the planner keeps its IG memory\n"
+                  "(msmem_jax.info_gain); a GPU machine runs the small-preset table in minutes\n"
+                  "(experiments/table1_gpu.sh).",
       epilog="examples:\n"
              "  msmem evaluate table1 --preset tiny --scenes 2 --steps 3 --json /tmp/t1.json --out /tmp/t1\n"
              "  msmem evaluate table1 --preset small --scenes 50 --steps 40 --json runs/t1/table1.json "

@@ -18,6 +18,19 @@ MEM's approximation (every voxel v's rays sample becomes known, occlusion ignore
 unchanged belief); ``mode="exact"`` simulates v's most likely observation (each ray returns where its
 termination probability 1 − T first reaches ½) and fuses it with the geometric observation update.
 
+**IG memory** (optional: ``looked``, for a σ_o whose evidence does not grow with repeated views). MEM's IG is
+the entropy the rays meet, which presumes that observing a voxel again lowers its entropy, as the geometric σ_o's
+accumulating evidence does. A learned σ_o (a CNABU predicting the belief from the prior and the image) keeps a
+voxel it has seen at a calibrated, bounded evidence: its uncertain voxels stay uncertain however often they are
+seen, so every view keeps promising the same gain and the two-step view utility stops falling (measured in
+RESULTS.md). With a ``looked`` mask ``(nx, ny, nz)`` bool — the voxels some executed view's rays have reached
+(`observed_voxels`) since the belief last changed there — the IG counts only the entropy of voxels not looked
+at: ``H(p̃)·[not looked]`` replaces H(p̃) (the transmittance is unchanged), in both VPP steps and in the view
+gains of a manipulation's predicted belief. For a manipulation the mask is first cleared where the predicted
+belief differs from the current one (`unlook_changed`: |ΔE| > ``change``): what the action moves has to be
+looked at again, and what it uncovers was never looked at. This generalises VPP's second step (the first
+view's frustum counts as known) to the whole history. ``looked=None`` is MEM's IG.
+
 **OIG / DOIG** for a manipulation with predicted post-action belief Φ̃:
 OIG = ζ_o ΔH + max_v IG(v | Φ̃) with ΔH = H_sem(Φ) − H_sem(Φ̃) (semantic entropy of the Dirichlet mean,
 summed over the cells of an ROI, nats). MEM penalises only entropy *increases* (``one_sided=True``:
@@ -78,7 +91,7 @@ from flax import struct
 from msmem_jax import evidential
 from msmem_jax._validate import check_finite_array, check_shape, is_concrete
 from msmem_jax.belief import (Belief, ObservationParams, certain_changed_cells, class_region, estimated_class,
-                              expected_occupancy, integrate_rays)
+                              expected_occupancy, integrate_observation, integrate_rays)
 from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.geometry.raycast import Segment, march, march_wavefront
@@ -440,8 +453,33 @@ class VPPResult(NamedTuple):
   value: jax.Array
 
 
+def observed_voxels(depth, intrinsics: Intrinsics, pose, grid: GridSpec, stride: int = 1,
+                    params: ObservationParams = ObservationParams()):
+  """``(nx, ny, nz)`` bool: the voxels a depth image's rays reached — passed through as free or hit — by the
+  geometric observation model (`belief.integrate_observation` applied to a zero-evidence counter), whatever
+  σ_o then makes of the image. What `vpp` / `doig` take as ``looked`` (module docstring, "IG memory")."""
+  counter = Belief(jnp.ones(grid.shape + (2,), jnp.float32), jnp.ones(grid.shape2d + (2,), jnp.float32))
+  labels = jnp.full(jnp.shape(depth), -1, jnp.int32)
+  seen = integrate_observation(counter, depth, labels, intrinsics, pose, grid, params, stride)
+  return jnp.sum(seen.occupancy, -1) > 2.0
+
+
+def unlook_changed(looked, before: Belief, after: Belief, change: float = 0.1):
+  """``looked`` cleared where ``after``'s expected occupancy differs from ``before``'s by more than ``change``."""
+  moved = jnp.abs(expected_occupancy(after) - expected_occupancy(before)) > change
+  return jnp.asarray(looked, bool) & ~moved
+
+
+def _unlooked_entropy(prob, params: IGParams, looked):
+  """H(p̃) where not ``looked`` (0 where looked); None without a mask (MEM's IG)."""
+  if looked is None:
+    return None
+  return jnp.where(looked, 0.0, bernoulli_entropy(thresholded_probability(prob, params)))
+
+
 def vpp(belief: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams(), top_k: int = 1,
-        mode: str = "frustum", obs_params: ObservationParams = ObservationParams(), exclude=None) -> VPPResult:
+        mode: str = "frustum", obs_params: ObservationParams = ObservationParams(), exclude=None,
+        looked=None) -> VPPResult:
   """Two-step view utility IG(v | Φ) + max_{v'} IG(v' | Φ after v) for the top-``top_k`` first views.
 
   MEM evaluates only the single best first view (``top_k=1``); larger ``top_k`` searches deeper.
@@ -455,10 +493,12 @@ def vpp(belief: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGPar
     mode: ``"frustum"`` (MEM's approximation) or ``"exact"`` (simulated observation); see module doc.
     obs_params: observation update used by ``mode="exact"``.
     exclude: optional ``(V,)`` bool of views not to choose (e.g. already visited): their IG is −inf.
+    looked: optional ``(nx, ny, nz)`` bool voxels already looked at, which carry no gain (module docstring,
+      "IG memory"; ``mode="exact"`` ignores it in the second step).
 
   Raises:
     ValueError: on a bad ``belief`` (`Belief.validate`: shapes, and finite positive evidence when concrete),
-      ``exclude`` not of shape ``(V,)``, or a bad ``mode`` / ``top_k``.
+      ``exclude`` not of shape ``(V,)``, ``looked`` not of the grid's shape, or a bad ``mode`` / ``top_k``.
   """
   if mode not in ("frustum", "exact"):
     raise ValueError(f"mode must be 'frustum' or 'exact', got {mode!r}")
@@ -467,12 +507,14 @@ def vpp(belief: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGPar
     raise ValueError(f"top_k must be in [1, {v}], got {top_k}")
   belief.validate(grid)
   _check_view_mask("exclude", exclude, pool)
+  if looked is not None:
+    check_shape("looked", looked, grid.shape)
   prob = expected_occupancy(belief)
-  first = _view_gains(prob, pool, grid, params)
+  h_left = _unlooked_entropy(prob, params, looked)
+  first = _view_gains(prob, pool, grid, params, entropy=h_left)
   masked = first if exclude is None else jnp.where(exclude, -jnp.inf, first)
   _, cand = jax.lax.top_k(masked, int(top_k))
-  p_t = thresholded_probability(prob, params)
-  h = bernoulli_entropy(p_t)
+  h = bernoulli_entropy(thresholded_probability(prob, params)) if h_left is None else h_left
 
   def second_step(view):
     if mode == "frustum":
@@ -696,8 +738,13 @@ class DOIGScores(NamedTuple):
 
 
 def doig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: IGParams = IGParams(),
-         doig_params: DOIGParams = DOIGParams(), roi=None, exclude=None, own=None) -> DOIGScores:
+         doig_params: DOIGParams = DOIGParams(), roi=None, exclude=None, own=None, looked=None,
+         change: float = 0.1) -> DOIGScores:
   """OIG and DOIG of one manipulation with predicted post-action belief ``after``.
+
+  ``looked``: optional ``(nx, ny, nz)`` bool, the voxels already looked at (IG memory, module docstring); the
+  view gains on ``after`` then count only voxels not looked at once `unlook_changed` (``change``) cleared what
+  the action changes.
 
   ``exclude``: optional ``(V,)`` bool views not to choose. ``own``: optional ``(nx, ny)`` bool, the manipulated
   object's own cells, left out of U_diff (`grasp_own_cells` / `push_own_cells`; `mmas.decide` passes them).
@@ -713,7 +760,9 @@ def doig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: 
     raise ValueError(f"after.semantic must have the shape of before.semantic {np.shape(before.semantic)}, "
                      f"got {np.shape(after.semantic)}")
   _check_doig_masks(pool, grid, roi, exclude, own)
-  return _doig(before, after, pool, grid, params, doig_params, roi, exclude, own)
+  if looked is not None:
+    check_shape("looked", looked, grid.shape)
+  return _doig(before, after, pool, grid, params, doig_params, roi, exclude, own, looked, change)
 
 
 def _check_doig_masks(pool: ViewPool, grid: GridSpec, roi=None, exclude=None, own=None, n=None):
@@ -726,9 +775,12 @@ def _check_doig_masks(pool: ViewPool, grid: GridSpec, roi=None, exclude=None, ow
 
 
 def _doig(before: Belief, after: Belief, pool: ViewPool, grid: GridSpec, params: IGParams,
-          doig_params: DOIGParams, roi=None, exclude=None, own=None) -> DOIGScores:
+          doig_params: DOIGParams, roi=None, exclude=None, own=None, looked=None, change: float = 0.1) -> DOIGScores:
   """`doig` without its input checks."""
-  g = _view_gains(expected_occupancy(after), pool, grid, params)
+  prob = expected_occupancy(after)
+  if looked is not None:
+    looked = unlook_changed(looked, before, after, change)
+  g = _view_gains(prob, pool, grid, params, entropy=_unlooked_entropy(prob, params, looked))
   if exclude is not None:
     g = jnp.where(exclude, -jnp.inf, g)
   j = jnp.argmax(g)

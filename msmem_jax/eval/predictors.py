@@ -295,12 +295,20 @@ def _grid_text(g: GridSpec) -> str:
   return f"shape {tuple(int(n) for n in g.shape)}, voxel {float(g.voxel_size):g} m"
 
 
-def with_predictor(config, predictor="learned", checkpoint: str | None = None, **updates):
+def with_predictor(config, predictor="learned", checkpoint: str | None = None, ig_memory: bool | None = None,
+                   **updates):
   """``(config with its predictor replaced, params, record)``: `resolve_predictor` applied to an `EpisodeConfig`
-  (``record`` None for the geometric one; ``updates``: its σ_p / σ_g keywords)."""
+  (``record`` None for the geometric one; ``updates``: its σ_p / σ_g keywords).
+
+  ``ig_memory`` sets ``config.decide.ig_memory`` (`planner.mmas.DecideParams`; None: on with a learned σ_o,
+  whose evidence does not grow with repeated views, and as the configuration has it with the geometric one)."""
   name, pred, params, record = resolve_predictor(predictor, checkpoint, config, **updates)
   record = None if record is None else dict(record, predictor=name)
-  return dataclasses.replace(config, predictor=pred), params, record
+  memory = (name == "learned" or config.decide.ig_memory) if ig_memory is None else bool(ig_memory)
+  decide = dataclasses.replace(config.decide, ig_memory=memory)
+  if record is not None:
+    record = dict(record, ig_memory=memory)
+  return dataclasses.replace(config, predictor=pred, decide=decide), params, record
 
 
 # ------------------------------------------------------------------------------------------- σ_p and σ_g

@@ -233,6 +233,8 @@ def markdown(summary: dict, command: str | None = None) -> str:
                       for skill, name in (("push", "σ_p"), ("grasp", "σ_g")))
   sigma = (f"learned σ_o (observation CNABU), {updates}" if summary.get("predictor") == "learned" else
            "geometric predictors (rule-based σ_o/σ_p/σ_g)")
+  if record.get("ig_memory"):
+    sigma += "; IG memory (views and manipulations gain only where no view has looked since the last change)"
   note = (f"\n{summary['scenes']} scenes (seeds {summary['seed']}–{summary['seed'] + summary['scenes'] - 1}) × "
           f"{summary['steps']} steps, `{summary['preset']}` preset, last step; {sigma}; "
           f"{summary.get('proposer', 'geometric')} grasp proposer. Occupancy mIoU = mean of free and occupied IoU, "

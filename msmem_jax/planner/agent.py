@@ -35,6 +35,7 @@ from msmem_jax.belief import Belief, uniform_prior
 from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.fusion import GraspBuffer
+from msmem_jax.info_gain import observed_voxels, unlook_changed
 from msmem_jax.planner.mmas import GRASP, PUSH, VIEW, Candidates, DecideParams, Decision, decide
 from msmem_jax.planner.predictors import GeometricPredictor, Predictor
 from msmem_jax.planner.ugs import FailedGrasps, GraspCandidates, UGSConfig, empty_grip, ugs_step
@@ -149,6 +150,10 @@ class AgentState:
     visited: ``(V,)`` bool, the pool views observed since the last manipulation.
     forced_view: ``()`` int32, the pending follow-up view v* (−1: none).
     failed: the `ugs.FailedGrasps` executed without success (UGS does not offer them again).
+    looked: ``(nx, ny, nz)`` bool, the voxels the executed views' rays reached since the belief last changed
+      there (`info_gain.observed_voxels`; cleared by a manipulation where its predicted belief changed). `decide`
+      uses it with ``DecideParams.ig_memory`` (`info_gain`, "IG memory"), and only then is it kept (else all
+      False).
   """
 
   belief: Belief
@@ -156,6 +161,7 @@ class AgentState:
   visited: jax.Array
   forced_view: jax.Array
   failed: FailedGrasps
+  looked: jax.Array
 
 
 @struct.dataclass
@@ -207,7 +213,7 @@ def init_state(config: AgentConfig, num_views: int) -> AgentState:
   """The prior belief, an empty grasp buffer, no view visited, nothing pending."""
   return AgentState(uniform_prior(config.grid, config.n_classes), GraspBuffer.empty(config.grasp_capacity),
                     jnp.zeros((num_views,), bool), jnp.asarray(-1, jnp.int32),
-                    FailedGrasps.empty(config.ugs.failure_memory))
+                    FailedGrasps.empty(config.ugs.failure_memory), jnp.zeros(config.grid.shape, bool))
 
 
 def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, pools: Pools):
@@ -243,7 +249,8 @@ def choose(state: AgentState, candidates: Candidates, allowed, params: AgentPara
   """
   pending = state.forced_view >= 0
   d = decide(state.belief, candidates, pools.views, config.grid, config.predictor, config.decide_params,
-             state.visited, jnp.asarray(allowed, bool) & ~pending, predictor_params=params.predictor)
+             state.visited, jnp.asarray(allowed, bool) & ~pending, predictor_params=params.predictor,
+             looked=state.looked)
   return _action(d, candidates, state.forced_view), d
 
 
@@ -288,11 +295,15 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
   belief = state.belief
   visited = state.visited
   failed = state.failed
+  looked = state.looked
   if observe:
     seen = pred.observe(params.predictor, belief, observation.depth, observation.labels, config.intrinsics,
                         observation.pose, grid, stride=config.obs_stride)
     belief = jax.tree.map(lambda n, o: jnp.where(is_view, n, o), seen, belief)
     visited = jnp.where(is_view, visited.at[jnp.clip(action.view, 0, visited.shape[0] - 1)].set(True), visited)
+    if config.decide_params.ig_memory:
+      rays = observed_voxels(observation.depth, config.intrinsics, observation.pose, grid, config.obs_stride)
+      looked = jnp.where(is_view, looked | rays, looked)
   if manipulate:
     if config.policy.push:
       pushed = pred.push(params.predictor, state.belief, action.push_start_xy, action.push_end_xy, action.swept, grid)
@@ -308,9 +319,11 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
                              config.ugs.empty_grip_evidence, config.gripper, config.skill)
         belief = jax.tree.map(lambda n, o: jnp.where(miss, n, o), emptied, belief)
   manip = ~is_view
+  if manipulate and config.decide_params.ig_memory:  # what the predicted belief changed has to be looked at again
+    looked = jnp.where(manip, unlook_changed(looked, state.belief, belief, config.decide_params.memory_change), looked)
   visited = jnp.where(manip, jnp.zeros_like(visited), visited)
   forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)
-  return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed)
+  return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed, looked=looked)
 
 
 def agent_step(state: AgentState, observation: Observation, action: Action, key, allowed, params: AgentParams,

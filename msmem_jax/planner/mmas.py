@@ -101,6 +101,11 @@ class DecideParams:
     screen_every: MEM's screening (mem_reference §4.3): candidates are scored on every ``screen_every``-th
       view, and each skill's winner is re-scored on the full pool before the comparison (1: no screening;
       MEM: 5). Non-winning rows of ``Decision.push``/``grasp`` then hold their screening scores.
+    ig_memory: the agent keeps the voxels its views have looked at (`agent.AgentState.looked`) and `decide`
+      counts IG only where nothing has looked since the belief last changed there (`info_gain` module
+      docstring, "IG memory"). Off: MEM's IG. On for a learned σ_o, whose evidence does not grow with
+      repeated views (`eval.predictors.with_predictor`).
+    memory_change: |ΔE[occupancy]| above which a manipulation's predicted belief clears ``looked``.
   """
 
   ig: IGParams = IGParams()
@@ -113,6 +118,8 @@ class DecideParams:
   manipulation_factor: float = 1.0
   batch_size: int = 8
   screen_every: int = 1
+  ig_memory: bool = False
+  memory_change: float = 0.1
 
   def __post_init__(self):
     if not isinstance(self.ig, IGParams) or not isinstance(self.doig, DOIGParams):
@@ -125,6 +132,8 @@ class DecideParams:
         raise ValueError(f"DecideParams.{name} must be a positive integer, got {v!r}")
     if not (np.isfinite(self.manipulation_factor) and self.manipulation_factor >= 0):
       raise ValueError(f"DecideParams.manipulation_factor must be finite and ≥ 0, got {self.manipulation_factor!r}")
+    if not (np.isfinite(self.memory_change) and 0 <= self.memory_change < 1):
+      raise ValueError(f"DecideParams.memory_change must be in [0, 1), got {self.memory_change!r}")
 
 
 class Decision(NamedTuple):
@@ -161,7 +170,7 @@ def _empty_scores(n: int) -> DOIGScores:
   return DOIGScores(ninf, jnp.zeros((n,), jnp.int32), z, ninf, z, ninf)
 
 
-def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, params: DecideParams, roi):
+def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, params: DecideParams, roi, looked=None):
   """Scores of the candidates ``args`` (leading axis N) whose predicted beliefs ``predict`` gives and whose
   own cells (left out of U_diff) ``own`` gives.
 
@@ -173,7 +182,8 @@ def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, para
   screen = pool if step == 1 else pool.subset(np.arange(0, pool.num_views, step))
 
   def one(a, views):
-    return doig(before, predict(a), views, grid, params.ig, params.doig, roi, own=own(a))
+    return doig(before, predict(a), views, grid, params.ig, params.doig, roi, own=own(a), looked=looked,
+                change=params.memory_change)
 
   scores = jax.lax.map(lambda a: one(a, screen), args, batch_size=min(params.batch_size, int(valid.shape[0])))
   scores = scores._replace(best_view=scores.best_view * step)
@@ -189,7 +199,7 @@ def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, para
 
 def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpec,
            predictor: Predictor = GeometricPredictor(), params: DecideParams = DecideParams(), visited=None,
-           allow_manipulation=True, roi=None, predictor_params=None) -> Decision:
+           allow_manipulation=True, roi=None, predictor_params=None, looked=None) -> Decision:
   """Choose the next action of any skill (see the module docstring).
 
   Args:
@@ -205,6 +215,8 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
     roi: optional ``(nx, ny)`` bool ROI of the semantic terms.
     predictor_params: the predictor's parameters, any pytree (traced: new values do not recompile); None
       (an empty pytree) for the `GeometricPredictor`.
+    looked: optional ``(nx, ny, nz)`` bool, the voxels already looked at (``params.ig_memory``; ignored when it
+      is off): views and manipulations gain only where nothing has looked (`info_gain`, "IG memory").
 
   Returns:
     A `Decision`.
@@ -225,7 +237,12 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
   if visited is not None and np.shape(visited) != (pool.num_views,):
     raise ValueError(f"visited must have shape ({pool.num_views},), got {np.shape(visited)}")
 
-  v = vpp(belief, pool, grid, params.ig, top_k=params.vpp_top_k, mode=params.vpp_mode, exclude=visited)
+  if not params.ig_memory:
+    looked = None
+  elif looked is None or np.shape(looked) != tuple(grid.shape):
+    raise ValueError(f"params.ig_memory needs looked of shape {grid.shape}, got "
+                     f"{None if looked is None else np.shape(looked)}")
+  v = vpp(belief, pool, grid, params.ig, top_k=params.vpp_top_k, mode=params.vpp_mode, exclude=visited, looked=looked)
   view_gains = v.first if visited is None else jnp.where(visited, -jnp.inf, v.first)
 
   pc, gc = candidates.pushes, candidates.grasps
@@ -237,7 +254,7 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
       empty = _empty_scores(n)
       zero = jnp.asarray(0, jnp.int32)
       return empty, empty.doig, zero, jnp.asarray(-jnp.inf, jnp.float32), zero
-    scores, util, best = _score(belief, predict, own, args, valid, pool, grid, params, roi)
+    scores, util, best = _score(belief, predict, own, args, valid, pool, grid, params, roi, looked)
     return scores, util, best, util[best], scores.best_view[best]
 
   push, push_u, ip, up, vp = branch(params.allow_push,
