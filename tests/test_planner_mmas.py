@@ -267,3 +267,23 @@ def test_nnx_seam_validation():
     _decide(b, c, POOL, GRID, predictor_params={"w": jnp.ones(2)})
   with pytest.raises(ValueError, match="nnx.Module"):
     nnx_predictor(PRED)
+
+
+def test_expected_grasp_utility_weighs_doig_by_the_affordance():
+  """``expected_grasp``: utility = E[q]·DOIG + (1 − E[q])·IG(v* | Φ_t) per valid grasp (hand-computed from the
+  same decision's scores); push utilities are unchanged, and E[q] = 1 gives Eq. 7's DOIG."""
+  b, c = _belief(False), _candidates()
+  q = np.array([0.9, 0.6, 0.3, 0.5], np.float32)
+  c = c.replace(grasps=c.grasps.replace(affordance=jnp.asarray(q)))
+  plain = _decide(b, c, POOL, GRID, PRED, DecideParams())
+  exp = _decide(b, c, POOL, GRID, PRED, DecideParams(expected_grasp=True))
+  v = np.asarray(c.grasps.valid)
+  doig_, view = np.asarray(exp.grasp.doig), np.asarray(exp.view_gains)
+  want = q * doig_ + (1 - q) * view[np.asarray(exp.grasp.best_view)]
+  np.testing.assert_allclose(np.asarray(exp.grasp_utility)[v], want[v], rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(exp.grasp.doig)[v], np.asarray(plain.grasp.doig)[v], rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(exp.push_utility), np.asarray(plain.push_utility), rtol=1e-6)
+  assert float(np.max(view)) > 0 and np.all(np.isneginf(np.asarray(exp.grasp_utility)[~v]))
+  sure = _decide(b, c.replace(grasps=c.grasps.replace(affordance=jnp.ones(4))), POOL, GRID, PRED,
+                 DecideParams(expected_grasp=True))
+  np.testing.assert_allclose(np.asarray(sure.grasp_utility)[v], np.asarray(plain.grasp_utility)[v], rtol=1e-5)

@@ -214,6 +214,7 @@ class StepLog(NamedTuple):
   grasp_center: tuple[float, float, float] | None = None  # the grasp-frame origin (midway between the pads)
   grasp_baseline: tuple[float, float, float] | None = None  # unit closing direction, finger to finger
   grasp_width: float | None = None  # the opening before closing
+  grasp_affordance: float | None = None  # the executed grasp's fused E[q]
   # wall times of the whole lockstep step (shared by the batch): the world's host work (the skills on threads,
   # ground truth, metrics) and the step from candidates to metrics
   t_world: float = 0.0
@@ -413,16 +414,20 @@ def _log_step(world: _World, metrics: tuple, step, action, index, next_view, val
   return rec
 
 
-def _manipulation_geometry(skill: int, act, b: int) -> dict:
-  """The `StepLog` geometry fields of scene ``b``'s executed push or grasp (``act``: the host action tuple)."""
+def _manipulation_geometry(skill: int, act, b: int, affordance=None) -> dict:
+  """The `StepLog` geometry fields of scene ``b``'s executed push or grasp (``act``: the host action tuple;
+  ``affordance``: the step's ``(B, G)`` candidate E[q], for the executed grasp's)."""
   def floats(x):
     return tuple(float(v) for v in np.asarray(x).ravel())
 
   if skill == PUSH:
     return dict(push_start=floats(act[3][b]), push_end=floats(act[4][b]))
   if skill == GRASP:
-    return dict(grasp_center=floats(act[6][b]), grasp_baseline=floats(np.asarray(act[7][b])[:, 0]),
-                grasp_width=float(act[8][b]))
+    out = dict(grasp_center=floats(act[6][b]), grasp_baseline=floats(np.asarray(act[7][b])[:, 0]),
+               grasp_width=float(act[8][b]))
+    if affordance is not None and np.shape(affordance)[1] > 0:
+      out["grasp_affordance"] = float(affordance[b, int(act[1][b])])
+    return out
   return {}
 
 
@@ -568,6 +573,7 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
       keys_now = np.stack([w.step_keys[step - 1] for w in worlds])
       states, cands = stages["propose"](states, place(keys_now), params_r, pools_r)
       jax.block_until_ready(cands)
+      affordance = host(cands.grasps.affordance)
       t1 = time.perf_counter()
       actions, d = stages["choose"](states, cands, place(allowed), params_r, pools_r)
       dec = host(d)
@@ -637,8 +643,8 @@ def run_episodes(keys: Sequence, scene_config: SceneConfig | None = None, policy
       else:
         (moved, cdc, te), to = outcome[b], 0.0
       log(b, step, SKILLS[s], dec.index[b], dec.next_view[b], dec.value[b], dec.view_utility[b], best_p, best_g, cdc,
-          bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved, geometry=_manipulation_geometry(s, act, b),
-          tw=tw, ts=ts)
+          bool(success[b]) or s == VIEW, allowed[b], tc, td, te, to, moved,
+          geometry=_manipulation_geometry(s, act, b, affordance), tw=tw, ts=ts)
     logger.debug("step %d in %.2f s: the action per scene: %s", step, time.perf_counter() - t0,
                  " ".join(w.log[-1].action for w in worlds))
     if bar is not None:

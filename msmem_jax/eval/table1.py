@@ -69,7 +69,8 @@ def _record(policy: str, scene: int, spec: Table1Spec, result, seconds: float, b
               actions=[s.action for s in result.steps], success=[bool(s.success) for s in result.steps],
               compiles=result.compiles, **{k: result.metric(k).tolist() for k, _, _ in METRICS},
               **{k: result.metric(k).tolist() for k in _TIMES},
-              **{k: [None if not np.isfinite(v) else float(v) for v in result.metric(k)] for k in _TRACE})
+              **{k: [None if not np.isfinite(v) else float(v) for v in result.metric(k)] for k in _TRACE},
+              grasp_affordance=[s.grasp_affordance for s in result.steps])
 
 
 def _load_done(path: str, spec: Table1Spec) -> dict[tuple[str, int], dict]:

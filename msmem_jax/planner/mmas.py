@@ -106,6 +106,10 @@ class DecideParams:
       docstring, "IG memory"). Off: MEM's IG. On for a learned σ_o, whose evidence does not grow with
       repeated views (`eval.predictors.with_predictor`).
     memory_change: |ΔE[occupancy]| above which a manipulation's predicted belief clears ``looked``.
+    expected_grasp: score a grasp by its expected two-step utility, ``E[q]·DOIG + (1 − E[q])·IG(v* | Φ_t)``:
+      with probability E[q] (its fused affordance) it succeeds and DOIG applies; otherwise the belief stays
+      and the step after it observes the grasp's best view v* on the current belief. Off: Eq. 7's DOIG, as
+      the paper compares skills (an executable grasp needs E[q] ≥ `UGSConfig.min_affordance`).
   """
 
   ig: IGParams = IGParams()
@@ -120,6 +124,7 @@ class DecideParams:
   screen_every: int = 1
   ig_memory: bool = False
   memory_change: float = 0.1
+  expected_grasp: bool = False
 
   def __post_init__(self):
     if not isinstance(self.ig, IGParams) or not isinstance(self.doig, DOIGParams):
@@ -147,7 +152,7 @@ class Decision(NamedTuple):
     view_utility: ``()`` VPP two-step utility of the best view; best_view, follow_up: its views.
     view_gains: ``(V,)`` one-step IG of every view (visited −inf).
     push: `DOIGScores` ``(P,)``; push_utility: ``(P,)`` what was compared (DOIG or OIG; −inf invalid).
-    grasp: `DOIGScores` ``(G,)``; grasp_utility: ``(G,)``.
+    grasp: `DOIGScores` ``(G,)``; grasp_utility: ``(G,)`` (the expected utility with ``expected_grasp``).
   """
 
   skill: jax.Array
@@ -170,7 +175,18 @@ def _empty_scores(n: int) -> DOIGScores:
   return DOIGScores(ninf, jnp.zeros((n,), jnp.int32), z, ninf, z, ninf)
 
 
-def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, params: DecideParams, roi, looked=None):
+def _expected(utility, view, expect, row=None):
+  """A grasp's expected utility (``DecideParams.expected_grasp``): ``q·utility + (1 − q)·first[view]`` with
+  ``expect = (q (N,), first (V,))``; ``row`` picks one candidate's q. None: the utility itself."""
+  if expect is None:
+    return utility
+  q, first = expect
+  q = jnp.clip(q if row is None else q[row], 0.0, 1.0)  # a fused E[q] can leave [0, 1] (RESULTS.md, FE-UMGF)
+  return q * utility + (1.0 - q) * first[view]
+
+
+def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, params: DecideParams, roi, looked=None,
+           expect=None):
   """Scores of the candidates ``args`` (leading axis N) whose predicted beliefs ``predict`` gives and whose
   own cells (left out of U_diff) ``own`` gives.
 
@@ -188,12 +204,12 @@ def _score(before: Belief, predict, own, args, valid, pool: ViewPool, grid, para
   scores = jax.lax.map(lambda a: one(a, screen), args, batch_size=min(params.batch_size, int(valid.shape[0])))
   scores = scores._replace(best_view=scores.best_view * step)
   pick = (lambda s: s.doig) if params.use_cdc else (lambda s: s.oig)
-  util = jnp.where(valid, pick(scores), -jnp.inf)
+  util = jnp.where(valid, _expected(pick(scores), scores.best_view, expect), -jnp.inf)
   best = jnp.argmax(util)
   if step > 1:  # MEM: screen on a view subset, re-score the winner on every view
     full = one(jax.tree.map(lambda x: x[best], args), pool)
     scores = jax.tree.map(lambda x, f: x.at[best].set(f), scores, full)
-    util = util.at[best].set(jnp.where(valid[best], pick(full), -jnp.inf))
+    util = util.at[best].set(jnp.where(valid[best], _expected(pick(full), full.best_view, expect, best), -jnp.inf))
   return scores, util, best
 
 
@@ -247,14 +263,14 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
 
   pc, gc = candidates.pushes, candidates.grasps
 
-  def branch(enabled: bool, predict, own, args, valid):
+  def branch(enabled: bool, predict, own, args, valid, expect=None):
     """(scores, utility, best row, its utility, its best view) of one manipulation skill."""
     n = int(valid.shape[0])
     if not (enabled and n > 0):
       empty = _empty_scores(n)
       zero = jnp.asarray(0, jnp.int32)
       return empty, empty.doig, zero, jnp.asarray(-jnp.inf, jnp.float32), zero
-    scores, util, best = _score(belief, predict, own, args, valid, pool, grid, params, roi, looked)
+    scores, util, best = _score(belief, predict, own, args, valid, pool, grid, params, roi, looked, expect)
     return scores, util, best, util[best], scores.best_view[best]
 
   push, push_u, ip, up, vp = branch(params.allow_push,
@@ -264,7 +280,8 @@ def decide(belief: Belief, candidates: Candidates, pool: ViewPool, grid: GridSpe
   grasp, grasp_u, ig_, ug, vg = branch(params.allow_grasp,
                                        lambda a: predictor.grasp(predictor_params, belief, a[0], a[1], grid),
                                        lambda a: grasp_own_cells(belief, a[0], grid, params.doig),
-                                       (gc.center_xy, gc.swept), gc.valid)
+                                       (gc.center_xy, gc.swept), gc.valid,
+                                       (gc.affordance, v.first) if params.expected_grasp else None)
 
   grasp_better = ug > up
   um = jnp.where(grasp_better, ug, up)
