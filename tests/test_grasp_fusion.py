@@ -136,3 +136,26 @@ def test_config_validation():
     FusionConfig(gamma=0.0)
   with pytest.raises(ValueError, match="direction_rule"):
     FusionConfig(direction_rule="mean")
+
+
+def test_calibrated_hypotheses_below_the_prior_keep_the_fused_affordance_a_probability():
+  """A calibrated hypothesis with β < 1 (negative evidence) fused over views: the sum alone would give
+  β = 1 + 3·(0.3 − 1) < 0 and E[q] > 1; the fused β stays at the smallest contributor's, so E[q] =
+  α / (α + 0.3) with α from the evidence sums (hand-computed), and a single hypothesis is kept exactly."""
+  cfg = FusionConfig(gamma=1.0)
+  one = _grasps([[0, 0, 0]], [X], alpha=4.0, beta=0.3)
+  buf = FUSE(GraspBuffer.empty(4), one, cfg)
+  np.testing.assert_allclose(_valid(buf)["alpha"], [4.0], rtol=1e-6)
+  np.testing.assert_allclose(_valid(buf)["beta"], [0.3], rtol=1e-6)
+  for _ in range(2):
+    buf = FUSE(buf, one, cfg)
+  v = _valid(buf)
+  assert len(v["alpha"]) == 1
+  np.testing.assert_allclose(v["alpha"], [1.0 + 3 * 3.0], rtol=1e-5)  # evidence 3 per view, γ = 1
+  np.testing.assert_allclose(v["beta"], [0.3], rtol=1e-6)
+  q = np.asarray(buf.affordance)[np.asarray(buf.valid)]
+  assert np.all((q > 0) & (q < 1)) and q[0] == pytest.approx(10.0 / 10.3, rel=1e-5)
+  # ordinary evidential hypotheses (α, β ≥ 1) still add their evidence exactly
+  ok = FUSE(FUSE(GraspBuffer.empty(4), _grasps([[0, 0, 0]], [X]), cfg), _grasps([[0, 0, 0]], [X]), cfg)
+  np.testing.assert_allclose(_valid(ok)["alpha"], [9.0], rtol=1e-6)
+  np.testing.assert_allclose(_valid(ok)["beta"], [3.0], rtol=1e-6)

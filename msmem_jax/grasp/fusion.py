@@ -188,10 +188,18 @@ def _accumulate(target: GraspBuffer, src: GraspBuffer, assign, sigma, take, cfg:
   mu_b, kappa_b = direction(r_b, target.mu_b, kb_t, kb_src)
   mu_a, kappa_a = direction(r_a, target.mu_ahat, ka_t, ka_src)
   e_new = e_t + seg(e_src)
+  # A calibrated hypothesis (`models.fevmf.calibrate_affordance`) may have α or β below 1, i.e. negative
+  # evidence; summed over views it would drive the fused parameter to 0 or below and E[q] out of [0, 1]. The
+  # fused α and β are therefore never smaller than the smallest of their contributors' (a single contributor
+  # is kept exactly).
+  ab_src = jnp.where(take[:, None], jnp.stack([src.alpha, src.beta], -1), jnp.inf)
+  ab_t = jnp.where(target.valid[:, None], jnp.stack([target.alpha, target.beta], -1), jnp.inf)
+  floor = jnp.minimum(ab_t, jax.ops.segment_min(ab_src, idx, num_segments=n + 1)[:n])
+  ab = jnp.where(jnp.isfinite(floor), jnp.maximum(e_new + 1.0, floor), e_new + 1.0)
   upd = lambda new, old: jnp.where(_bcast(touched, new), new, old)  # noqa: E731
   return GraspBuffer(upd(contact, target.contact), upd(width, target.width), upd(mu_b, target.mu_b),
                      upd(kappa_b, target.kappa_b), upd(mu_a, target.mu_ahat), upd(kappa_a, target.kappa_ahat),
-                     e_new[:, 0] + 1.0, e_new[:, 1] + 1.0, target.valid | touched)
+                     ab[:, 0], ab[:, 1], target.valid | touched)
 
 
 def _bcast(mask, x):
