@@ -163,6 +163,15 @@ def test_batch_matches_single_and_column_fill():
   np.testing.assert_array_equal(np.asarray(G.column_fill(occ))[:, 0], [[1, 1, 1, 1, 0], [1, 1, 1, 0, 0]])
 
 
+def test_jitted_ground_truth_is_shared_and_equals_the_eager_one():
+  fn = G.jitted_ground_truth(GRID, LIB, SHELF)
+  assert G.jitted_ground_truth(GRID, LIB, SHELF) is fn  # one compiled program per configuration
+  scene = random_scene(12)
+  got, want = fn(scene), G.ground_truth(scene, GRID, LIB, SHELF)
+  for x, y in zip(got, want):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_bad_inputs():
   scene = random_scene(0)
   with pytest.raises(ValueError, match="grid"):

@@ -83,7 +83,7 @@ from msmem_jax.robot.motion import GraspPose, SkillConfig
 from msmem_jax.robot.workspace import ShelfSpec
 from msmem_jax.sim import physics as phys
 from msmem_jax.sim import skills as sk
-from msmem_jax.sim.groundtruth import ground_truth
+from msmem_jax.sim.groundtruth import jitted_ground_truth
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.mjcf import ModelConfig
 from msmem_jax.sim.render import render
@@ -373,8 +373,7 @@ class _World:
 @functools.lru_cache(maxsize=8)
 def _world_programs(grid: GridSpec, shelf: ShelfSpec, n_classes: int):
   """The jitted ground truth of one scene, and the step metrics of the whole batch (one call per step)."""
-  library = default_library()
-  truth = jax.jit(lambda scene: ground_truth(scene, grid, library, shelf))
+  truth = jitted_ground_truth(grid, default_library(), shelf)
 
   def metrics(belief, occupancy, class_map, scene, start, grasped):
     # unknown voxels (E = 0.5, e.g. object interiors and unseen space) count as occupied: the map claims free

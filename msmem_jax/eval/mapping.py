@@ -74,7 +74,7 @@ from msmem_jax.eval.metrics import (beta_confidence, beta_ece, calibration_bins,
                                     occupancy_iou, semantic_iou)
 from msmem_jax.planner import agent as A
 from msmem_jax.sim import physics as phys
-from msmem_jax.sim.groundtruth import GroundTruth, ground_truth
+from msmem_jax.sim.groundtruth import GroundTruth, jitted_ground_truth
 from msmem_jax.sim.library import default_library
 from msmem_jax.sim.mjcf import ModelConfig
 from msmem_jax.sim.render import render
@@ -169,7 +169,7 @@ def observation_programs(cfg: EpisodeConfig, n_classes: int):
     obs = A.Observation(depth, labels, pose, jnp.asarray(False))
     return A.update(state, A.view_action(view, acfg), obs, A.AgentParams(params), acfg, observe=True, manipulate=False)
 
-  truth = jax.jit(lambda scene: ground_truth(scene, cfg.grid, library, cfg.shelf))
+  truth = jitted_ground_truth(cfg.grid, library, cfg.shelf)
   return acfg, jax.jit(observe), truth
 
 

@@ -23,6 +23,7 @@ stacked scenes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -34,7 +35,7 @@ from msmem_jax.sim.render import Polytopes, check_scene, resolve_library, scene_
 from msmem_jax.sim.types import ObjectLibrary, Scene, ShelfSpec
 
 __all__ = ["GroundTruth", "GroundTruthConfig", "column_fill", "ground_truth", "ground_truth_batch",
-           "points_inside"]
+           "jitted_ground_truth", "points_inside"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +169,14 @@ def ground_truth(scene: Scene, grid: GridSpec, library: ObjectLibrary | None = N
   polys = scene_polytopes(scene, library, shelf, include_shelf=config.include_shelf)
   occ, cls = _voxelise(polys, grid, library.n_classes, config)
   return GroundTruth(occ, _top_class(cls > 0, cls), cls)
+
+
+@functools.lru_cache(maxsize=16)
+def jitted_ground_truth(grid: GridSpec, library: ObjectLibrary | None = None, shelf: ShelfSpec | None = None,
+                        config: GroundTruthConfig = GroundTruthConfig()):
+  """``scene -> GroundTruth``: `ground_truth` jitted for one grid, library, shelf and config (built once per
+  configuration and cached, so every caller shares its compiled program)."""
+  return jax.jit(lambda scene: ground_truth(scene, grid, library, shelf, config))
 
 
 def ground_truth_batch(scenes: Scene, grid: GridSpec, library: ObjectLibrary | None = None,
