@@ -32,7 +32,7 @@ import jax  # noqa: E402
 
 from experiments.bench_common import device_name, timed  # noqa: E402,F401  (bench_sigma_o imports timed from here)
 from msmem_jax import configs  # noqa: E402
-from msmem_jax.info_gain import doig, vpp  # noqa: E402
+from msmem_jax.info_gain import doig, observed_voxels, vpp  # noqa: E402
 from msmem_jax.planner import agent as A  # noqa: E402
 from msmem_jax.planner.mmas import decide  # noqa: E402
 from msmem_jax.sim import physics as phys  # noqa: E402
@@ -44,7 +44,8 @@ decide_jit = jax.jit(decide, static_argnames=("grid", "predictor", "params"))
 
 
 def setup(preset: str, seed: int, views=(245, 240, 250)):
-  """A settled scene of the preset observed from ``views``, and the agent's candidates for it."""
+  """A settled scene of the preset observed from ``views``, the agent's candidates for it, and the voxels those
+  views looked at (the IG memory's ``looked``, `info_gain.observed_voxels`)."""
   chosen = configs.get(preset)
   cfg, lib = chosen.episode, default_library()
   scene = sample_scene(jax.random.key(seed), chosen.scene, lib, cfg.shelf)
@@ -52,14 +53,16 @@ def setup(preset: str, seed: int, views=(245, 240, 250)):
   sc = state.scene(0)
   acfg, pools, params = cfg.agent("ms-mem", lib.n_classes), cfg.pools(), A.AgentParams()
   agent = A.init_state(acfg, pools.views.num_views)
+  looked = jax.numpy.zeros(cfg.grid.shape, bool)
   update = jax.jit(A.update, static_argnames=("config", "observe", "manipulate"))
   for v in views:
     pose = pools.views.poses[v]
     depth, labels = render(sc, cfg.intrinsics, pose, lib, cfg.shelf, stride=cfg.obs_stride)
     agent = update(agent, A.view_action(v, acfg), A.Observation(depth, labels, pose, False), params, acfg,
                    manipulate=False)
+    looked = looked | observed_voxels(depth, cfg.intrinsics, pose, cfg.grid, cfg.obs_stride)
   _, cands = jax.jit(A.propose, static_argnames=("config",))(agent, jax.random.key(1), params, acfg, pools)
-  return cfg, agent.belief, cands, pools.views
+  return cfg, agent.belief, cands, pools.views, looked
 
 
 def learned_predictor(preset: str, cfg):
@@ -119,7 +122,7 @@ def main(argv=None):
   ap.add_argument("--no-reference", action="store_true", help="skip the per-candidate loop")
   ap.add_argument("--json", default=None, help="append JSON lines here")
   args = ap.parse_args(argv)
-  cfg, belief, cands, pool = setup(args.preset, args.seed)
+  cfg, belief, cands, pool, looked = setup(args.preset, args.seed)
   pred, pred_params, weights = cfg.predictor, None, None
   if args.predictor == "learned":
     pred, pred_params, weights = learned_predictor(args.preset, cfg)
@@ -130,6 +133,8 @@ def main(argv=None):
     variants.append(("decide, no screening", dataclasses.replace(cfg.decide, screen_every=1)))
   else:
     variants.append(("decide, MEM screening /5", dataclasses.replace(cfg.decide, screen_every=5)))
+  # the learned system's planner (`eval.predictors.with_predictor`): the same decide with the IG memory
+  variants += [(f"{name}, IG memory", dataclasses.replace(p, ig_memory=True)) for name, p in list(variants)]
   base = dict(preset=args.preset, device=dev, predictor=args.predictor, weights=weights, grid=list(cfg.grid.shape), views=pool.num_views,
               rays_per_view=pool.rays_per_view, pushes=cands.pushes.capacity, grasps=cands.grasps.capacity,
               valid_pushes=int(cands.pushes.valid.sum()), valid_grasps=int(cands.grasps.valid.sum()))
@@ -138,7 +143,8 @@ def main(argv=None):
     ref_t, ref_first = timed(reference_loop(cfg, belief, cands, pool, cfg.decide, pred, pred_params), max(1, args.repeats // 2))
     rows.append(dict(base, name="reference: per-candidate loop", seconds=ref_t, first_call=ref_first, ratio=1.0))
   for name, params in variants:
-    fn = lambda p=params: decide_jit(belief, cands, pool, cfg.grid, pred, p, predictor_params=pred_params)  # noqa: E731
+    fn = lambda p=params: decide_jit(belief, cands, pool, cfg.grid, pred, p, predictor_params=pred_params,  # noqa: E731
+                                     looked=looked)
     t, first = timed(fn, args.repeats)
     rows.append(dict(base, name=name, screen_every=params.screen_every, seconds=t, first_call=first,
                      ratio=(ref_t / t) if ref_t else None))
