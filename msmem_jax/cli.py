@@ -299,8 +299,8 @@ TABLE1_POLICIES = ("grasp-only", "push-only", "no-cdc", "ms-mem")
 
 def _evaluate_parser(sub, fmt) -> None:
   """``msmem evaluate EVALUATION``: one subparser per evaluation; each sets ``handler(args, argv) -> status``."""
-  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|grasps|predictors|table1 "
-                     "--help)",
+  e = sub.add_parser("evaluate", help="evaluations on seeded scenes (msmem evaluate mapping|grasps|predictors|table1|"
+                     "certainty --help)",
                      formatter_class=fmt, description="Evaluations on seeded evaluation scenes (seeds below 1000; "
                      "training data use seeds >= 1000).\nOptions of one: msmem evaluate mapping --help, msmem evaluate "
                      "grasps --help, msmem evaluate predictors --help, msmem evaluate table1 --help")
@@ -338,6 +338,37 @@ def _evaluate_parser(sub, fmt) -> None:
   m.set_defaults(handler=_evaluate_mapping, subparser=m)
   _evaluate_grasps_parser(evaluations, fmt)
   _evaluate_predictors_parser(evaluations, fmt)
+  c = evaluations.add_parser(
+      "certainty", formatter_class=fmt, help="calibrate tau_u (Eq. 5): when a sigma_o's top-down cell is certain",
+      description="Calibrates tau_u, the Dirichlet uncertainty K / sum eta below which DOIG's collateral-disturbance\n"
+                  "term (Eq. 5) counts a cell as certain. Maps seeded scenes from views alone (as msmem evaluate\n"
+                  "mapping), pools every top-down cell after each of --views views, and picks the largest tau whose\n"
+                  "certain cells carry the true class at least --precision of the time. Writes the report (JSON)\n"
+                  "and a figure of precision and coverage against tau. Saved as certainty.json in a learned\n"
+                  "sigma_o's checkpoint folder, it is the tau_u the planner uses with that checkpoint (msmem run,\n"
+                  "msmem evaluate table1). Rules: msmem_jax.eval.certainty.",
+      epilog="examples:\n"
+             "  msmem evaluate certainty --scenes 10 --seed 300 --json runs/sigma_o/certainty.json\n"
+             "  msmem evaluate certainty --predictor geometric --preset tiny --scenes 2 --views 3 --json /tmp/c.json\n\n"
+             + errors.HELP_EPILOG)
+  c.add_argument("--predictor", choices=("geometric", "learned"), default="learned",
+                 help="sigma_o to calibrate (default: %(default)s)")
+  c.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                 help="grid, scenes and camera of msmem_jax.configs (default: %(default)s)")
+  c.add_argument("--scenes", type=int, default=10, help="number of scenes (default: %(default)s)")
+  c.add_argument("--seed", type=int, default=300,
+                 help="scene i has seed seed + i (default: %(default)s, development scenes)")
+  c.add_argument("--views", default="5,10,20",
+                 help="comma-separated view counts after which the map is scored, pooled (default: %(default)s)")
+  c.add_argument("--precision", type=float, default=0.9,
+                 help="fraction of certain cells that must carry the true class (default: %(default)s)")
+  c.add_argument("--checkpoint", default=None, metavar="DIR",
+                 help="learned sigma_o checkpoint folder (default: the one shipped for the preset's grid)")
+  c.add_argument("--json", required=True, metavar="PATH", help="the report's JSON file (required)")
+  c.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"),
+                 help="JAX compilation cache folder; '' for none (default: %(default)s)")
+  c.add_argument("--quiet", action="store_true", help="no progress bar")
+  c.set_defaults(handler=_evaluate_certainty, subparser=c)
   t = evaluations.add_parser(
       "table1", formatter_class=fmt, help="Table I: closed-loop episodes of the policies on the same seeded scenes",
       description="Table I of MS-MEM: every policy runs one closed-loop episode on each of N seeded scenes (scene i\n"
@@ -374,6 +405,10 @@ def _evaluate_parser(sub, fmt) -> None:
                       "else geometric)")
   t.add_argument("--proposer-checkpoint", default=None, metavar="DIR",
                  help="FE-vMF checkpoint folder (default: the one shipped for the preset's grid)")
+  t.add_argument("--tau-u", type=float, default=None, metavar="TAU",
+                 help="tau_u of Eq. 5, the Dirichlet uncertainty K / sum eta below which a cell is certain (default: "
+                      "the value calibrated for the learned sigma_o's checkpoint, its certainty.json, else MEM's 0.5; "
+                      "msmem evaluate certainty)")
   t.add_argument("--batch", type=int, default=10, help="scenes per lockstep batch (default: %(default)s)")
   t.add_argument("--json", required=True, metavar="PATH", help="the table's JSON summary (required)")
   t.add_argument("--out", required=True, metavar="DIR", help="folder of table1.md, curves.png, episodes.jsonl "
@@ -398,6 +433,8 @@ def _evaluate_table1(args, argv) -> int:
   """``msmem evaluate table1``: run `msmem_jax.eval.table1.run_table1`, write the outputs, print the table."""
   if args.scenes < 1 or args.steps < 1 or args.batch < 1 or args.seed < 0:
     args.subparser.error("--scenes, --steps and --batch must be positive and --seed non-negative")
+  if args.tau_u is not None and not 0.0 < args.tau_u <= 1.0:
+    args.subparser.error(f"--tau-u must be in (0, 1], got {args.tau_u}")
   policies = [p for p in args.policies.split(",") if p]
   bad = [p for p in policies if p not in TABLE1_POLICIES]
   if bad or not policies:
@@ -425,11 +462,11 @@ def _evaluate_table1(args, argv) -> int:
   predictor = args.predictor or ("learned" if args.checkpoint else P.default_predictor(preset.grid))
   proposer = args.proposer or ("fevmf" if args.proposer_checkpoint else P.default_proposer(preset.grid))
   try:
-    config, params, record = P.with_predictor(preset.episode, predictor, args.checkpoint)
+    config, params, record = P.with_predictor(preset.episode, predictor, args.checkpoint, tau_u=args.tau_u)
     config, proposer_params, proposer_record = P.with_proposer(config, proposer, args.proposer_checkpoint)
   except (P.CheckpointMissing, ValueError) as e:
     raise UsageError(str(e)) from None
-  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, proposer, args.scene)
+  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, proposer, args.scene, config.decide.doig.tau_u)
   t0 = time.time()
   results = T.run_table1(policies, args.scenes, spec, config, scene_config, args.out, args.resume, not args.quiet,
                          params, proposer_params, batch=args.batch)
@@ -621,6 +658,45 @@ def _evaluate_mapping(args, argv) -> int:
         f"occupancy mIoU {_fmt(m['occupancy_miou'])}, IoU(occupied) {_fmt(m['occupancy_iou_occupied'])}, semantic "
         f"mIoU {_fmt(m['semantic_miou'])}, ECE occupancy {_fmt(m['occupancy_ece'])} / semantic "
         f"{_fmt(m['semantic_ece'])} ({report['seconds']:.1f} s) -> {paths['json']}")
+  return 0
+
+
+def _evaluate_certainty(args, argv) -> int:
+  """``msmem evaluate certainty``: run `msmem_jax.eval.certainty.calibrate_tau_u`, write the report, print tau_u."""
+  try:
+    views = [int(v) for v in args.views.split(",") if v.strip()]
+  except ValueError:
+    views = []
+  if not views or min(views) < 1:
+    args.subparser.error(f"--views must be comma-separated positive view counts, got {args.views!r}")
+  if args.scenes < 1 or args.seed < 0:
+    args.subparser.error("--scenes must be positive and --seed non-negative")
+  if not 0.0 < args.precision <= 1.0:
+    args.subparser.error(f"--precision must be in (0, 1], got {args.precision}")
+  if args.checkpoint is not None and args.predictor != "learned":
+    args.subparser.error("--checkpoint applies to --predictor learned only")
+  if args.checkpoint is not None and not os.path.exists(args.checkpoint):
+    raise UsageError(f"no checkpoint at {args.checkpoint}; train one with `msmem train observation ...`")
+  errors.writable_file(args.json, "--json")
+  _configure_jax(args.cache)
+  from msmem_jax.eval import certainty
+  from msmem_jax.eval.predictors import CheckpointMissing
+
+  try:
+    report = certainty.calibrate_tau_u(args.predictor, args.preset, args.scenes, args.seed, views, args.precision,
+                                       args.checkpoint, progress=not args.quiet,
+                                       command=shlex.join(["msmem"] + argv))
+  except (CheckpointMissing, ValueError) as e:
+    raise UsageError(str(e)) from None
+  paths = certainty.write_certainty(report, args.json)
+  row = {r["tau"]: r for r in report["curve"]}.get(report["tau_u"])
+  if report["tau_u"] is None:
+    print(f"{report['predictor']} sigma_o, {report['preset']}: no tau reaches precision {args.precision} "
+          f"({report['seconds']:.1f} s) -> {paths['json']}")
+  else:
+    print(f"{report['predictor']} sigma_o, {report['preset']}: tau_u = {report['tau_u']:.2f} (certain cells "
+          f"{row['certain']:.0%} of the map, {row['precision']:.1%} right; {report['seconds']:.1f} s) -> "
+          f"{paths['json']}")
   return 0
 
 

@@ -22,6 +22,7 @@ def _env():
 #: Every msmem subcommand (each takes --help).
 SUBCOMMANDS = (["run"], ["generate"], ["generate", "grasps"], ["generate", "maps"], ["generate", "actions"], ["evaluate"],
                ["evaluate", "mapping"], ["evaluate", "table1"], ["evaluate", "grasps"], ["evaluate", "predictors"],
+               ["evaluate", "certainty"],
                ["train"],
                ["train", "observation"], ["train", "fevmf"], ["train", "push"], ["train", "push-objects"], ["train", "grasp"], ["train", "export"],
                ["map"])

@@ -221,7 +221,8 @@ def evaluate_mapping(predictor="geometric", preset="tiny", scenes: int = 1, seed
     progress: a tqdm bar over the scenes.
     command: the command line to record (None: the equivalent ``msmem evaluate mapping`` line).
     keep_arrays: also return ``arrays``: one dict per scene with the final belief's ``occupancy_probability``
-      ``(nx, ny, nz)`` and ``class_probability`` ``(nx, ny, C)`` (float32), ``gt_occupancy`` and ``gt_class_map``.
+      ``(nx, ny, nz)`` and ``class_probability`` ``(nx, ny, C)`` (float32), ``class_evidence`` Σ_c η_c
+      ``(nx, ny)``, ``gt_occupancy`` and ``gt_class_map``.
       `write_report` leaves them out of the JSON.
     n_bins: the ECE's bins.
 
@@ -283,7 +284,8 @@ def evaluate_mapping(predictor="geometric", preset="tiny", scenes: int = 1, seed
       occ = np.asarray(expected_occupancy(belief), np.float32)
       cls = np.asarray(belief.semantic / np.sum(belief.semantic, -1, keepdims=True), np.float32)
       arrays.append(
-          dict(occupancy_probability=occ, class_probability=cls, gt_occupancy=np.asarray(gt.occupancy),
+          dict(occupancy_probability=occ, class_probability=cls,
+               class_evidence=np.asarray(np.sum(belief.semantic, -1), np.float32), gt_occupancy=np.asarray(gt.occupancy),
                gt_class_map=np.asarray(gt.class_map)))
     if bar is not None:
       bar.update(1)

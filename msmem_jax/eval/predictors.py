@@ -38,11 +38,11 @@ from msmem_jax.models.seam import NNXPredictor
 from msmem_jax.planner.predictors import GeometricPredictor
 
 __all__ = [
-    "PREDICTORS", "PROPOSERS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid", "checkpoint_model",
-    "checkpoint_sha256",
-    "default_predictor", "default_proposer", "load_action_update", "load_learned", "params_sha256", "resolve_predictor",
-    "resolve_proposer", "shipped_checkpoint", "shipped_checkpoints", "shipped_proposer", "shipped_proposers",
-    "shipped_update", "shipped_updates", "with_predictor", "with_proposer"
+    "CERTAINTY_FILE", "PREDICTORS", "PROPOSERS", "TRAIN_HINT", "CheckpointMissing", "checkpoint_grid",
+    "checkpoint_model", "checkpoint_sha256", "default_predictor", "default_proposer", "load_action_update",
+    "load_learned", "params_sha256", "read_tau_u", "resolve_predictor", "resolve_proposer", "shipped_checkpoint",
+    "shipped_checkpoints", "shipped_proposer", "shipped_proposers", "shipped_update", "shipped_updates",
+    "step_folder", "with_predictor", "with_proposer"
 ]
 
 PREDICTORS = ("geometric", "learned")
@@ -103,6 +103,12 @@ def _step_folder(path: str) -> str:
     return find_checkpoint(path)
   except FileNotFoundError:
     return path
+
+
+def step_folder(path: str) -> str:
+  """The checkpoint step folder that the loaders read for ``path`` (a step folder, ``checkpoints/`` or a run's
+  folder: its newest step); ``path`` itself when it holds none."""
+  return _step_folder(os.fspath(path))
 
 
 def _checkpoint_config(path: str) -> dict | None:
@@ -296,19 +302,61 @@ def _grid_text(g: GridSpec) -> str:
 
 
 def with_predictor(config, predictor="learned", checkpoint: str | None = None, ig_memory: bool | None = None,
-                   **updates):
+                   tau_u: float | None = None, **updates):
   """``(config with its predictor replaced, params, record)``: `resolve_predictor` applied to an `EpisodeConfig`
   (``record`` None for the geometric one; ``updates``: its σ_p / σ_g keywords).
 
   ``ig_memory`` sets ``config.decide.ig_memory`` (`planner.mmas.DecideParams`; None: on with a learned σ_o,
-  whose evidence does not grow with repeated views, and as the configuration has it with the geometric one)."""
+  whose evidence does not grow with repeated views, and as the configuration has it with the geometric one).
+
+  ``tau_u`` sets τ_u of Eq. 5 (``config.decide.doig.tau_u``). None: the τ_u calibrated for the learned σ_o's
+  checkpoint where it carries one (its ``certainty.json``, `eval.certainty`), else the configuration's (MEM's
+  0.5). The record says which (``tau_u``, ``tau_u_source``: the file, ``"given"`` or ``"config"``)."""
   name, pred, params, record = resolve_predictor(predictor, checkpoint, config, **updates)
   record = None if record is None else dict(record, predictor=name)
   memory = (name == "learned" or config.decide.ig_memory) if ig_memory is None else bool(ig_memory)
-  decide = dataclasses.replace(config.decide, ig_memory=memory)
+  doig = config.decide.doig
+  source = "config"
+  if tau_u is not None:
+    doig, source = dataclasses.replace(doig, tau_u=float(tau_u)), "given"
+  elif record is not None and record.get("path") is not None:
+    found = read_tau_u(record["path"])
+    if found is not None:
+      doig, source = dataclasses.replace(doig, tau_u=found[0]), found[1]
+  decide = dataclasses.replace(config.decide, ig_memory=memory, doig=doig)
   if record is not None:
-    record = dict(record, ig_memory=memory)
+    record = dict(record, ig_memory=memory, tau_u=doig.tau_u, tau_u_source=source)
   return dataclasses.replace(config, predictor=pred, decide=decide), params, record
+
+
+#: The file in a σ_o checkpoint's folder that holds its calibrated τ_u (`read_tau_u`; written by ``msmem evaluate
+#: certainty``, `eval.certainty`).
+CERTAINTY_FILE = "certainty.json"
+
+
+def read_tau_u(checkpoint: str | None) -> tuple[float, str] | None:
+  """``(τ_u, path)`` of the ``certainty.json`` that a σ_o checkpoint carries: in the folder the loader reads (its
+  newest step folder), else in ``checkpoint`` itself; None when neither has one or its ``tau_u`` is null.
+
+  Raises:
+    ValueError: the file exists but is not a report with a ``tau_u`` in (0, 1].
+  """
+  if checkpoint is None:
+    return None
+  for folder in dict.fromkeys((step_folder(os.fspath(checkpoint)), os.fspath(checkpoint))):
+    path = os.path.join(folder, CERTAINTY_FILE)
+    if os.path.isfile(path):
+      try:
+        with open(path, encoding="utf-8") as f:
+          tau = json.load(f)["tau_u"]
+      except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is not a certainty report with a tau_u ({e})") from None
+      if tau is None:
+        return None
+      if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not 0.0 < float(tau) <= 1.0:
+        raise ValueError(f"{path}: tau_u must be in (0, 1], got {tau!r}")
+      return float(tau), os.path.abspath(path)
+  return None
 
 
 # ------------------------------------------------------------------------------------------- σ_p and σ_g

@@ -39,7 +39,7 @@ METRICS = (("occupancy_miou", "Occupancy mIoU ↑", 1.0), ("occupancy_iou_occupi
            ("semantic_miou", "Semantic mIoU ↑", 1.0), ("displacement", "Σ displacement (cm) ↓", 100.0),
            ("drops", "Drops ↓", 1.0), ("removed", "Grasped", 1.0), ("moved", "Objects moved (Σ) ↓", 1.0))
 ACTIONS = ("view", "push", "grasp")
-_TRACE = ("view_utility", "best_push", "best_grasp")
+_TRACE = ("view_utility", "best_push", "best_grasp", "cdc")
 #: the per-step wall times of a `StepLog` (seconds): candidates, decide, one scene's skill execution, the update
 #: (σ's and rendering), the world's host work for the batch (skills on threads, ground truth, metrics), the step
 _TIMES = ("t_candidates", "t_decide", "t_execute", "t_observe", "t_world", "t_step")
@@ -55,6 +55,7 @@ class Table1Spec:
   predictor: str
   proposer: str = "geometric"
   scene: str = "default"
+  tau_u: float = 0.5  # τ_u of Eq. 5 the planner used (`eval.certainty`: calibrated for a learned σ_o)
 
   def key(self) -> dict:
     return dataclasses.asdict(self)
