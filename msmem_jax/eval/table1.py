@@ -237,6 +237,11 @@ def markdown(summary: dict, command: str | None = None) -> str:
            "geometric predictors (rule-based σ_o/σ_p/σ_g)")
   if record.get("ig_memory"):
     sigma += "; IG memory (views and manipulations gain only where no view has looked since the last change)"
+  if summary.get("tau_u") is not None:
+    where = record.get("tau_u_source")
+    sigma += (f"; τ_u = {summary['tau_u']:g} (Eq. 5"
+              + (", calibrated for the σ_o checkpoint: `msmem evaluate certainty`" if where not in (None, "config", "given")
+                 else ", given" if where == "given" else "") + ")")
   note = (f"\n{summary['scenes']} scenes (seeds {summary['seed']}–{summary['seed'] + summary['scenes'] - 1}) × "
           f"{summary['steps']} steps, `{summary['preset']}` preset, last step; {sigma}; "
           f"{summary.get('proposer', 'geometric')} grasp proposer. Occupancy mIoU = mean of free and occupied IoU, "
