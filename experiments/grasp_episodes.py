@@ -54,6 +54,9 @@ def main(argv=None) -> int:
                   help="sigma_o / sigma_p / sigma_g: the preset's geometric rules (default), the learned CNABUs "
                        "shipped for the grid (geometric where none ships), or learned-o: the learned sigma_o with "
                        "the geometric sigma_p / sigma_g")
+  ap.add_argument("--grasp-geometry", choices=("auto", "on", "off"), default="auto",
+                  help="UGS on the agent's geometric grasp belief (auto: on with a learned sigma_o; "
+                       "eval.predictors.with_predictor)")
   ap.add_argument("--json", default=None, help="write the per-scene counts and totals here")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   args = ap.parse_args(argv)
@@ -75,7 +78,8 @@ def main(argv=None) -> int:
     ap.error(str(e))
   predictor_params, predictor_record = None, None
   if args.predictor != "geometric":
-    config, predictor_params, predictor_record = P.with_predictor(config, "learned",
+    geometry = None if args.grasp_geometry == "auto" else args.grasp_geometry == "on"
+    config, predictor_params, predictor_record = P.with_predictor(config, "learned", grasp_geometry=geometry,
                                                                   updates=args.predictor == "learned")
   config, proposer_params, record = P.with_proposer(config, args.proposer, args.checkpoint)
   t0 = time.time()
@@ -91,6 +95,7 @@ def main(argv=None) -> int:
   executed = sum(r["executed"] for r in per_scene)
   successful = sum(r["successful"] for r in per_scene)
   total = dict(preset=args.preset, proposer=args.proposer, checkpoint=record, predictor=args.predictor,
+               grasp_geometry=config.grasp_geometry is not None,
                predictor_checkpoint=predictor_record, seeds=[seeds[0], seeds[-1]],
                steps=args.steps, executed=executed, removed=sum(r["removed"] for r in per_scene),
                successful=successful, success_rate=successful / executed if executed else None,

@@ -506,6 +506,10 @@ def _evaluate_grasps_parser(evaluations, fmt) -> None:
                  help="scene i has seed seed + i; keep seed + scenes <= 1000 (default: %(default)s)")
   g.add_argument("--views-range", type=int, nargs=2, default=(3, 10), metavar=("LO", "HI"),
                  help="views per scene, drawn uniformly in [LO, HI] from the scene's seed (default: 3 10)")
+  g.add_argument("--belief", choices=("geometric", "learned"), default="geometric",
+                 help="sigma_o that builds the belief the proposer and the executability check see: the preset's "
+                      "geometric rule or the learned observation CNABU shipped for the grid, as in the learned "
+                      "system's episodes (default: %(default)s)")
   g.add_argument("--top", type=int, default=10, help="best executable grasps executed per scene (default: %(default)s)")
   g.add_argument("--capacity", type=int, default=None, metavar="N",
                  help="grasp candidates of the UGS step (the fused buffer's capacity) (default: the preset's "
@@ -547,14 +551,15 @@ def _evaluate_grasps(args, argv) -> int:
       report = grasps.evaluate_grasps(args.proposer, args.preset, args.scenes, args.seed, checkpoint=args.checkpoint,
                                       views_range=(lo, hi), top=args.top, capacity=args.capacity,
                                       antipodal_cache=args.antipodal_cache or None, progress=not args.quiet,
-                                      command=shlex.join(["msmem"] + argv))
+                                      command=shlex.join(["msmem"] + argv), belief=args.belief)
   except FileNotFoundError as e:  # no FE-vMF checkpoint: the message says how to train one
     raise UsageError(errors.message(e)) from None
   for w in caught:
     print(f"warning: {w.message}", file=sys.stderr)
   path = grasps.write_report(report, args.json)
   m = report["mean"]
-  print(f"{report['proposer']} proposer, {report['preset']}, {report['scenes']} scene(s), top {report['top']}: "
+  print(f"{report['proposer']} proposer on the {report['belief']} belief, {report['preset']}, {report['scenes']} "
+        f"scene(s), top {report['top']}: "
         f"success@1 {_fmt(m['success_at_1'])}, success@10 {_fmt(m['success_at_10'])}, executable "
         f"{_fmt(m['executable'])}, affordance ECE {_fmt(m['affordance_ece'])}, coverage {_fmt(m['coverage'])}, "
         f"{report['no_executable']} scene(s) without an executable grasp ({report['seconds']:.1f} s) -> {path}")

@@ -138,6 +138,9 @@ class EpisodeConfig:
     shelf, gripper, skill: the robot (`msmem_jax.robot`): one description for the planner and the simulator.
     settle_time: seconds the sampled scene settles before the episode.
     stop_after_drop: no manipulation after an object left the shelf (MEM).
+    grasp_geometry: None (UGS on the belief Φ_t) or the `GeometricPredictor` whose rules keep the agent's grasp
+      geometry belief (`agent.AgentConfig.grasp_geometry`; `eval.predictors.with_predictor` turns it on with a
+      learned σ_o).
   """
 
   grid: GridSpec = GridSpec.preset("small")
@@ -160,6 +163,7 @@ class EpisodeConfig:
   skill: SkillConfig = SkillConfig()
   settle_time: float = 0.6
   stop_after_drop: bool = True
+  grasp_geometry: GeometricPredictor | None = None
 
   def __post_init__(self):
     if self.push_sampler not in ("ups", "random"):
@@ -175,7 +179,7 @@ class EpisodeConfig:
     """The `agent.AgentConfig` of ``policy`` on this configuration."""
     return A.AgentConfig(POLICIES[policy], self.grid, self.intrinsics, self.obs_stride, self.push_sampler, self.ups,
                          self.frontier, self.grasp_capacity, self.ugs, self.decide, self.predictor, self.proposer,
-                         n_classes, self.shelf, self.gripper, self.skill)
+                         n_classes, self.shelf, self.gripper, self.skill, self.grasp_geometry)
 
   def pools(self) -> A.Pools:
     """The IG view pool (stride ``ig_stride``) and the FPP pool (same poses, stride ``fpp_stride``)."""

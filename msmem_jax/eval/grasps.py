@@ -230,9 +230,11 @@ def _ece(affordance, success, n_bins: int):
   return x if math.isfinite(x) else None
 
 
-def _command(name, preset, scenes, seed, top, views_range, capacity, checkpoint) -> str:
+def _command(name, preset, scenes, seed, top, views_range, capacity, checkpoint, belief="geometric") -> str:
   argv = ["msmem", "evaluate", "grasps", "--proposer", name, "--preset", preset, "--scenes", str(scenes), "--seed",
           str(seed), "--top", str(top), "--views-range", str(views_range[0]), str(views_range[1])]
+  if belief != "geometric":
+    argv += ["--belief", belief]
   if capacity is not None:
     argv += ["--capacity", str(capacity)]
   if checkpoint is not None:
@@ -243,7 +245,8 @@ def _command(name, preset, scenes, seed, top, views_range, capacity, checkpoint)
 def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: int = 0, *,
                     checkpoint: str | None = None, views_range=VIEWS_RANGE, top: int = TOP,
                     capacity: int | None = None, antipodal_cache: str | None = ANTIPODAL_CACHE,
-                    progress: bool = True, command: str | None = None, n_bins: int = ECE_BINS) -> dict[str, Any]:
+                    progress: bool = True, command: str | None = None, n_bins: int = ECE_BINS,
+                    belief: str = "geometric", belief_checkpoint: str | None = None) -> dict[str, Any]:
   """Propose grasps once per seeded scene and execute the best from the settled start (module docstring).
 
   Args:
@@ -261,9 +264,13 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
     progress: a tqdm bar over the scenes.
     command: the command line to record (None: the equivalent ``msmem evaluate grasps`` line).
     n_bins: the ECE's bins.
+    belief: which σ_o builds the belief the proposer and the executability check see: ``"geometric"`` (the
+      preset's rule, item 3 of the module docstring) or ``"learned"`` (the observation CNABU, as in the learned
+      system's episodes).
+    belief_checkpoint: the learned σ_o's checkpoint (None: the one shipped for the preset's grid).
 
   Returns:
-    The report: ``command``, ``preset``, ``proposer``, ``scenes``, ``seed``, ``seeds``, ``top``, ``capacity``,
+    The report: ``command``, ``preset``, ``proposer``, ``belief``, ``scenes``, ``seed``, ``seeds``, ``top``, ``capacity``,
     ``views_range``, ``checkpoint`` (None for the geometric proposer, else `resolve_proposer`'s record),
     ``mean``, ``per_scene`` (module docstring; per scene also ``scene_index``, ``seed``, ``views``, ``objects``,
     ``graspable``, ``graspable_objects``, ``grasped_objects`` and ``no_executable``), ``no_executable`` (scenes
@@ -296,8 +303,19 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
   pools = cfg.pools()
   poses = pools.views.poses
   # mapping's σ_o step with the preset's geometric σ_o (its configuration without the proposer, which σ_o does not
-  # use: one compiled step for every proposer)
-  acfg, observe, _ = observation_programs(base, n_classes)
+  # use: one compiled step for every proposer), or with the learned one
+  if belief not in ("geometric", "learned"):
+    raise ValueError(f"belief must be 'geometric' or 'learned', got {belief!r}")
+  if belief_checkpoint is not None and belief != "learned":
+    raise ValueError("belief_checkpoint applies to belief='learned' only")
+  obs_cfg, obs_params, belief_record = base, None, None
+  if belief == "learned":
+    try:
+      _, sigma_o, obs_params, belief_record = P.resolve_predictor("learned", belief_checkpoint, base, updates=False)
+    except P.CheckpointMissing as e:
+      raise FileNotFoundError(str(e)) from None
+    obs_cfg = dataclasses.replace(base, predictor=sigma_o)
+  acfg, observe, _ = observation_programs(obs_cfg, n_classes)
   propose = _propose_program(cfg, n_classes)
   agent_params = A.AgentParams(None, params)
   per_scene, pooled_aff, pooled_ok = [], [], []
@@ -312,7 +330,7 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
     seq = scene_views(s, views_range, pool_size)
     state = A.init_state(acfg, pool_size)
     for v in seq:
-      state = observe(state, jnp.asarray(v, jnp.int32), scene, None, poses)
+      state = observe(state, jnp.asarray(v, jnp.int32), scene, obs_params, poses)
     key = jax.random.fold_in(jax.random.key(s), KEY_ENTROPY)
     cands = jax.tree.map(np.asarray, propose(state, key, agent_params, pools))
     ranked = rank_executable(cands.affordance, cands.valid, top)
@@ -351,7 +369,7 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
   rules = dict(
       views=(f"V = default_rng(SeedSequence([{COUNT_ENTROPY:#x}, s])).integers({views_range[0]}, "
              f"{views_range[1] + 1}); views = msmem evaluate mapping's view_sequence(s, V)"),
-      candidates=(f"one UGS step (agent.propose, grasp-only) on the geometric belief with an empty buffer of "
+      candidates=(f"one UGS step (agent.propose, grasp-only) on the {belief} belief with an empty buffer of "
                   f"{cfg.grasp_capacity}; key fold_in(key(s), {KEY_ENTROPY:#x})"),
       execution=(f"the top {top} valid candidates by E[q], each alone (one execute_grasp call) from the settled "
                  "scene (physics.init_state, at rest)"),
@@ -360,8 +378,9 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
                  f"every free grasp kept; rng SeedSequence([{GT_ENTROPY:#x}, s]))"))
   return dict(
       command=command if command is not None else _command(name, chosen.name, scenes, seed, top, views_range,
-                                                           capacity, checkpoint),
-      preset=chosen.name, proposer=name, scenes=scenes, seed=seed, seeds=[seed + i for i in range(scenes)], top=top,
+                                                           capacity, checkpoint, belief),
+      preset=chosen.name, proposer=name, belief=belief, belief_checkpoint=belief_record, scenes=scenes, seed=seed,
+      seeds=[seed + i for i in range(scenes)], top=top,
       capacity=int(cfg.grasp_capacity), views_range=list(views_range), checkpoint=record, mean=mean,
       per_scene=per_scene, no_executable=sum(r["no_executable"] for r in per_scene),
       executed=len(pooled_ok), ece_bins=n_bins, rules=rules,

@@ -302,7 +302,7 @@ def _grid_text(g: GridSpec) -> str:
 
 
 def with_predictor(config, predictor="learned", checkpoint: str | None = None, ig_memory: bool | None = None,
-                   tau_u: float | None = None, **updates):
+                   tau_u: float | None = None, grasp_geometry: bool | None = None, **updates):
   """``(config with its predictor replaced, params, record)``: `resolve_predictor` applied to an `EpisodeConfig`
   (``record`` None for the geometric one; ``updates``: its σ_p / σ_g keywords).
 
@@ -311,9 +311,20 @@ def with_predictor(config, predictor="learned", checkpoint: str | None = None, i
 
   ``tau_u`` sets τ_u of Eq. 5 (``config.decide.doig.tau_u``). None: the τ_u calibrated for the learned σ_o's
   checkpoint where it carries one (its ``certainty.json``, `eval.certainty`), else the configuration's (MEM's
-  0.5). The record says which (``tau_u``, ``tau_u_source``: the file, ``"given"`` or ``"config"``)."""
+  0.5). The record says which (``tau_u``, ``tau_u_source``: the file, ``"given"`` or ``"config"``).
+
+  ``grasp_geometry`` keeps the agent's grasp geometry belief with the configuration's geometric rules
+  (`planner.agent`, ``EpisodeConfig.grasp_geometry``: UGS plans grasps on it, DOIG scores them on the learned
+  belief). None: on with a learned σ_o and as the configuration has it with the geometric one (where it would
+  duplicate the belief, so it is switched off). The record has ``grasp_geometry``."""
+  geometric = config.predictor if isinstance(config.predictor, GeometricPredictor) else config.grasp_geometry
   name, pred, params, record = resolve_predictor(predictor, checkpoint, config, **updates)
   record = None if record is None else dict(record, predictor=name)
+  keep = (name == "learned") if grasp_geometry is None else bool(grasp_geometry)
+  if keep and geometric is None:
+    raise ValueError("grasp_geometry needs the configuration's geometric predictor (config.predictor or "
+                     "config.grasp_geometry)")
+  geometry = geometric if keep and name == "learned" else None
   memory = (name == "learned" or config.decide.ig_memory) if ig_memory is None else bool(ig_memory)
   doig = config.decide.doig
   source = "config"
@@ -325,8 +336,8 @@ def with_predictor(config, predictor="learned", checkpoint: str | None = None, i
       doig, source = dataclasses.replace(doig, tau_u=found[0]), found[1]
   decide = dataclasses.replace(config.decide, ig_memory=memory, doig=doig)
   if record is not None:
-    record = dict(record, ig_memory=memory, tau_u=doig.tau_u, tau_u_source=source)
-  return dataclasses.replace(config, predictor=pred, decide=decide), params, record
+    record = dict(record, ig_memory=memory, tau_u=doig.tau_u, tau_u_source=source, grasp_geometry=geometry is not None)
+  return dataclasses.replace(config, predictor=pred, decide=decide, grasp_geometry=geometry), params, record
 
 
 #: The file in a σ_o checkpoint's folder that holds its calibrated τ_u (`read_tau_u`; written by ``msmem evaluate

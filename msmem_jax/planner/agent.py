@@ -15,6 +15,17 @@ real robot and camera. Each step the agent does three things:
    belief. For a grasp, σ_g predicts it only if the grasp succeeded: the robot feels an empty gripper.
    After any manipulation the visited views are cleared and v* becomes the pending follow-up.
 
+**Grasp geometry belief** (``AgentConfig.grasp_geometry``, off by default). MS-MEM runs UGS on the shared belief
+Φ_t. With a learned σ_o that belief is a calibrated prediction whose object boundaries are soft, and grasps planned
+on it lift their object less often: on development scenes 300–319, FE-vMF's executed grasps succeed 97 % of the
+time on the geometric σ_o's belief of the same views and 78 % on the learned one (RESULTS.md). With
+``grasp_geometry`` set to a `GeometricPredictor`, the agent also keeps ``AgentState.geometry``: a second belief
+built by those rules from the same images, poses and executed actions (its σ_o fuses every view, its σ_p / σ_g
+predict every executed push and successful grasp, a failed grasp empties it between the pads). UGS — FPP, the
+proposer, FE-UMGF, the executability check, the target test and the failure memory — works on it; DOIG still
+scores the grasps on Φ_t (σ_g's prediction of Φ_t), so what a grasp is worth is judged on the map the robot plans
+with, and whether it can be executed on the sharper geometry.
+
 `agent_step(state, observation, action, key, allowed, params, config, pools)` is ``update`` followed by
 ``propose`` and ``choose``. Every function is single-agent: batch with `jax.vmap`, which the episode runner
 does over scenes. All shapes are static (candidate capacities, grid, view pool), so each function compiles
@@ -88,6 +99,8 @@ class AgentConfig:
     n_classes: semantic classes of the belief, background included.
     shelf, gripper, skill: the robot (workspace, gripper geometry, motions). The planner's swept volumes and
       collision paths follow them, and so does the robot that executes the actions.
+    grasp_geometry: None (default: UGS on Φ_t, MS-MEM) or a `GeometricPredictor` whose rules keep the grasp
+      geometry belief ``AgentState.geometry`` that UGS works on (module docstring).
   """
 
   policy: Policy = POLICIES["ms-mem"]
@@ -106,8 +119,12 @@ class AgentConfig:
   shelf: ShelfSpec = ShelfSpec()
   gripper: GripperSpec = GripperSpec()
   skill: SkillConfig = SkillConfig()
+  grasp_geometry: GeometricPredictor | None = None
 
   def __post_init__(self):
+    if self.grasp_geometry is not None and not isinstance(self.grasp_geometry, GeometricPredictor):
+      raise ValueError("AgentConfig.grasp_geometry must be None or a GeometricPredictor, got "
+                       f"{type(self.grasp_geometry).__name__}")
     if not isinstance(self.policy, Policy):
       raise ValueError(f"AgentConfig.policy must be a Policy, got {type(self.policy).__name__}")
     if self.push_sampler not in ("ups", "random"):
@@ -154,6 +171,7 @@ class AgentState:
       there (`info_gain.observed_voxels`; cleared by a manipulation where its predicted belief changed). `decide`
       uses it with ``DecideParams.ig_memory`` (`info_gain`, "IG memory"), and only then is it kept (else all
       False).
+    geometry: the grasp geometry belief UGS works on (``AgentConfig.grasp_geometry``; None when it is off).
   """
 
   belief: Belief
@@ -162,6 +180,7 @@ class AgentState:
   forced_view: jax.Array
   failed: FailedGrasps
   looked: jax.Array
+  geometry: Belief | None = None
 
 
 @struct.dataclass
@@ -211,9 +230,10 @@ class Action:
 
 def init_state(config: AgentConfig, num_views: int) -> AgentState:
   """The prior belief, an empty grasp buffer, no view visited, nothing pending."""
-  return AgentState(uniform_prior(config.grid, config.n_classes), GraspBuffer.empty(config.grasp_capacity),
-                    jnp.zeros((num_views,), bool), jnp.asarray(-1, jnp.int32),
-                    FailedGrasps.empty(config.ugs.failure_memory), jnp.zeros(config.grid.shape, bool))
+  prior = uniform_prior(config.grid, config.n_classes)
+  return AgentState(prior, GraspBuffer.empty(config.grasp_capacity), jnp.zeros((num_views,), bool),
+                    jnp.asarray(-1, jnp.int32), FailedGrasps.empty(config.ugs.failure_memory),
+                    jnp.zeros(config.grid.shape, bool), None if config.grasp_geometry is None else prior)
 
 
 def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, pools: Pools):
@@ -230,7 +250,8 @@ def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, po
     pushes = PushCandidates.empty(config.push_capacity)
     push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
   if pol.grasp:
-    buffer, grasps = ugs_step(buffer, state.belief, pools.fpp, grid, k_grasp, config.ugs, config.shelf,
+    grasp_belief = state.belief if state.geometry is None else state.geometry
+    buffer, grasps = ugs_step(buffer, grasp_belief, pools.fpp, grid, k_grasp, config.ugs, config.shelf,
                               config.gripper, proposer=config.proposer, proposer_params=params.proposer,
                               skill=config.skill, failed=state.failed)
   else:
@@ -323,7 +344,37 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
     looked = jnp.where(manip, unlook_changed(looked, state.belief, belief, config.decide_params.memory_change), looked)
   visited = jnp.where(manip, jnp.zeros_like(visited), visited)
   forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)
-  return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed, looked=looked)
+  geometry = state.geometry
+  if config.grasp_geometry is not None:
+    geometry = _update_geometry(geometry, action, observation, config, observe, manipulate)
+  return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed, looked=looked,
+                       geometry=geometry)
+
+
+def _update_geometry(geometry: Belief, action: Action, observation: Observation, config: AgentConfig, observe: bool,
+                     manipulate: bool) -> Belief:
+  """The grasp geometry belief after ``action`` (module docstring): ``config.grasp_geometry``'s rules on the same
+  report as Φ_t's update."""
+  rules, grid = config.grasp_geometry, config.grid
+  out = geometry
+  if observe:
+    seen = rules.observe(None, geometry, observation.depth, observation.labels, config.intrinsics, observation.pose,
+                         grid, stride=config.obs_stride)
+    out = jax.tree.map(lambda n, o: jnp.where(action.skill == VIEW, n, o), seen, out)
+  if manipulate:
+    if config.policy.push:
+      pushed = rules.push(None, geometry, action.push_start_xy, action.push_end_xy, action.swept, grid)
+      out = jax.tree.map(lambda n, o: jnp.where(action.skill == PUSH, n, o), pushed, out)
+    if config.policy.grasp:
+      ok = (action.skill == GRASP) & jnp.asarray(observation.success, bool)
+      grasped = rules.grasp(None, geometry, action.center_xy, action.swept, grid)
+      out = jax.tree.map(lambda n, o: jnp.where(ok, n, o), grasped, out)
+      if config.ugs.empty_grip_evidence is not None:
+        miss = (action.skill == GRASP) & ~ok
+        emptied = empty_grip(geometry, grid, action.grasp_pos, action.grasp_rot, action.grasp_width,
+                             config.ugs.empty_grip_evidence, config.gripper, config.skill)
+        out = jax.tree.map(lambda n, o: jnp.where(miss, n, o), emptied, out)
+  return out
 
 
 def agent_step(state: AgentState, observation: Observation, action: Action, key, allowed, params: AgentParams,

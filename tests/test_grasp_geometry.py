@@ -1,0 +1,122 @@
+"""The agent's grasp geometry belief (`planner.agent`, ``AgentConfig.grasp_geometry``): kept by its own rules from
+the same reports as Φ_t, and the belief UGS plans on; checked against the rules and `ugs_step` called directly."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msmem_jax import configs
+from msmem_jax.belief import ObservationParams, uniform_prior
+from msmem_jax.geometry import GridSpec, Intrinsics, ViewPool
+from msmem_jax.planner import agent as A
+from msmem_jax.planner.mmas import GRASP
+from msmem_jax.planner.predictors import GeometricPredictor, GeometricPredictorConfig
+from msmem_jax.planner.ugs import empty_grip, ugs_step
+from msmem_jax.testing.synthetic import random_box_world, render_depth
+
+GRID = GridSpec.preset("tiny")
+STRIDE = 8
+POOL = ViewPool.default(stride=40)
+POOLS = A.Pools(POOL, ViewPool.create(POOL.poses, Intrinsics.mem(), 40))
+#: Φ_t's σ_o (weak evidence) and the grasp geometry's rules (strong evidence): two different beliefs of one scene.
+MAIN = GeometricPredictor(GeometricPredictorConfig(observation=ObservationParams(2.0, 1.0, 10.0)))
+RULES = GeometricPredictor(GeometricPredictorConfig(observation=ObservationParams(10.0, 4.0, 40.0)))
+UPDATE = jax.jit(A.update, static_argnames=("config", "observe", "manipulate"))
+
+
+def _cfg(geometry):
+  return A.AgentConfig(policy=A.POLICIES["grasp-only"], grid=GRID, obs_stride=STRIDE, grasp_capacity=4, n_classes=6,
+                       predictor=MAIN, grasp_geometry=geometry)
+
+
+def _obs(world, view, success=False):
+  pose = POOL.poses[view]
+  depth, labels = render_depth(world, Intrinsics.mem(), pose, stride=STRIDE)
+  return A.Observation(jnp.asarray(depth, jnp.float32), jnp.asarray(labels, jnp.int32), pose, jnp.asarray(success))
+
+
+def _close(a, b):
+  jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6), a, b)
+
+
+def _mapped(seed=0, views=(245, 240)):
+  world = random_box_world(seed, n_objects=5, n_classes=6)
+  cfg = _cfg(RULES)
+  state = A.init_state(cfg, POOL.num_views)
+  for v in views:
+    state = UPDATE(state, A.view_action(v, cfg), _obs(world, v), A.AgentParams(), cfg)
+  return world, cfg, state
+
+
+def test_off_by_default_and_refuses_a_learned_rule_set():
+  state = A.init_state(_cfg(None), POOL.num_views)
+  assert state.geometry is None
+  with pytest.raises(ValueError, match="GeometricPredictor"):
+    _cfg("geometric")
+
+
+def test_views_build_the_geometry_with_its_own_rules_beside_the_belief():
+  world, cfg, state = _mapped()
+  main, geo = uniform_prior(GRID, 6), uniform_prior(GRID, 6)
+  for v in (245, 240):
+    o = _obs(world, v)
+    main = MAIN.observe(None, main, o.depth, o.labels, cfg.intrinsics, o.pose, GRID, stride=STRIDE)
+    geo = RULES.observe(None, geo, o.depth, o.labels, cfg.intrinsics, o.pose, GRID, stride=STRIDE)
+  _close(state.belief, main)
+  _close(state.geometry, geo)
+  assert not np.allclose(np.asarray(state.belief.occupancy), np.asarray(state.geometry.occupancy))
+
+
+def test_ugs_plans_on_the_geometry():
+  _, cfg, state = _mapped()
+  key = jax.random.key(3)
+  _, got = jax.jit(A.propose, static_argnames=("config",))(state, key, A.AgentParams(), cfg, POOLS)
+  ugs = jax.jit(lambda buf, b, k, failed, c: ugs_step(buf, b, POOLS.fpp, GRID, k, c.ugs, c.shelf, c.gripper,
+                                                      skill=c.skill, failed=failed)[1], static_argnums=4)
+  want = ugs(state.buffer, state.geometry, jax.random.split(key)[1], state.failed, cfg)  # jitted, as propose is
+  _close(got.grasps, want)
+  plain = _cfg(None)
+  shared = state.replace(geometry=None)
+  _, got = jax.jit(A.propose, static_argnames=("config",))(shared, key, A.AgentParams(), plain, POOLS)
+  want = ugs(state.buffer, state.belief, jax.random.split(key)[1], state.failed, plain)
+  _close(got.grasps, want)
+
+
+@pytest.mark.parametrize("success", [True, False])
+def test_a_grasp_updates_the_geometry_by_its_rules(success):
+  world, cfg, state = _mapped()
+  swept = jnp.zeros(GRID.shape, bool).at[18:22, 2:8, 0:6].set(True)
+  rot = jnp.eye(3, dtype=jnp.float32)
+  grasp = A.view_action(0, cfg).replace(skill=jnp.asarray(GRASP, jnp.int32), view=jnp.asarray(3, jnp.int32),
+                                        swept=swept, center_xy=jnp.array([0.0, 0.1]),
+                                        grasp_pos=jnp.array([0.0, 0.1, 0.08]), grasp_rot=rot,
+                                        grasp_width=jnp.float32(0.06))
+  after = UPDATE(state, grasp, _obs(world, 3, success), A.AgentParams(), cfg)
+  if success:
+    want = RULES.grasp(None, state.geometry, grasp.center_xy, swept, GRID)
+  else:
+    want = empty_grip(state.geometry, GRID, grasp.grasp_pos, rot, grasp.grasp_width, cfg.ugs.empty_grip_evidence,
+                      cfg.gripper, cfg.skill)
+  _close(after.geometry, want)
+  assert not np.allclose(np.asarray(after.geometry.occupancy), np.asarray(state.geometry.occupancy))
+
+
+def test_with_predictor_keeps_it_with_the_learned_sigma_o_only():
+  from msmem_jax.eval import predictors as P
+
+  small = configs.get("small").episode
+  cfg, _, rec = P.with_predictor(small, "geometric")
+  assert rec is None and cfg.grasp_geometry is None
+  if P.shipped_checkpoint(small.grid) is None:
+    pytest.skip("no sigma_o ships for the small grid")
+  cfg, _, rec = P.with_predictor(small, "learned")
+  assert cfg.grasp_geometry is small.predictor and rec["grasp_geometry"] is True
+  assert cfg.agent("grasp-only", 15).grasp_geometry is small.predictor
+  cfg, _, rec = P.with_predictor(small, "learned", grasp_geometry=False)
+  assert cfg.grasp_geometry is None and rec["grasp_geometry"] is False
+  again, _, _ = P.with_predictor(dataclasses.replace(small, predictor=cfg.predictor, grasp_geometry=small.predictor),
+                                 "learned")
+  assert again.grasp_geometry is small.predictor  # the rules survive a second call
