@@ -466,7 +466,8 @@ def _evaluate_table1(args, argv) -> int:
     config, proposer_params, proposer_record = P.with_proposer(config, proposer, args.proposer_checkpoint)
   except (P.CheckpointMissing, ValueError) as e:
     raise UsageError(str(e)) from None
-  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, proposer, args.scene, config.decide.doig.tau_u)
+  spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, proposer, args.scene, config.decide.doig.tau_u,
+                      config.grasp_geometry is not None)
   t0 = time.time()
   results = T.run_table1(policies, args.scenes, spec, config, scene_config, args.out, args.resume, not args.quiet,
                          params, proposer_params, batch=args.batch)

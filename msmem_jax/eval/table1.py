@@ -56,6 +56,7 @@ class Table1Spec:
   proposer: str = "geometric"
   scene: str = "default"
   tau_u: float = 0.5  # τ_u of Eq. 5 the planner used (`eval.certainty`: calibrated for a learned σ_o)
+  grasp_geometry: bool = False  # UGS on the agent's geometric grasp belief (`planner.agent`)
 
   def key(self) -> dict:
     return dataclasses.asdict(self)
@@ -237,6 +238,8 @@ def markdown(summary: dict, command: str | None = None) -> str:
            "geometric predictors (rule-based σ_o/σ_p/σ_g)")
   if record.get("ig_memory"):
     sigma += "; IG memory (views and manipulations gain only where no view has looked since the last change)"
+  if summary.get("grasp_geometry"):
+    sigma += "; UGS plans grasps on the agent's geometric grasp belief (DOIG scores them on the learned belief)"
   if summary.get("tau_u") is not None:
     where = record.get("tau_u_source")
     sigma += (f"; τ_u = {summary['tau_u']:g} (Eq. 5"
