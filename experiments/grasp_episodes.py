@@ -57,6 +57,8 @@ def main(argv=None) -> int:
   ap.add_argument("--grasp-geometry", choices=("auto", "on", "off"), default="auto",
                   help="UGS on the agent's geometric grasp belief (auto: on with a learned sigma_o; "
                        "eval.predictors.with_predictor)")
+  ap.add_argument("--capacity", type=int, default=None,
+                  help="grasp buffer capacity = UGS candidates (default: the preset's grasp_capacity)")
   ap.add_argument("--json", default=None, help="write the per-scene counts and totals here")
   ap.add_argument("--cache", default=os.path.expanduser("~/.cache/msmem_jax/jax"), help="JAX compilation cache")
   args = ap.parse_args(argv)
@@ -76,6 +78,12 @@ def main(argv=None) -> int:
     config = configs.get(args.preset).episode
   except ValueError as e:
     ap.error(str(e))
+  if args.capacity is not None:
+    if args.capacity < 1:
+      ap.error("--capacity must be positive")
+    import dataclasses
+
+    config = dataclasses.replace(config, grasp_capacity=args.capacity)
   predictor_params, predictor_record = None, None
   if args.predictor != "geometric":
     geometry = None if args.grasp_geometry == "auto" else args.grasp_geometry == "on"
@@ -95,7 +103,7 @@ def main(argv=None) -> int:
   executed = sum(r["executed"] for r in per_scene)
   successful = sum(r["successful"] for r in per_scene)
   total = dict(preset=args.preset, proposer=args.proposer, checkpoint=record, predictor=args.predictor,
-               grasp_geometry=config.grasp_geometry is not None,
+               grasp_geometry=config.grasp_geometry is not None, capacity=config.grasp_capacity,
                predictor_checkpoint=predictor_record, seeds=[seeds[0], seeds[-1]],
                steps=args.steps, executed=executed, removed=sum(r["removed"] for r in per_scene),
                successful=successful, success_rate=successful / executed if executed else None,
