@@ -171,6 +171,32 @@ def test_argument_checks():
       G.evaluate_grasps(**dict(dict(proposer="geometric", preset="tiny", progress=False), **kwargs))
   with pytest.raises(FileNotFoundError, match="msmem train fevmf"):
     G.evaluate_grasps("fevmf", "tiny", checkpoint="/no/such/checkpoint", progress=False)
+  with pytest.raises(ValueError, match="belief must be"):
+    G.evaluate_grasps("geometric", "tiny", belief="sonar", progress=False)
+  with pytest.raises(ValueError, match="belief='learned' only"):
+    G.evaluate_grasps("geometric", "tiny", belief_checkpoint="x", progress=False)
+  with pytest.raises(FileNotFoundError, match="no sigma_o checkpoint ships for this grid"):
+    G.evaluate_grasps("geometric", "tiny", belief="learned", progress=False)  # none ships for the tiny grid
+
+
+@pytest.mark.slow  # compiles the small preset's learned sigma_o and UGS (~2-3 min of CPU)
+def test_learned_belief_is_the_learned_sigma_os_and_is_recorded(tmp_path):
+  """``belief="learned"``: the belief UGS sees is the learned σ_o's of the same views (its checkpoint recorded);
+  the geometric run of the same scene sees another belief, so its candidates differ."""
+  from msmem_jax.eval import predictors as P
+
+  small = configs.get("small")
+  if P.shipped_checkpoint(small.grid) is None:
+    pytest.skip("no sigma_o ships for the small grid")
+  kw = dict(scenes=1, seed=SEED, top=3, antipodal_cache=str(tmp_path / "ap"), progress=False)
+  learned = G.evaluate_grasps("geometric", "small", belief="learned", **kw)
+  geo = G.evaluate_grasps("geometric", "small", **kw)
+  assert learned["belief"] == "learned" and learned["belief_checkpoint"]["params_sha256"]
+  assert geo["belief"] == "geometric" and geo["belief_checkpoint"] is None
+  assert learned["per_scene"][0]["views"] == geo["per_scene"][0]["views"]
+  assert learned["command"].endswith("--belief learned") and "--belief" not in geo["command"]
+  a, b = (r["per_scene"][0]["grasps"] for r in (learned, geo))
+  assert [g["pos"] for g in a] != [g["pos"] for g in b]
 
 
 # ---------------------------------------------------------------------------------------------- CLI
@@ -224,7 +250,8 @@ def test_cli_runs_in_process_and_writes_the_same_scene(run, tmp_path, capsys):
           "--json", path, "--antipodal-cache", run["cache"], "--quiet", "--cache", ""]
   assert cli.main(argv) == 0
   lines = [l for l in capsys.readouterr().out.splitlines() if l.strip()]
-  assert len(lines) == 1 and lines[0].startswith("geometric proposer, tiny, 1 scene(s), top 10: success@1")
+  assert len(lines) == 1 and lines[0].startswith("geometric proposer on the geometric belief, tiny, 1 scene(s), top 10: "
+                                                 "success@1")
   with open(path, encoding="utf-8") as f:
     rep = json.load(f)
   assert rep["command"] == "msmem " + " ".join(argv[:-1]) + " ''"
