@@ -170,6 +170,10 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
                for s in ("push", "grasp")}
     print(f"sigma_o: {predictor}{where}; sigma_p: {updates['push']}; sigma_g: {updates['grasp']}; grasp proposer: "
           f"{proposer}{grasp_where}")
+    tau_from = (record or {}).get("tau_u_source")
+    tau_note = "" if tau_from in (None, "config") else " (given)" if tau_from == "given" else f" ({tau_from})"
+    print(f"planner: tau_u {config.decide.doig.tau_u:g}{tau_note}; IG memory {'on' if config.decide.ig_memory else 'off'}; "
+          f"grasps planned on {'a geometric grasp belief' if config.grasp_geometry is not None else 'the belief'}")
   results, rows = [], []
   t0 = time.time()
   if out:
