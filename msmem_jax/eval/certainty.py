@@ -29,6 +29,7 @@ seeds ≥ 1000.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shlex
@@ -131,8 +132,6 @@ def calibrate_tau_u(predictor="learned", preset="small", scenes: int = 10, seed:
   chosen = resolve_preset(preset)
   base = chosen.episode
   name, pred, params, record = resolve_predictor(predictor, checkpoint, base)
-  import dataclasses  # pylint: disable=import-outside-toplevel
-
   cfg = dataclasses.replace(base, predictor=pred)
   n_classes = default_library().n_classes
   poses = cfg.pools().views.poses
