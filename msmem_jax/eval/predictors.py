@@ -94,28 +94,24 @@ def params_sha256(params) -> str | None:
 
 
 # ------------------------------------------------------------------------------------------- checkpoints
-def _step_folder(path: str) -> str:
-  """The checkpoint step folder the loader reads for ``path`` (`train.loop.find_checkpoint`); ``path`` itself when
-  it holds none (the loader then says what is missing)."""
+def step_folder(path: str) -> str:
+  """The checkpoint step folder that the loaders read for ``path`` (a step folder, ``checkpoints/`` or a run's
+  folder: its newest step, `train.loop.find_checkpoint`); ``path`` itself when it holds none (the loader then says
+  what is missing)."""
   from msmem_jax.train.loop import find_checkpoint  # pylint: disable=import-outside-toplevel
 
+  path = os.fspath(path)
   try:
     return find_checkpoint(path)
   except FileNotFoundError:
     return path
 
 
-def step_folder(path: str) -> str:
-  """The checkpoint step folder that the loaders read for ``path`` (a step folder, ``checkpoints/`` or a run's
-  folder: its newest step); ``path`` itself when it holds none."""
-  return _step_folder(os.fspath(path))
-
-
 def _checkpoint_config(path: str) -> dict | None:
   """The ``config.json`` of the checkpoint a path names (step folder, ``checkpoints/`` or run folder); None when
   there is none or it is not a JSON object."""
   try:
-    with open(os.path.join(_step_folder(os.fspath(path)), "config.json"), encoding="utf-8") as f:
+    with open(os.path.join(step_folder(path), "config.json"), encoding="utf-8") as f:
       record = json.load(f)
   except (OSError, ValueError):
     return None
@@ -211,7 +207,7 @@ def load_learned(checkpoint: str | None = None, geometric: GeometricPredictor | 
                      "(predictor, params) pair")
   pred, params = out
   path = checkpoint if checkpoint is not None else getattr(cnabu, "DEFAULT_CHECKPOINT", None)
-  resolved = None if path is None else _step_folder(path)
+  resolved = None if path is None else step_folder(path)
   record = dict(path=None if path is None else os.path.abspath(path),
                 resolved=None if resolved is None else os.path.abspath(resolved),
                 sha256=checkpoint_sha256(resolved) if resolved is not None and os.path.exists(resolved) else None,
@@ -354,7 +350,7 @@ def read_tau_u(checkpoint: str | None) -> tuple[float, str] | None:
   """
   if checkpoint is None:
     return None
-  for folder in dict.fromkeys((step_folder(os.fspath(checkpoint)), os.fspath(checkpoint))):
+  for folder in dict.fromkeys((step_folder(checkpoint), os.fspath(checkpoint))):
     path = os.path.join(folder, CERTAINTY_FILE)
     if os.path.isfile(path):
       try:
@@ -416,7 +412,7 @@ def _load_action_module(skill: str, checkpoint: str | None, grid: GridSpec):
     raise CheckpointMissing(f"{' '.join(str(e).split())}; {hint}") from None
   if module.config.skill != skill:
     raise ValueError(f"{checkpoint} holds a {module.config.skill} CNABU, not a {skill} one")
-  resolved = _step_folder(checkpoint)
+  resolved = step_folder(checkpoint)
   from flax import nnx  # pylint: disable=import-outside-toplevel
 
   record = dict(path=os.path.abspath(checkpoint), resolved=os.path.abspath(resolved),
@@ -518,7 +514,7 @@ def resolve_proposer(proposer, checkpoint, config):
   except FileNotFoundError as e:
     raise CheckpointMissing(f"{' '.join(str(e).split())}; {PROPOSER_TRAIN_HINT}") from None
   static = dataclasses.replace(static, grid=config.grid)  # the same grid, up to rounding (checked above)
-  resolved = _step_folder(checkpoint)
+  resolved = step_folder(checkpoint)
   record = dict(path=os.path.abspath(checkpoint), resolved=os.path.abspath(resolved),
                 sha256=checkpoint_sha256(resolved) if os.path.exists(resolved) else None,
                 params_sha256=params_sha256(params), source=source)

@@ -311,67 +311,55 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
   ``observe`` / ``manipulate`` (static) leave out the σ_o or the σ_p / σ_g branch when the caller knows that
   no agent of a batch needs it (under `jax.vmap` both branches would be computed).
   """
-  grid, pred = config.grid, config.predictor
+  grid = config.grid
   is_view = action.skill == VIEW
-  belief = state.belief
   visited = state.visited
   failed = state.failed
   looked = state.looked
+  belief = _belief_after(state.belief, action, observation, config.predictor, params.predictor, config, observe,
+                         manipulate)
   if observe:
-    seen = pred.observe(params.predictor, belief, observation.depth, observation.labels, config.intrinsics,
-                        observation.pose, grid, stride=config.obs_stride)
-    belief = jax.tree.map(lambda n, o: jnp.where(is_view, n, o), seen, belief)
     visited = jnp.where(is_view, visited.at[jnp.clip(action.view, 0, visited.shape[0] - 1)].set(True), visited)
     if config.decide_params.ig_memory:
       rays = observed_voxels(observation.depth, config.intrinsics, observation.pose, grid, config.obs_stride)
       looked = jnp.where(is_view, looked | rays, looked)
-  if manipulate:
-    if config.policy.push:
-      pushed = pred.push(params.predictor, state.belief, action.push_start_xy, action.push_end_xy, action.swept, grid)
-      belief = jax.tree.map(lambda n, o: jnp.where(action.skill == PUSH, n, o), pushed, belief)
-    if config.policy.grasp:
-      grasped = pred.grasp(params.predictor, state.belief, action.center_xy, action.swept, grid)
-      ok = (action.skill == GRASP) & jnp.asarray(observation.success, bool)
-      belief = jax.tree.map(lambda n, o: jnp.where(ok, n, o), grasped, belief)
-      miss = (action.skill == GRASP) & ~ok
-      failed = failed.add(action.grasp_pos, action.grasp_rot[:, 0], miss)
-      if config.ugs.empty_grip_evidence is not None:  # the fingers closed through the region between the pads
-        emptied = empty_grip(belief, grid, action.grasp_pos, action.grasp_rot, action.grasp_width,
-                             config.ugs.empty_grip_evidence, config.gripper, config.skill)
-        belief = jax.tree.map(lambda n, o: jnp.where(miss, n, o), emptied, belief)
+  if manipulate and config.policy.grasp:
+    miss = (action.skill == GRASP) & ~jnp.asarray(observation.success, bool)
+    failed = failed.add(action.grasp_pos, action.grasp_rot[:, 0], miss)
   manip = ~is_view
   if manipulate and config.decide_params.ig_memory:  # what the predicted belief changed has to be looked at again
     looked = jnp.where(manip, unlook_changed(looked, state.belief, belief, config.decide_params.memory_change), looked)
   visited = jnp.where(manip, jnp.zeros_like(visited), visited)
   forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)
   geometry = state.geometry
-  if config.grasp_geometry is not None:
-    geometry = _update_geometry(geometry, action, observation, config, observe, manipulate)
+  if config.grasp_geometry is not None:  # the same report through the geometric rules (module docstring)
+    geometry = _belief_after(geometry, action, observation, config.grasp_geometry, None, config, observe, manipulate)
   return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed, looked=looked,
                        geometry=geometry)
 
 
-def _update_geometry(geometry: Belief, action: Action, observation: Observation, config: AgentConfig, observe: bool,
-                     manipulate: bool) -> Belief:
-  """The grasp geometry belief after ``action`` (module docstring): ``config.grasp_geometry``'s rules on the same
-  report as Φ_t's update."""
-  rules, grid = config.grasp_geometry, config.grid
-  out = geometry
+def _belief_after(belief: Belief, action: Action, observation: Observation, predictor: Predictor, weights,
+                  config: AgentConfig, observe: bool, manipulate: bool) -> Belief:
+  """``belief`` after ``action`` and its report, by ``predictor`` (weights ``weights``): σ_o fuses a view, σ_p
+  predicts a push, σ_g a successful grasp, and a failed grasp empties the region between the pads (module
+  docstring). The agent's belief Φ_t and its grasp geometry belief both go through here."""
+  grid = config.grid
+  out = belief
   if observe:
-    seen = rules.observe(None, geometry, observation.depth, observation.labels, config.intrinsics, observation.pose,
-                         grid, stride=config.obs_stride)
+    seen = predictor.observe(weights, belief, observation.depth, observation.labels, config.intrinsics,
+                             observation.pose, grid, stride=config.obs_stride)
     out = jax.tree.map(lambda n, o: jnp.where(action.skill == VIEW, n, o), seen, out)
   if manipulate:
     if config.policy.push:
-      pushed = rules.push(None, geometry, action.push_start_xy, action.push_end_xy, action.swept, grid)
+      pushed = predictor.push(weights, belief, action.push_start_xy, action.push_end_xy, action.swept, grid)
       out = jax.tree.map(lambda n, o: jnp.where(action.skill == PUSH, n, o), pushed, out)
     if config.policy.grasp:
       ok = (action.skill == GRASP) & jnp.asarray(observation.success, bool)
-      grasped = rules.grasp(None, geometry, action.center_xy, action.swept, grid)
+      grasped = predictor.grasp(weights, belief, action.center_xy, action.swept, grid)
       out = jax.tree.map(lambda n, o: jnp.where(ok, n, o), grasped, out)
-      if config.ugs.empty_grip_evidence is not None:
+      if config.ugs.empty_grip_evidence is not None:  # the fingers closed through the region between the pads
         miss = (action.skill == GRASP) & ~ok
-        emptied = empty_grip(geometry, grid, action.grasp_pos, action.grasp_rot, action.grasp_width,
+        emptied = empty_grip(belief, grid, action.grasp_pos, action.grasp_rot, action.grasp_width,
                              config.ugs.empty_grip_evidence, config.gripper, config.skill)
         out = jax.tree.map(lambda n, o: jnp.where(miss, n, o), emptied, out)
   return out
