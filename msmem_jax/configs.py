@@ -9,7 +9,8 @@ the scene distribution and the FE-vMF grasp-data job.
 name    what it is for
 ======= ============================================================================================
 tiny    2 cm grid, a sparse scene (≤ 8 objects), a handful of candidates, manipulations from step 1:
-        episodes of seconds, for tests and CI; the seconds-scale grasp-data job
+        episodes of seconds, for tests and CI; the seconds-scale grasp-data job. Grasps are planned on a
+        1 cm geometric grasp belief (`EpisodeConfig.grasp_grid`)
 small   1 cm grid, 16×12-pixel-stride IG rays, MEM's candidate screening: the CPU default (`msmem run`)
 paper   5 mm grid, MEM's 80×60 IG rays, ≥ 80 pushes, 100 grasps, full scoring; App. C's grasp data (GPU)
 ======= ============================================================================================
@@ -26,7 +27,7 @@ import logging
 from typing import Callable
 
 from msmem_jax.data.grasp_config import GraspDataConfig
-from msmem_jax.eval.episodes import EPISODE_DECIDE, EPISODE_UGS, EPISODE_UPS, EpisodeConfig
+from msmem_jax.eval.episodes import EPISODE_DECIDE, EPISODE_PREDICTOR, EPISODE_UGS, EPISODE_UPS, EpisodeConfig
 from msmem_jax.geometry.grid import GRID_PRESETS, GridSpec
 from msmem_jax.grasp.collision import CollisionConfig
 from msmem_jax.robot.gripper import GripperSpec
@@ -68,17 +69,16 @@ def _episode(grid: GridSpec, shelf: ShelfSpec, gripper: GripperSpec, skill: Skil
 def _tiny() -> Preset:
   shelf, gripper, skill = ShelfSpec(), GripperSpec(), SkillConfig()
   grid = GridSpec.for_workspace(shelf, GRID_PRESETS["tiny"])
-  # a 2 cm voxel that a return landed in may hold matter in only part of it: grazing a quarter of a voxel
-  # (5 mm) does not count as a collision, in the proposer's check and in UGS's
-  graze = grid.voxel_size / 4
-  proposer = EPISODE_UGS.proposer
-  proposer = dataclasses.replace(proposer, capacity=16, num_contacts=256, num_partners=128,
-                                 collision=dataclasses.replace(proposer.collision, tolerance=graze))
-  ugs = dataclasses.replace(EPISODE_UGS, fpp_points=256, proposer=proposer,
-                            collision=dataclasses.replace(EPISODE_UGS.collision, tolerance=graze))
+  # grasps are planned on a geometry belief of the small preset's grid: at 2 cm the gaps between the objects of a
+  # dense shelf are about one voxel wide, and grasps planned there missed issue 14's bar (RESULTS.md). The
+  # UGS settings are the small preset's (its 1 mm graze tolerance); tiny proposes from 256 surface points.
+  grasp_grid = GridSpec.for_workspace(shelf, GRID_PRESETS["small"])
+  proposer = dataclasses.replace(EPISODE_UGS.proposer, capacity=16, num_contacts=256, num_partners=128)
+  ugs = dataclasses.replace(EPISODE_UGS, fpp_points=256, proposer=proposer)
   episode = _episode(grid, shelf, gripper, skill, ugs, ig_stride=40, obs_stride=8, fpp_stride=40, grasp_capacity=4,
                      manipulation_steps=(1, None), ups=dataclasses.replace(EPISODE_UPS, n_poi=2, samples_per_poi=2),
-                     decide=dataclasses.replace(EPISODE_DECIDE, batch_size=4), settle_time=0.2)
+                     decide=dataclasses.replace(EPISODE_DECIDE, batch_size=4), settle_time=0.2,
+                     grasp_geometry=EPISODE_PREDICTOR, grasp_grid=grasp_grid)
   return Preset("tiny", grid, SceneConfig(capacity=8, fill_range=(0.10, 0.20)), episode, GraspDataConfig.tiny())
 
 

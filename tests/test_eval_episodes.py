@@ -112,8 +112,8 @@ def test_msmem_run_cli_prints_metrics_and_writes_figures(tmp_path, capsys):
   assert cli.main(["run", "--preset", "tiny", "--steps", "2", "--out", str(out), "--cache", ""]) == 0
   text = capsys.readouterr().out
   assert "occ mIoU" in text and "ms-mem: 1 episode(s) × 2 steps" in text
-  # tiny: geometric σ's, so MEM's τ_u, no IG memory and UGS on the one belief
-  assert "planner: tau_u 0.5; IG memory off; grasps planned on the belief" in text
+  # tiny: geometric σ's, so MEM's τ_u and no IG memory; UGS on its 1 cm grasp belief
+  assert "planner: tau_u 0.5; IG memory off; grasps planned on a geometric grasp belief (1 cm grid)" in text
   summary = json.loads((out / "summary.json").read_text())
   assert summary["policy"] == "ms-mem" and sum(summary["actions"].values()) == 2
   assert 0 <= summary["final"]["occupancy_miou"]["mean"] <= 1

@@ -13,7 +13,12 @@ from msmem_jax.grasp.fusion import GraspBuffer
 from msmem_jax.grasp.proposer import geometric_grasp_proposals
 from msmem_jax.models.seam import NNXProposer, nnx_proposer
 from msmem_jax import configs
+from msmem_jax.geometry import GridSpec
+from msmem_jax.grasp.swept import grasp_swept_volume
 from msmem_jax.planner.ugs import ugs_step
+from msmem_jax.robot.gripper import GripperSpec
+from msmem_jax.robot.motion import SkillConfig
+from msmem_jax.robot.workspace import ShelfSpec
 from msmem_jax.sim.groundtruth import ground_truth
 from msmem_jax.sim.library import default_library
 from msmem_jax.testing.scenes import upright_scene
@@ -24,7 +29,7 @@ POOL = ViewPool.default(stride=40)
 CAPACITY = 4
 WEIGHT_SHAPE = (11, 13)
 _TRACES = [0]
-_ugs_step = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer"))
+_ugs_step = jax.jit(ugs_step, static_argnames=("grid", "config", "shelf", "spec", "proposer", "swept_grid"))
 
 
 class EvidenceScaledProposer(nnx.Module):
@@ -188,3 +193,29 @@ def test_empty_grip_frees_the_closing_region_and_resets_the_touched_columns(beli
     hits += int(want.sum() > 0)
     resets += int(reset.sum() > 0)
   assert hits >= 4 and resets >= 2
+
+
+def test_swept_volumes_on_the_planners_grid_for_grasps_planned_on_a_finer_one():
+  """UGS on a 1 cm ground-truth belief with ``swept_grid`` the 2 cm grid: the same grasps, and each executable
+  one's swept volume is `grasp_swept_volume` on the 2 cm grid (what DOIG scores on the planner's belief)."""
+  fine = GridSpec.preset("small")
+  scene = upright_scene([("sugar_box", 0.003, 0.2), ("tomato_soup_can", -0.2, 0.25), ("pudding_box", 0.2, 0.15)])
+  lib = default_library()
+  occ = np.asarray(ground_truth(scene, fine, lib).occupancy)
+  ev = np.where(occ[..., None], [20.0, 1.0], [1.0, 20.0]).astype(np.float32)
+  b = Belief(jnp.asarray(ev), jnp.ones(fine.shape2d + (lib.n_classes,)))
+  key, empty = jax.random.key(2), GraspBuffer.empty(CAPACITY)
+  buf_f, on_fine = _ugs_step(empty, b, POOL, fine, key, UGS)
+  buf_c, on_coarse = _ugs_step(empty, b, POOL, fine, key, UGS, swept_grid=GRID)
+  _equal(buf_f, buf_c)
+  valid = np.asarray(on_coarse.valid)
+  assert valid.sum() >= 1
+  np.testing.assert_array_equal(valid, np.asarray(on_fine.valid))
+  assert on_coarse.swept.shape[1:] == GRID.shape and on_fine.swept.shape[1:] == fine.shape
+  ref = np.asarray(grasp_swept_volume(GRID, on_coarse.pos, on_coarse.rot, on_coarse.width, shelf=ShelfSpec(),
+                                      spec=GripperSpec(), skill=SkillConfig()))
+  ref = ref & valid[:, None, None, None]
+  np.testing.assert_array_equal(np.asarray(on_coarse.swept), ref)
+  assert ref[valid].reshape(int(valid.sum()), -1).any(-1).all()
+  with pytest.raises(ValueError, match="swept_grid"):
+    ugs_step(empty, b, POOL, fine, key, UGS, swept_grid=0.02)

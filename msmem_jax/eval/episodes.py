@@ -141,6 +141,8 @@ class EpisodeConfig:
     grasp_geometry: None (UGS on the belief Φ_t) or the `GeometricPredictor` whose rules keep the agent's grasp
       geometry belief (`agent.AgentConfig.grasp_geometry`; `eval.predictors.with_predictor` turns it on with a
       learned σ_o).
+    grasp_grid: the grasp geometry belief's `GridSpec` (`agent.AgentConfig.grasp_grid`; None: ``grid``). The
+      ``tiny`` preset maps at 2 cm and plans grasps on a 1 cm geometry belief.
   """
 
   grid: GridSpec = GridSpec.preset("small")
@@ -164,6 +166,7 @@ class EpisodeConfig:
   settle_time: float = 0.6
   stop_after_drop: bool = True
   grasp_geometry: GeometricPredictor | None = None
+  grasp_grid: GridSpec | None = None
 
   def __post_init__(self):
     if self.push_sampler not in ("ups", "random"):
@@ -179,7 +182,7 @@ class EpisodeConfig:
     """The `agent.AgentConfig` of ``policy`` on this configuration."""
     return A.AgentConfig(POLICIES[policy], self.grid, self.intrinsics, self.obs_stride, self.push_sampler, self.ups,
                          self.frontier, self.grasp_capacity, self.ugs, self.decide, self.predictor, self.proposer,
-                         n_classes, self.shelf, self.gripper, self.skill, self.grasp_geometry)
+                         n_classes, self.shelf, self.gripper, self.skill, self.grasp_geometry, self.grasp_grid)
 
   def pools(self) -> A.Pools:
     """The IG view pool (stride ``ig_stride``) and the FPP pool (same poses, stride ``fpp_stride``)."""

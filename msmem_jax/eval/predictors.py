@@ -311,16 +311,21 @@ def with_predictor(config, predictor="learned", checkpoint: str | None = None, i
 
   ``grasp_geometry`` keeps the agent's grasp geometry belief with the configuration's geometric rules
   (`planner.agent`, ``EpisodeConfig.grasp_geometry``: UGS plans grasps on it, DOIG scores them on the learned
-  belief). None: on with a learned σ_o and as the configuration has it with the geometric one (where it would
-  duplicate the belief, so it is switched off). The record has ``grasp_geometry``."""
+  belief). None: on with a learned σ_o; with the geometric one, as the configuration has it where its grasp
+  belief lives on a grid of its own (``EpisodeConfig.grasp_grid``, the ``tiny`` preset), else off (it would
+  duplicate the belief). The record has ``grasp_geometry``."""
   geometric = config.predictor if isinstance(config.predictor, GeometricPredictor) else config.grasp_geometry
   name, pred, params, record = resolve_predictor(predictor, checkpoint, config, **updates)
   record = None if record is None else dict(record, predictor=name)
-  keep = (name == "learned") if grasp_geometry is None else bool(grasp_geometry)
+  own_grid = config.grasp_grid is not None and config.grasp_grid != config.grid
+  keep = (name == "learned" or own_grid) if grasp_geometry is None else bool(grasp_geometry)
   if keep and geometric is None:
     raise ValueError("grasp_geometry needs the configuration's geometric predictor (config.predictor or "
                      "config.grasp_geometry)")
-  geometry = geometric if keep and name == "learned" else None
+  geometry = geometric if keep and (name == "learned" or own_grid) else None
+  if own_grid and geometry is None:
+    raise ValueError("grasp_geometry=False with a grasp grid of its own (config.grasp_grid): UGS plans on that "
+                     "grid; drop config.grasp_grid to plan on the belief")
   memory = (name == "learned" or config.decide.ig_memory) if ig_memory is None else bool(ig_memory)
   doig = config.decide.doig
   source = "config"

@@ -57,9 +57,13 @@ class Table1Spec:
   scene: str = "default"
   tau_u: float = 0.5  # τ_u of Eq. 5 the planner used (`eval.certainty`: calibrated for a learned σ_o)
   grasp_geometry: bool = False  # UGS on the agent's geometric grasp belief (`planner.agent`)
+  grasp_voxel: float | None = None  # its voxel size where it has a grid of its own (``EpisodeConfig.grasp_grid``)
 
   def key(self) -> dict:
-    return dataclasses.asdict(self)
+    key = dataclasses.asdict(self)
+    if key["grasp_voxel"] is None:  # records written before the field existed stay resumable
+      del key["grasp_voxel"]
+    return key
 
 
 def _last(rec: dict, key: str) -> float:
@@ -239,7 +243,10 @@ def markdown(summary: dict, command: str | None = None) -> str:
   if record.get("ig_memory"):
     sigma += "; IG memory (views and manipulations gain only where no view has looked since the last change)"
   if summary.get("grasp_geometry"):
-    sigma += "; UGS plans grasps on the agent's geometric grasp belief (DOIG scores them on the learned belief)"
+    voxel = summary.get("grasp_voxel")
+    sigma += ("; UGS plans grasps on the agent's geometric grasp belief"
+              + ("" if voxel is None else f" on a {voxel * 100:g} cm grid of its own")
+              + " (DOIG scores them on the belief)")
   if summary.get("tau_u") is not None:
     where = record.get("tau_u_source")
     sigma += (f"; τ_u = {summary['tau_u']:g} (Eq. 5"

@@ -26,6 +26,12 @@ proposer, FE-UMGF, the executability check, the target test and the failure memo
 scores the grasps on Φ_t (σ_g's prediction of Φ_t), so what a grasp is worth is judged on the map the robot plans
 with, and whether it can be executed on the sharper geometry.
 
+The grasp geometry belief may live on a finer grid than Φ_t (``AgentConfig.grasp_grid``). The map's resolution is
+set by what information gain costs (rays through every voxel of hundreds of candidate views); a grasp needs the gaps
+between objects, which at 2 cm are about one voxel wide. With ``grasp_grid`` set, the geometry belief fuses the same
+images on that grid, UGS plans on it, and the candidates' swept volumes, which DOIG scores on Φ_t, are computed on
+Φ_t's grid. The executed push's and grasp's swept volumes are recomputed on the grasp grid for its σ_p / σ_g.
+
 `agent_step(state, observation, action, key, allowed, params, config, pools)` is ``update`` followed by
 ``propose`` and ``choose``. Every function is single-agent: batch with `jax.vmap`, which the episode runner
 does over scenes. All shapes are static (candidate capacities, grid, view pool), so each function compiles
@@ -46,13 +52,14 @@ from msmem_jax.belief import Belief, uniform_prior
 from msmem_jax.geometry.camera import Intrinsics, ViewPool
 from msmem_jax.geometry.grid import GridSpec
 from msmem_jax.grasp.fusion import GraspBuffer
+from msmem_jax.grasp.swept import grasp_swept_volume
 from msmem_jax.info_gain import observed_voxels, unlook_changed
 from msmem_jax.planner.mmas import GRASP, PUSH, VIEW, Candidates, DecideParams, Decision, decide
 from msmem_jax.planner.predictors import GeometricPredictor, Predictor
 from msmem_jax.planner.ugs import FailedGrasps, GraspCandidates, UGSConfig, empty_grip, ugs_step
 from msmem_jax.push.candidates import PushCandidates
 from msmem_jax.push.frontier import FrontierConfig, random_frontier_pushes
-from msmem_jax.push.swept import push_swept_volumes_for
+from msmem_jax.push.swept import push_swept_volumes, push_swept_volumes_for
 from msmem_jax.push.ups import UPSConfig, ups_pushes
 from msmem_jax.robot.gripper import GripperSpec
 from msmem_jax.robot.motion import SkillConfig
@@ -101,6 +108,8 @@ class AgentConfig:
       collision paths follow them, and so does the robot that executes the actions.
     grasp_geometry: None (default: UGS on Φ_t, MS-MEM) or a `GeometricPredictor` whose rules keep the grasp
       geometry belief ``AgentState.geometry`` that UGS works on (module docstring).
+    grasp_grid: the grasp geometry belief's `GridSpec` (None: ``grid``; a finer one needs ``grasp_geometry``).
+      ``ugs`` is read on it (its collision tolerances, the retry radius in its voxels).
   """
 
   policy: Policy = POLICIES["ms-mem"]
@@ -120,11 +129,18 @@ class AgentConfig:
   gripper: GripperSpec = GripperSpec()
   skill: SkillConfig = SkillConfig()
   grasp_geometry: GeometricPredictor | None = None
+  grasp_grid: GridSpec | None = None
 
   def __post_init__(self):
     if self.grasp_geometry is not None and not isinstance(self.grasp_geometry, GeometricPredictor):
       raise ValueError("AgentConfig.grasp_geometry must be None or a GeometricPredictor, got "
                        f"{type(self.grasp_geometry).__name__}")
+    if self.grasp_grid is not None:
+      if not isinstance(self.grasp_grid, GridSpec):
+        raise ValueError(f"AgentConfig.grasp_grid must be None or a GridSpec, got {type(self.grasp_grid).__name__}")
+      if self.grasp_grid != self.grid and self.grasp_geometry is None:
+        raise ValueError("AgentConfig.grasp_grid differs from grid but grasp_geometry is None: a grasp grid of its "
+                         "own needs the geometric rules that keep the grasp geometry belief on it")
     if not isinstance(self.policy, Policy):
       raise ValueError(f"AgentConfig.policy must be a Policy, got {type(self.policy).__name__}")
     if self.push_sampler not in ("ups", "random"):
@@ -137,6 +153,11 @@ class AgentConfig:
     """``decide`` with the policy's skill switches and scoring."""
     p = self.policy
     return dataclasses.replace(self.decide, allow_push=p.push, allow_grasp=p.grasp, use_cdc=p.cdc)
+
+  @property
+  def geometry_grid(self) -> GridSpec:
+    """The grid UGS plans grasps on: ``grasp_grid``, else the belief's."""
+    return self.grid if self.grasp_grid is None else self.grasp_grid
 
   @property
   def push_capacity(self) -> int:
@@ -171,7 +192,8 @@ class AgentState:
       there (`info_gain.observed_voxels`; cleared by a manipulation where its predicted belief changed). `decide`
       uses it with ``DecideParams.ig_memory`` (`info_gain`, "IG memory"), and only then is it kept (else all
       False).
-    geometry: the grasp geometry belief UGS works on (``AgentConfig.grasp_geometry``; None when it is off).
+    geometry: the grasp geometry belief UGS works on (``AgentConfig.grasp_geometry``, on
+      ``AgentConfig.geometry_grid``; None when it is off).
   """
 
   belief: Belief
@@ -231,9 +253,10 @@ class Action:
 def init_state(config: AgentConfig, num_views: int) -> AgentState:
   """The prior belief, an empty grasp buffer, no view visited, nothing pending."""
   prior = uniform_prior(config.grid, config.n_classes)
+  geometry = None if config.grasp_geometry is None else uniform_prior(config.geometry_grid, config.n_classes)
   return AgentState(prior, GraspBuffer.empty(config.grasp_capacity), jnp.zeros((num_views,), bool),
                     jnp.asarray(-1, jnp.int32), FailedGrasps.empty(config.ugs.failure_memory),
-                    jnp.zeros(config.grid.shape, bool), None if config.grasp_geometry is None else prior)
+                    jnp.zeros(config.grid.shape, bool), geometry)
 
 
 def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, pools: Pools):
@@ -251,9 +274,10 @@ def propose(state: AgentState, key, params: AgentParams, config: AgentConfig, po
     push_swept = jnp.zeros((pushes.capacity,) + grid.shape, bool)
   if pol.grasp:
     grasp_belief = state.belief if state.geometry is None else state.geometry
-    buffer, grasps = ugs_step(buffer, grasp_belief, pools.fpp, grid, k_grasp, config.ugs, config.shelf,
+    grasp_grid = grid if state.geometry is None else config.geometry_grid
+    buffer, grasps = ugs_step(buffer, grasp_belief, pools.fpp, grasp_grid, k_grasp, config.ugs, config.shelf,
                               config.gripper, proposer=config.proposer, proposer_params=params.proposer,
-                              skill=config.skill, failed=state.failed)
+                              skill=config.skill, failed=state.failed, swept_grid=None if grasp_grid == grid else grid)
   else:
     grasps = GraspCandidates.empty(config.grasp_capacity, grid)
   # a pending follow-up view keeps the buffer as it was (the step is not a decision)
@@ -316,8 +340,8 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
   visited = state.visited
   failed = state.failed
   looked = state.looked
-  belief = _belief_after(state.belief, action, observation, config.predictor, params.predictor, config, observe,
-                         manipulate)
+  belief = _belief_after(state.belief, action, observation, config.predictor, params.predictor, config, grid,
+                         observe, manipulate)
   if observe:
     visited = jnp.where(is_view, visited.at[jnp.clip(action.view, 0, visited.shape[0] - 1)].set(True), visited)
     if config.decide_params.ig_memory:
@@ -333,17 +357,35 @@ def update(state: AgentState, action: Action, observation: Observation, params: 
   forced = jnp.where(manip, action.view, jnp.where(action.forced, -1, state.forced_view)).astype(jnp.int32)
   geometry = state.geometry
   if config.grasp_geometry is not None:  # the same report through the geometric rules (module docstring)
-    geometry = _belief_after(geometry, action, observation, config.grasp_geometry, None, config, observe, manipulate)
+    ggrid = config.geometry_grid
+    if manipulate and ggrid != grid:  # the executed tool's swept volume on the grasp grid (module docstring)
+      action = action.replace(swept=_swept_on(action, ggrid, config))
+    geometry = _belief_after(geometry, action, observation, config.grasp_geometry, None, config, ggrid, observe,
+                             manipulate)
   return state.replace(belief=belief, visited=visited, forced_view=forced, failed=failed, looked=looked,
                        geometry=geometry)
 
 
+def _swept_on(action: Action, grid: GridSpec, config: AgentConfig):
+  """The executed push's or grasp's swept volume on ``grid`` (all False for a view)."""
+  out = jnp.zeros(grid.shape, bool)
+  if config.policy.push:
+    push = push_swept_volumes(grid, action.push_start_xy[None], action.push_end_xy[None], action.push_height[None],
+                              config.shelf, config.gripper, config.skill)[0]
+    out = jnp.where(action.skill == PUSH, push, out)
+  if config.policy.grasp:
+    grasp = grasp_swept_volume(grid, action.grasp_pos[None], action.grasp_rot[None], action.grasp_width[None],
+                               shelf=config.shelf, spec=config.gripper, skill=config.skill)[0]
+    out = jnp.where(action.skill == GRASP, grasp, out)
+  return out
+
+
 def _belief_after(belief: Belief, action: Action, observation: Observation, predictor: Predictor, weights,
-                  config: AgentConfig, observe: bool, manipulate: bool) -> Belief:
-  """``belief`` after ``action`` and its report, by ``predictor`` (weights ``weights``): σ_o fuses a view, σ_p
-  predicts a push, σ_g a successful grasp, and a failed grasp empties the region between the pads (module
-  docstring). The agent's belief Φ_t and its grasp geometry belief both go through here."""
-  grid = config.grid
+                  config: AgentConfig, grid: GridSpec, observe: bool, manipulate: bool) -> Belief:
+  """``belief`` (on ``grid``) after ``action`` and its report, by ``predictor`` (weights ``weights``): σ_o fuses
+  a view, σ_p predicts a push, σ_g a successful grasp, and a failed grasp empties the region between the pads
+  (module docstring). The agent's belief Φ_t and its grasp geometry belief both go through here; ``action.swept``
+  is on ``grid``."""
   out = belief
   if observe:
     seen = predictor.observe(weights, belief, observation.depth, observation.labels, config.intrinsics,

@@ -244,9 +244,9 @@ def empty_grip(belief: Belief, grid: GridSpec, pos, rot, width, evidence: float,
 
 def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, shelf: ShelfSpec, spec: GripperSpec,
                            config: UGSConfig, skill: SkillConfig = SkillConfig(),
-                           failed: FailedGrasps | None = None) -> GraspCandidates:
+                           failed: FailedGrasps | None = None, swept_grid: GridSpec | None = None) -> GraspCandidates:
   """Steps 4–5: executability against ``belief`` (and unlike the ``failed`` grasps) and swept volumes of a fused
-  buffer's grasps."""
+  buffer's grasps (on ``swept_grid``, default ``grid``: the grid of the belief that DOIG scores them on)."""
   pose = buffer_to_pose(buffer, spec=spec)
   col = belief_grasp_collisions(belief, grid, pose.pos, pose.rot, pose.width, shelf, spec, config.collision)
   valid = buffer.valid & col.free & (buffer.affordance >= config.min_affordance) & target_between_pads(
@@ -254,7 +254,8 @@ def candidates_from_buffer(buffer: GraspBuffer, belief: Belief, grid: GridSpec, 
   if failed is not None:
     radius = 1.5 * grid.voxel_size if config.retry_radius is None else float(config.retry_radius)
     valid = valid & ~failed.blocks(pose.pos, pose.baseline, radius, config.fusion.cos_th)
-  swept = grasp_swept_volume(grid, pose.pos, pose.rot, pose.width, shelf=shelf, spec=spec, skill=skill)
+  swept = grasp_swept_volume(grid if swept_grid is None else swept_grid, pose.pos, pose.rot, pose.width, shelf=shelf,
+                             spec=spec, skill=skill)
   swept = swept & valid[:, None, None, None]
   return GraspCandidates(pose.pos, pose.rot, pose.approach, pose.baseline, pose.width, pose.pos[:, :2],
                          buffer.affordance, buffer.uncertainty, valid, swept)
@@ -264,7 +265,8 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
              config: UGSConfig = UGSConfig(), shelf: ShelfSpec = ShelfSpec(), spec: GripperSpec = GripperSpec(),
              proposer: Callable | None = None, proposer_params=None,
              skill: SkillConfig = SkillConfig(),
-             failed: FailedGrasps | None = None) -> tuple[GraspBuffer, GraspCandidates]:
+             failed: FailedGrasps | None = None,
+             swept_grid: GridSpec | None = None) -> tuple[GraspBuffer, GraspCandidates]:
   """One UGS step: FPP → proposals G'_t → FE-UMGF → executable candidates (see the module docstring).
 
   Args:
@@ -281,6 +283,8 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
       not recompile); None for the geometric proposer, which has none.
     skill: the robot's `SkillConfig` (static): the swept volumes follow its grasp path.
     failed: `FailedGrasps` whose look-alikes are not executable (None: none).
+    swept_grid: the grid of the candidates' swept volumes (static; None: ``grid``). Grasps planned on a finer
+      grasp belief are scored by DOIG on the planner's belief, whose grid this is (`planner.agent`).
 
   Returns:
     ``(G_t, candidates)``.
@@ -294,6 +298,8 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
     raise ValueError(f"belief must be a Belief, got {type(belief).__name__}")
   if not isinstance(grid, GridSpec):
     raise ValueError(f"grid must be a GridSpec, got {type(grid).__name__}")
+  if swept_grid is not None and not isinstance(swept_grid, GridSpec):
+    raise ValueError(f"swept_grid must be None or a GridSpec, got {type(swept_grid).__name__}")
   if proposer is None and jax.tree.leaves(proposer_params):
     raise ValueError("proposer_params given without a proposer: the geometric proposer has no parameters")
   k_fpp, k_prop = jax.random.split(key)
@@ -304,4 +310,4 @@ def ugs_step(buffer: GraspBuffer, belief: Belief, pool: ViewPool, grid: GridSpec
   else:
     new = proposer(proposer_params, belief, grid, surface, k_prop)
   fused = fuse(buffer, new, config.fusion)
-  return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config, skill, failed)
+  return fused, candidates_from_buffer(fused, belief, grid, shelf, spec, config, skill, failed, swept_grid)
