@@ -1,11 +1,13 @@
 """``msmem evaluate grasps`` (msmem_jax.eval.grasps): the geometric proposer on the tiny preset, scenes 2, 3, 4.
 
-Those three scenes give a mix of outcomes with 16 candidates: executed grasps that succeed and fail (scene 2),
-all succeed (3) and no executable grasp (4). The checks are independent of the module: success@k from the
+Those three scenes give a mix of outcomes with 16 candidates: executed grasps that succeed and grasps that fail
+(tiny plans its grasps on a 1 cm grasp belief, where each of them offers executable grasps). A scene with no
+executable grasp comes from a UGS that demands an affordance no grasp reaches. The checks are independent of the module: success@k from the
 recorded per-grasp list, recorded grasps executed again one at a time from the settled scene, the ECE by numpy.
 FE-vMF runs with random weights through the Python API; the CLI refuses a missing FE-vMF checkpoint in one line.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -93,9 +95,20 @@ def test_report_keys_and_value_ranges(run):
   for r in rep["per_scene"]:
     if r["no_executable"]:
       assert (r["success_at_1"], r["success_at_10"], r["affordance_ece"]) == (0.0, 0.0, None)
-  # these scenes give mixed outcomes: a success, a failure and a scene with nothing executable
+  # these scenes give mixed outcomes: successes and failures
   flags = [g["success"] for r in rep["per_scene"] for g in r["grasps"]]
-  assert any(flags) and not all(flags) and rep["no_executable"] >= 1
+  assert any(flags) and not all(flags)
+
+
+def test_a_scene_without_an_executable_grasp(tmp_path):
+  tiny = configs.get("tiny")
+  strict = configs.get("tiny", episode=dict(ugs=dataclasses.replace(tiny.episode.ugs, min_affordance=1.0)))
+  rep = G.evaluate_grasps("geometric", strict, 1, SEED, capacity=CAPACITY, top=TOP,
+                          antipodal_cache=str(tmp_path / "antipodal"), progress=False)
+  (row,) = rep["per_scene"]
+  assert rep["no_executable"] == 1 and row["no_executable"] and row["executable"] == 0
+  assert row["executed"] == 0 and row["grasps"] == [] and rep["executed"] == 0
+  assert (row["success_at_1"], row["success_at_10"], row["affordance_ece"]) == (0.0, 0.0, None)
 
 
 def test_success_at_k_from_the_grasp_list_and_the_same_start_state(run, preset):
@@ -232,8 +245,8 @@ def test_cli_refusals_in_one_line(tmp_path):
 
 
 def test_cli_without_an_fevmf_checkpoint_for_the_grid_says_how_to_train_one(tmp_path):
-  """The shipped FE-vMF is the small grid's; the tiny preset has none."""
-  argv = ["evaluate", "grasps", "--proposer", "fevmf", "--preset", "tiny", "--scenes", "1", "--json",
+  """The shipped FE-vMF is the small grid's (which the tiny preset's grasp belief has); the paper preset has none."""
+  argv = ["evaluate", "grasps", "--proposer", "fevmf", "--preset", "paper", "--scenes", "1", "--json",
           str(tmp_path / "f.json"), "--cache", "", "--antipodal-cache", str(tmp_path / "ap")]
   proc = subprocess.run([sys.executable, "-m", "msmem_jax.cli"] + argv, cwd=ROOT, env=cli_probe.env(),
                         capture_output=True, text=True, check=False)
@@ -265,7 +278,8 @@ def test_random_fevmf_proposer_through_the_python_api(run, preset):
   from msmem_jax.models.fevmf import FEVMF, FEVMFConfig, FEVMFProposerConfig, fevmf_proposer  # pylint: disable=C
 
   module = FEVMF(FEVMFConfig(), rngs=nnx.Rngs(0))
-  prop, params = fevmf_proposer(module, FEVMFProposerConfig(capacity=16, min_affordance=0.0), preset.grid)
+  prop, params = fevmf_proposer(module, FEVMFProposerConfig(capacity=16, min_affordance=0.0),
+                                preset.episode.grasp_planning_grid)  # the grid UGS plans on
   rep = G.evaluate_grasps((prop, params), preset, 1, SEED, capacity=CAPACITY, top=4, antipodal_cache=run["cache"],
                           progress=False)
   assert rep["proposer"] == "fevmf" and rep["checkpoint"]["source"] == "injected"

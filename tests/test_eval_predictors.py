@@ -267,8 +267,13 @@ def test_proposer_choices_and_refusals(tmp_path, tiny, monkeypatch):
     P.with_proposer(tiny.episode, "antipodal")
   small = configs.get("small").episode
   path = _fevmf_checkpoint(tmp_path / "run" / "checkpoints", small.grid)
+  # tiny plans its grasps on a 1 cm grasp belief: a network of the small grid is the one it can use
+  coarse = dataclasses.replace(tiny.episode, grasp_grid=None, grasp_geometry=None)  # grasps planned at 2 cm
   with pytest.raises(ValueError, match="trained on the grid"):
-    P.with_proposer(tiny.episode, "fevmf", path)
+    P.with_proposer(coarse, "fevmf", path)
+  assert tiny.episode.grasp_planning_grid == small.grid and coarse.grasp_planning_grid == tiny.grid
+  config, _, _ = P.with_proposer(tiny.episode, "fevmf", path)
+  assert config.proposer.grid == small.grid
   config, params, record = P.with_proposer(small, "fevmf", str(tmp_path / "run"))
   assert isinstance(config.proposer, fevmf.FEVMFProposer) and config.proposer.grid == small.grid
   assert config.proposer.config.capacity == small.ugs.proposer.capacity  # as many hypotheses as the geometric one
@@ -281,7 +286,7 @@ def test_proposer_choices_and_refusals(tmp_path, tiny, monkeypatch):
   assert P.default_proposer(small.grid) == "fevmf" and P.default_proposer(tiny.grid) == "geometric"
   assert P.resolve_proposer("fevmf", None, small)[3]["source"] == "default"
   with pytest.raises(P.CheckpointMissing, match="no FE-vMF checkpoint ships for this grid"):
-    P.resolve_proposer("fevmf", None, tiny.episode)
+    P.resolve_proposer("fevmf", None, coarse)
 
 
 def test_the_shipped_fevmf_is_the_small_grid_default_and_loads():

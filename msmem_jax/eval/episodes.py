@@ -178,6 +178,12 @@ class EpisodeConfig:
     if not isinstance(self.grid, GridSpec):
       raise ValueError(f"EpisodeConfig.grid must be a GridSpec, got {type(self.grid).__name__}")
 
+  @property
+  def grasp_planning_grid(self) -> GridSpec:
+    """The grid UGS plans grasps on (and a grasp proposer's network must be trained for): ``grasp_grid`` where
+    the grasp geometry belief is kept on one, else ``grid``."""
+    return self.grasp_grid if (self.grasp_grid is not None and self.grasp_geometry is not None) else self.grid
+
   def agent(self, policy: str, n_classes: int) -> A.AgentConfig:
     """The `agent.AgentConfig` of ``policy`` on this configuration."""
     return A.AgentConfig(POLICIES[policy], self.grid, self.intrinsics, self.obs_stride, self.push_sampler, self.ups,

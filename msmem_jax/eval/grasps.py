@@ -251,7 +251,8 @@ def evaluate_grasps(proposer="geometric", preset="tiny", scenes: int = 1, seed: 
 
   Args:
     proposer: ``"geometric"``, ``"fevmf"`` or a ``(static proposer, params)`` pair (`resolve_proposer`), e.g.
-      ``models.fevmf.fevmf_proposer(FEVMF(...), FEVMFProposerConfig(...), grid)`` with random weights.
+      ``models.fevmf.fevmf_proposer(FEVMF(...), FEVMFProposerConfig(...), grid)`` with random weights, ``grid``
+      the one UGS plans on (``EpisodeConfig.grasp_planning_grid``).
     preset: a preset name of `msmem_jax.configs` or a `configs.Preset`.
     scenes: number of scenes; scene ``i`` has seed ``seed + i``.
     seed: the first scene's seed (evaluation: ``seed + scenes ≤ 1000``; a warning otherwise).

@@ -471,7 +471,8 @@ def resolve_proposer(proposer, checkpoint, config):
 
   Args:
     proposer: ``"geometric"`` (the configuration's antipodal proposer: None), ``"fevmf"``
-      (`models.fevmf.load_fevmf` of ``checkpoint``; None: the one shipped for ``config.grid``), or a ``(static
+      (`models.fevmf.load_fevmf` of ``checkpoint``; None: the one shipped for the grid UGS plans grasps on,
+      ``config.grasp_planning_grid``), or a ``(static
       proposer, params)`` pair (``source`` ``"injected"``).
     checkpoint: the FE-vMF checkpoint folder (a step folder, ``checkpoints/`` or a training run's folder).
     config: the `EpisodeConfig`: its grid and its UGS hypothesis count (``ugs.proposer.capacity``, which the
@@ -499,26 +500,27 @@ def resolve_proposer(proposer, checkpoint, config):
     raise ValueError(f"proposer must be one of {PROPOSERS} or a (proposer, params) pair, got {proposer!r}")
   from msmem_jax.models import fevmf  # pylint: disable=import-outside-toplevel
 
+  grid = config.grasp_planning_grid  # UGS runs the proposer on the grasp belief's grid
   source = "checkpoint"
   if checkpoint is None:
-    checkpoint = shipped_proposer(config.grid)
+    checkpoint = shipped_proposer(grid)
     source = "default"
     if checkpoint is None:
       shipped = [os.path.basename(p) for p in shipped_proposers()]
-      raise CheckpointMissing(f"no FE-vMF checkpoint ships for this grid ({_grid_text(config.grid)}; shipped: "
+      raise CheckpointMissing(f"no FE-vMF checkpoint ships for this grid ({_grid_text(grid)}; shipped: "
                               f"{', '.join(shipped) or 'none'}): use the geometric proposer, or {PROPOSER_TRAIN_HINT}")
   elif not os.path.exists(checkpoint):
     raise CheckpointMissing(f"no checkpoint at {checkpoint}; {PROPOSER_TRAIN_HINT}")
   trained = checkpoint_grid(checkpoint)
-  if trained is not None and not _same_grid(trained, config.grid):
+  if trained is not None and not _same_grid(trained, grid):
     raise ValueError(f"the FE-vMF checkpoint {checkpoint} was trained on the grid {_grid_text(trained)}, but this "
-                     f"configuration's grid is {_grid_text(config.grid)}: train one on grasp data of its preset")
+                     f"configuration plans grasps on the grid {_grid_text(grid)}: train one on grasp data of its preset")
   cap = int(config.ugs.proposer.capacity)
   try:
     static, params = fevmf.load_fevmf(checkpoint, fevmf.FEVMFProposerConfig(capacity=cap))
   except FileNotFoundError as e:
     raise CheckpointMissing(f"{' '.join(str(e).split())}; {PROPOSER_TRAIN_HINT}") from None
-  static = dataclasses.replace(static, grid=config.grid)  # the same grid, up to rounding (checked above)
+  static = dataclasses.replace(static, grid=grid)  # the same grid, up to rounding (checked above)
   resolved = step_folder(checkpoint)
   record = dict(path=os.path.abspath(checkpoint), resolved=os.path.abspath(resolved),
                 sha256=checkpoint_sha256(resolved) if os.path.exists(resolved) else None,
