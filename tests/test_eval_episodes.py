@@ -154,7 +154,9 @@ def test_batched_equals_run_episode_per_key():
   assert len(got) == len(SEEDS) and all(r.policy == POLICY for r in got)
   assert all(r.compiles <= 1 for r in got)  # decide traced at most once for the whole batch
   acts = [[s.action for s in r.steps] for r in got]
-  assert any("push" in a for a in acts) and any(a[1] == "view" for a in acts), acts  # mixed lockstep
+  # mixed lockstep: at some step the scenes take different skills, and both manipulations occur
+  assert any(len({a[t] for a in acts}) > 1 for t in range(len(acts[0]))), acts
+  assert any("push" in a for a in acts) and any("grasp" in a for a in acts), acts
   for s, r in zip(SEEDS, got):
     assert_same_episode(r, run_episode(jax.random.key(s), TINY_SCENE, POLICY, STEPS, EAGER), f"seed {s}")
 
