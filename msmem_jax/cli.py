@@ -172,9 +172,8 @@ def run_episodes(policy: str = "ms-mem", scenes: int = 1, steps: int = 12, seed:
           f"{proposer}{grasp_where}")
     tau_from = (record or {}).get("tau_u_source")
     tau_note = "" if tau_from in (None, "config") else " (given)" if tau_from == "given" else f" ({tau_from})"
-    own = config.grasp_grid is not None and config.grasp_grid != config.grid
     grasp_on = ("the belief" if config.grasp_geometry is None else "a geometric grasp belief"
-                + (f" ({config.grasp_grid.voxel_size * 100:g} cm grid)" if own else ""))
+                + (f" ({config.grasp_grid.voxel_size * 100:g} cm grid)" if config.has_own_grasp_grid else ""))
     print(f"planner: tau_u {config.decide.doig.tau_u:g}{tau_note}; IG memory {'on' if config.decide.ig_memory else 'off'}; "
           f"grasps planned on {grasp_on}")
   results, rows = [], []
@@ -473,7 +472,7 @@ def _evaluate_table1(args, argv) -> int:
     config, proposer_params, proposer_record = P.with_proposer(config, proposer, args.proposer_checkpoint)
   except (P.CheckpointMissing, ValueError) as e:
     raise UsageError(str(e)) from None
-  own = config.grasp_geometry is not None and config.grasp_grid is not None and config.grasp_grid != config.grid
+  own = config.grasp_geometry is not None and config.has_own_grasp_grid
   spec = T.Table1Spec(args.preset, args.steps, args.seed, predictor, proposer, args.scene, config.decide.doig.tau_u,
                       config.grasp_geometry is not None, float(config.grasp_grid.voxel_size) if own else None)
   t0 = time.time()

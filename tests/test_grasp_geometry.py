@@ -29,9 +29,9 @@ RULES = GeometricPredictor(GeometricPredictorConfig(observation=ObservationParam
 UPDATE = jax.jit(A.update, static_argnames=("config", "observe", "manipulate"))
 
 
-def _cfg(geometry):
-  return A.AgentConfig(policy=A.POLICIES["grasp-only"], grid=GRID, obs_stride=STRIDE, grasp_capacity=4, n_classes=6,
-                       predictor=MAIN, grasp_geometry=geometry)
+def _cfg(geometry, grasp_grid=None, policy="grasp-only"):
+  return A.AgentConfig(policy=A.POLICIES[policy], grid=GRID, obs_stride=STRIDE, grasp_capacity=4, n_classes=6,
+                       predictor=MAIN, grasp_geometry=geometry, grasp_grid=grasp_grid)
 
 
 def _obs(world, view, success=False):
@@ -44,9 +44,9 @@ def _close(a, b):
   jax.tree.map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6), a, b)
 
 
-def _mapped(seed=0, views=(245, 240)):
+def _mapped(seed=0, views=(245, 240), grasp_grid=None, policy="grasp-only"):
   world = random_box_world(seed, n_objects=5, n_classes=6)
-  cfg = _cfg(RULES)
+  cfg = _cfg(RULES, grasp_grid, policy)
   state = A.init_state(cfg, POOL.num_views)
   for v in views:
     state = UPDATE(state, A.view_action(v, cfg), _obs(world, v), A.AgentParams(), cfg)
@@ -128,18 +128,8 @@ def test_with_predictor_keeps_it_with_the_learned_sigma_o_only():
 FINE = GridSpec.preset("small")  # beside the 2 cm belief, as the tiny preset has it
 
 
-def _fine_cfg(policy="grasp-only"):
-  return A.AgentConfig(policy=A.POLICIES[policy], grid=GRID, obs_stride=STRIDE, grasp_capacity=4, n_classes=6,
-                       predictor=MAIN, grasp_geometry=RULES, grasp_grid=FINE)
-
-
-def _fine_mapped(seed=1, views=(245, 240), policy="grasp-only"):
-  world = random_box_world(seed, n_objects=5, n_classes=6)
-  cfg = _fine_cfg(policy)
-  state = A.init_state(cfg, POOL.num_views)
-  for v in views:
-    state = UPDATE(state, A.view_action(v, cfg), _obs(world, v), A.AgentParams(), cfg)
-  return world, cfg, state
+def _fine_mapped(policy="grasp-only"):
+  return _mapped(seed=1, grasp_grid=FINE, policy=policy)
 
 
 def test_a_grasp_grid_of_its_own_needs_the_geometric_rules():

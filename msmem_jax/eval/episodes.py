@@ -179,6 +179,11 @@ class EpisodeConfig:
       raise ValueError(f"EpisodeConfig.grid must be a GridSpec, got {type(self.grid).__name__}")
 
   @property
+  def has_own_grasp_grid(self) -> bool:
+    """``grasp_grid`` is set and differs from ``grid`` (the grasp geometry belief lives on a grid of its own)."""
+    return self.grasp_grid is not None and self.grasp_grid != self.grid
+
+  @property
   def grasp_planning_grid(self) -> GridSpec:
     """The grid UGS plans grasps on (and a grasp proposer's network must be trained for): ``grasp_grid`` where
     the grasp geometry belief is kept on one, else ``grid``."""

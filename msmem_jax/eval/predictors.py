@@ -317,7 +317,7 @@ def with_predictor(config, predictor="learned", checkpoint: str | None = None, i
   geometric = config.predictor if isinstance(config.predictor, GeometricPredictor) else config.grasp_geometry
   name, pred, params, record = resolve_predictor(predictor, checkpoint, config, **updates)
   record = None if record is None else dict(record, predictor=name)
-  own_grid = config.grasp_grid is not None and config.grasp_grid != config.grid
+  own_grid = config.has_own_grasp_grid
   keep = (name == "learned" or own_grid) if grasp_geometry is None else bool(grasp_geometry)
   if keep and geometric is None:
     raise ValueError("grasp_geometry needs the configuration's geometric predictor (config.predictor or "
