@@ -500,7 +500,10 @@ def plot_curves(rows: Sequence[Mapping], path: str | os.PathLike) -> None:
   if losses and min(losses) > 0:
     axes[0].set_yscale("log")
   axes[0].set_title("loss")
-  axes[0].legend()
+  if axes[0].get_lines():
+    axes[0].legend()
+  else:  # no finite loss logged yet (a run stopped before its first log line)
+    axes[0].text(0.5, 0.5, "no loss logged yet", ha="center", va="center", transform=axes[0].transAxes)
   for ax, key in ((axes[1], "grad_norm"), (axes[2], "lr")):
     ax.plot(*series(key))
     ax.set_title({"grad_norm": "gradient norm (before clipping)", "lr": "learning rate"}[key])
