@@ -1,7 +1,8 @@
 """Test configuration: CPU only, a persistent compilation cache, strict numerics, bounded memory maps.
 
-Memory maps: every XLA CPU executable a process holds costs it about 20 memory mappings, and Linux caps a
-process at ``vm.max_map_count`` (65530 by default). One xdist worker runs hundreds of tests and compiles
+Memory maps: every XLA CPU executable a process holds costs it memory mappings (measured: 3 for a one-line
+program, 28 for a small loop of matrix products), and Linux caps a process at ``vm.max_map_count`` (65530 by
+default). One xdist worker runs hundreds of tests and compiles
 thousands of executables, which JAX keeps alive in its caches; past the cap the next ``mmap`` fails inside
 LLVM or the cache loader and the worker dies with a segfault (CI at stop 32: two workers lost in
 ``test_train_action``). ``_bound_memory_maps`` below empties JAX's in-memory caches after any test that leaves

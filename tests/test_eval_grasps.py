@@ -3,8 +3,8 @@
 Those three scenes give a mix of outcomes with 16 candidates: executed grasps that succeed and grasps that fail
 (tiny plans its grasps on a 1 cm grasp belief, where each of them offers executable grasps). A scene with no
 executable grasp comes from a UGS that demands an affordance no grasp reaches. The checks are independent of the
-module: success@k from the
-recorded per-grasp list, recorded grasps executed again one at a time from the settled scene, the ECE by numpy.
+module: success@k from the recorded per-grasp list, recorded grasps executed again one at a time from the settled
+scene, the ECE by numpy.
 FE-vMF runs with random weights through the Python API; the CLI refuses a missing FE-vMF checkpoint in one line.
 """
 
